@@ -1,0 +1,30 @@
+# One-command set-up: every target creates .venv when it is missing.
+# TORCH pins the PyTorch install; 2.13.0 is the CPU wheel on the project's build machines and a
+# normal PyPI release elsewhere. Override with e.g. `make test TORCH="torch==2.5.1"`.
+PYTHON ?= python3
+VENV   ?= .venv
+TORCH  ?= torch==2.13.0
+PY      = $(VENV)/bin/python
+
+.PHONY: run test test-all bench clean-venv
+
+$(VENV)/.installed: pyproject.toml Makefile
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet "$(TORCH)"
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $@
+
+run: $(VENV)/.installed
+	$(PY) train_eval.py $(ARGS)
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q $(ARGS)
+
+test-all: $(VENV)/.installed
+	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)
+
+bench: $(VENV)/.installed
+	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
+
+clean-venv:
+	rm -rf $(VENV)

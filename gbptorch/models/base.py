@@ -1,0 +1,117 @@
+"""The one interface every measurement model implements.
+
+Convention:
+    ``log_likelihood(scan, poses (P, 3)) -> (P,)``: ``log p(z | x)`` for each robot pose ``x``
+    (world frame). ``scan.ranges`` is either one scan ``(B,)`` scored at every pose, or one scan
+    per pose ``(P, B)``. The sensor sits at ``sensor_offset`` (x, y, theta) on the robot.
+    Models are ``torch.nn.Module``s: parameters and buffers move with ``.to(device)`` and are
+    saved in ``state_dict()``; fitting is a separate function next to each model.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Optional, Sequence, Union
+
+import torch
+from torch import Tensor, nn
+
+from gbptorch.geometry import sensor_to_world, wrap_angle
+from gbptorch.scans import LaserScan
+
+__all__ = ["MeasurementModel", "sample_region_poses"]
+
+Extent = Union[float, Sequence[float], Tensor]
+
+
+def sample_region_poses(
+    poses: Tensor,
+    extent: Extent,
+    samples: int,
+    region: str = "uniform",
+    generator: Optional[torch.Generator] = None,
+) -> Tensor:
+    """Poses drawn in the region around each pose: ``poses (P, 3) -> (P, S, 3)``.
+
+    ``region="uniform"``: uniform in the box ``pose ± extent / 2`` (``extent`` = the full cell
+    size ``(dx, dy, dtheta)``); ``region="gaussian"``: ``pose + extent * N(0, I)`` (``extent`` =
+    standard deviations). A scalar ``extent`` applies to x and y, with the heading unchanged.
+    """
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    ext = torch.as_tensor(extent, dtype=poses.dtype, device=poses.device)
+    if ext.dim() == 0:
+        ext = torch.stack([ext, ext, torch.zeros_like(ext)])
+    if ext.shape[-1] != 3:
+        raise ValueError(f"extent must be a scalar or (3,) / (P, 3), got {tuple(ext.shape)}")
+    p = poses.shape[0]
+    shape = (p, samples, 3)
+    dev = generator.device if generator is not None else poses.device
+    if region == "uniform":
+        noise = torch.rand(shape, generator=generator, device=dev, dtype=poses.dtype).to(poses.device) - 0.5
+    elif region == "gaussian":
+        noise = torch.randn(shape, generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
+    else:
+        raise ValueError(f"region must be 'uniform' or 'gaussian', got {region!r}")
+    out = poses[:, None, :] + noise * (ext[:, None, :] if ext.dim() == 2 else ext)
+    return torch.cat([out[..., :2], wrap_angle(out[..., 2:])], dim=-1)
+
+
+class MeasurementModel(nn.Module, ABC):
+    """Base class of all range-finder / feature measurement models.
+
+    Args:
+        sensor_offset: the sensor's pose ``(x, y, theta)`` on the robot (default: at the origin).
+    """
+
+    def __init__(self, sensor_offset: Optional[Sequence[float]] = None) -> None:
+        super().__init__()
+        offset = torch.zeros(3) if sensor_offset is None else torch.as_tensor(sensor_offset, dtype=torch.float32)
+        if offset.shape != (3,):
+            raise ValueError(f"sensor_offset must be (x, y, theta), got shape {tuple(offset.shape)}")
+        self.register_buffer("sensor_offset", offset)
+
+    def sensor_poses(self, poses: Tensor) -> Tensor:
+        """World sensor poses ``(P, 3)`` for robot poses ``(P, 3)``."""
+        return sensor_to_world(poses, self.sensor_offset.to(poses))
+
+    @staticmethod
+    def check_inputs(scan: LaserScan, poses: Tensor) -> None:
+        """Shared argument checks (shapes of scan and poses)."""
+        if not isinstance(scan, LaserScan):
+            raise TypeError(f"scan must be a LaserScan, got {type(scan).__name__}")
+        if poses.dim() != 2 or poses.shape[-1] != 3:
+            raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
+        if scan.ranges.dim() == 2 and scan.ranges.shape[0] != poses.shape[0]:
+            raise ValueError(
+                f"scan.ranges (P, B) must have one scan per pose: ranges {tuple(scan.ranges.shape)}, "
+                f"poses {tuple(poses.shape)}")
+        if scan.ranges.dim() > 2:
+            raise ValueError(f"scan.ranges must be (B,) or (P, B), got {tuple(scan.ranges.shape)}")
+
+    @abstractmethod
+    def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:
+        """``log p(z | x)`` for robot poses ``(P, 3)`` -> ``(P,)``."""
+
+    def region_log_likelihood(
+        self,
+        scan: LaserScan,
+        poses: Tensor,
+        extent: Extent,
+        samples: int = 32,
+        generator: Optional[torch.Generator] = None,
+        region: str = "uniform",
+    ) -> Tensor:
+        """``log p(z | X)`` for the region ``X`` around each pose ``(P, 3)`` -> ``(P,)``.
+
+        Point models: ``log (1/S) sum_s p(z | x_s)`` over ``S = samples`` poses from
+        :func:`sample_region_poses` (computed with logsumexp)."""
+        self.check_inputs(scan, poses)
+        p = poses.shape[0]
+        xs = sample_region_poses(poses, extent, samples, region, generator)  # (P, S, 3)
+        if scan.ranges.dim() == 2:
+            ranges = scan.ranges[:, None, :].expand(p, samples, -1).reshape(p * samples, -1)
+            scan = LaserScan(ranges, scan.angles, scan.range_min, scan.range_max)
+        ll = self.log_likelihood(scan, xs.reshape(p * samples, 3)).reshape(p, samples)
+        return torch.logsumexp(ll, dim=1) - math.log(samples)
