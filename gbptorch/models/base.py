@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from gbptorch.geometry import sensor_to_world, wrap_angle
 from gbptorch.scans import LaserScan
 
-__all__ = ["MeasurementModel", "sample_region_poses"]
+__all__ = ["MeasurementModel", "sample_region_poses", "scan_beams"]
 
 Extent = Union[float, Sequence[float], Tensor]
 
@@ -110,8 +110,33 @@ class MeasurementModel(nn.Module, ABC):
         self.check_inputs(scan, poses)
         p = poses.shape[0]
         xs = sample_region_poses(poses, extent, samples, region, generator)  # (P, S, 3)
-        if scan.ranges.dim() == 2:
-            ranges = scan.ranges[:, None, :].expand(p, samples, -1).reshape(p * samples, -1)
-            scan = LaserScan(ranges, scan.angles, scan.range_min, scan.range_max)
+        scan = self.repeat_per_pose(scan, p, samples)
         ll = self.log_likelihood(scan, xs.reshape(p * samples, 3)).reshape(p, samples)
         return torch.logsumexp(ll, dim=1) - math.log(samples)
+
+    def repeat_per_pose(self, scan, num_poses: int, samples: int):
+        """The observation for ``num_poses * samples`` poses (pose-major, as
+        ``sample_region_poses(...).reshape(-1, 3)``): a per-pose observation ``(P, B)`` has each
+        row repeated ``samples`` times -> ``(P * S, B)``; a shared observation ``(B,)`` is
+        returned unchanged. Models with another observation type (e.g. landmarks) override it."""
+        if isinstance(scan, LaserScan) and scan.ranges.dim() == 2:
+            ranges = scan.ranges[:, None, :].expand(num_poses, samples, -1).reshape(num_poses * samples, -1)
+            return LaserScan(ranges, scan.angles, scan.range_min, scan.range_max)
+        return scan
+
+
+def scan_beams(scan: LaserScan, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The REP-117 view of a scan, in the dtype and on the device of ``like``.
+
+    Returns ``(ranges, valid, is_max)``, each ``(R, B)`` with ``R = 1`` for a shared scan
+    ``(B,)`` and ``R = P`` for per-pose scans ``(P, B)``: ``ranges`` are
+    :attr:`LaserScan.clean_ranges` (max-range readings set to ``range_max``; invalid beams set to
+    ``range_max`` too, so every entry is finite), ``valid`` marks the beams a model uses (hits and
+    max-range readings), ``is_max`` the valid max-range readings.
+    """
+    ranges = scan.clean_ranges.to(dtype=like.dtype, device=like.device)
+    valid = scan.valid.to(like.device)
+    is_max = (scan.is_max & scan.valid).to(like.device)
+    if ranges.dim() == 1:
+        ranges, valid, is_max = ranges[None], valid[None], is_max[None]
+    return ranges, valid, is_max

@@ -1,0 +1,13 @@
+# A planar laser: 61 beams over 180 degrees, 10 m max range, with the physical error sources of
+# Probabilistic Robotics §6.3 for the simulator.
+num_beams: 61
+fov: 3.141592653589793
+range_min: 0.05
+range_max: 10.0
+caster: exact        # exact | marching | lut
+noise:
+  sigma_hit: 0.03    # Gaussian range noise (m)
+  p_short: 0.02      # unexpected obstacles (exponential short readings)
+  lambda_short: 0.5
+  p_max: 0.01        # failures: max-range readings (reported as +Inf, REP 117)
+  p_rand: 0.01       # random readings, uniform on [0, range_max]

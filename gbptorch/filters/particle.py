@@ -1,0 +1,340 @@
+"""Monte Carlo localization: a batched particle filter (Probabilistic Robotics Table 8.2), with
+augmented-MCL random injection (Table 8.3) and KLD-adaptive particle counts (Fox 2003).
+
+Convention:
+    ``particles (P, 3)`` robot poses in the map frame, ``log_weights (P,)`` normalised
+    (``logsumexp == 0``). ``predict(odom_prev, odom_now)`` samples the motion model;
+    ``update(scan)`` adds ``model.log_likelihood(scan, particles)`` and normalises with
+    logsumexp, then resamples when the effective sample size drops below
+    ``ess_threshold * P`` (always, when KLD sampling or injection is active). Nothing ever
+    becomes NaN: NaN or ``+inf`` log-likelihoods count as ``-inf``; when no particle keeps a
+    finite weight the filter re-initialises (uniformly over the free space of ``grid`` when it
+    has one, else it keeps the particles with uniform weights) and reports it in
+    :attr:`ParticleFilter.last_update` and :attr:`ParticleFilter.num_reinitializations`.
+
+Augmented MCL: ``w_avg`` is the weighted mean likelihood of the scan (the filter's marginal
+likelihood ``p(z_t | z_{1:t-1})``); ``w_slow += alpha_slow (w_avg - w_slow)`` and likewise
+``w_fast`` (both kept in log space, so likelihoods of 10^-300 do not underflow, and both start
+at the first ``w_avg`` as in amcl). At each resampling every particle is replaced with
+probability ``max(0, 1 - w_fast / w_slow)`` by a pose uniform over free space. Use
+``alpha_slow << alpha_fast`` (e.g. ``(0.001, 0.1)``).
+
+KLD sampling (Fox, "Adapting the sample size in particle filters through KLD-sampling", IJRR
+2003): resampling draws candidates one by one (here: all ``max_particles`` at once, in random
+order) and stops at the first ``n`` with ``n >= n_chi(k(n))``, where ``k(n)`` is the number of
+histogram bins (``bin_size`` in x, y, theta) occupied by the first ``n`` candidates and
+``n_chi(k) = (k-1)/(2 eps) (1 - 2/(9(k-1)) + sqrt(2/(9(k-1))) z)^3``, clamped to
+``[min_particles, max_particles]``. This is Fox's sequential algorithm, vectorised with a prefix
+count of first occurrences.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from gbptorch.filters.resampling import effective_sample_size, normalize_log_weights, resample
+from gbptorch.geometry import circular_mean, wrap_angle
+from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.motion import OdometryMotionModel
+
+__all__ = ["ParticleFilter", "UpdateInfo", "kld_bound"]
+
+
+def kld_bound(k: Tensor, epsilon: float, z: float) -> Tensor:
+    """Fox's KLD bound ``n_chi(k)`` (float tensor) on the particles needed for ``k`` occupied
+    bins: with probability ``1 - delta`` (``z`` its upper normal quantile) the KL divergence
+    between the sample-based and the true (binned) posterior stays below ``epsilon``.
+    ``k <= 1`` gives 1."""
+    k = k.to(torch.float64)
+    km1 = (k - 1).clamp(min=1.0)
+    a = 2.0 / (9.0 * km1)
+    n = km1 / (2.0 * epsilon) * (1.0 - a + torch.sqrt(a) * z) ** 3
+    return torch.where(k > 1, n, torch.ones_like(n))
+
+
+@dataclass
+class UpdateInfo:
+    """What the last :meth:`ParticleFilter.update` did."""
+
+    step: int = 0
+    ess: float = float("nan")  # effective sample size after the measurement update, before resampling
+    log_marginal: float = float("nan")  # log w_avg = log sum_i w_i p(z | x_i)
+    nonfinite: int = 0  # particles whose log-likelihood was NaN/inf
+    reinitialized: bool = False
+    resampled: bool = False
+    injected: int = 0
+    inject_probability: float = 0.0
+    num_particles: int = 0
+
+
+@dataclass
+class _KLD:
+    epsilon: float = 0.05
+    z: float = 2.33  # upper 0.99 quantile
+    bin_size: Sequence[float] = (0.5, 0.5, math.radians(10.0))
+    min_particles: int = 100
+    max_particles: int = 10000
+
+
+class ParticleFilter:
+    """Particle filter over robot poses with any :class:`gbptorch.models.MeasurementModel`.
+
+    Args:
+        model: measurement model: ``model.log_likelihood(scan, poses (P, 3)) -> (P,)``.
+        motion: an :class:`OdometryMotionModel` (or anything with its ``sample``).
+        num_particles: ``P`` (the initial count; the maximum under KLD unless given there).
+        resampling: ``"systematic"`` (= ``"low_variance"``), ``"stratified"`` or ``"multinomial"``.
+        ess_threshold: resample when ``ESS / P`` falls below this (1.0: every update).
+        augmented: ``None`` or ``(alpha_slow, alpha_fast)`` for augmented-MCL injection (needs ``grid``).
+        kld: ``None`` or ``dict(epsilon, z, bin_size, min_particles, max_particles)``.
+        generator: ``torch.Generator`` for every random draw (motion, resampling, injection).
+        grid: the map: global initialisation, injection, re-initialisation.
+        device, dtype: of the particles (default: the grid's device, float32).
+        clearance: free-space samples keep this distance (m) from obstacles.
+
+    Example:
+        >>> pf = ParticleFilter(model, OdometryMotionModel(), 1000, grid=grid)  # doctest: +SKIP
+        >>> pf.initialize_global()                                             # doctest: +SKIP
+        >>> pf.predict(odom[t - 1], odom[t]); pf.update(scans[t])                # doctest: +SKIP
+        >>> mean, cov = pf.estimate()                                           # doctest: +SKIP
+    """
+
+    def __init__(self, model, motion: OdometryMotionModel, num_particles: int, resampling: str = "systematic",
+                 ess_threshold: float = 0.5, augmented: Optional[Sequence[float]] = None,
+                 kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
+                 grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,
+                 clearance: float = 0.0) -> None:
+        if num_particles < 1:
+            raise ValueError(f"num_particles must be >= 1, got {num_particles}")
+        if not 0.0 <= ess_threshold <= 1.0:
+            raise ValueError(f"ess_threshold must be in [0, 1], got {ess_threshold}")
+        resample(torch.zeros(1), resampling)  # validates the name
+        self.model = model
+        self.motion = motion
+        self.resampling = resampling
+        self.ess_threshold = float(ess_threshold)
+        self.generator = generator
+        self.grid = grid
+        self.clearance = float(clearance)
+        self.device = torch.device(device) if device is not None else (grid.device if grid is not None else torch.device("cpu"))
+        self.dtype = dtype
+        if augmented is not None:
+            a_slow, a_fast = (float(a) for a in augmented)
+            if not (0 < a_slow < 1 and 0 < a_fast < 1):
+                raise ValueError(f"augmented needs 0 < alpha_slow, alpha_fast < 1, got {augmented}")
+            if grid is None:
+                raise ValueError("augmented MCL injects poses from free space: pass grid=")
+            self.augmented: Optional[tuple[float, float]] = (a_slow, a_fast)
+        else:
+            self.augmented = None
+        self.kld: Optional[_KLD] = None
+        if kld is not None:
+            cfg = dict(kld)
+            cfg.setdefault("max_particles", num_particles)
+            self.kld = _KLD(**cfg)
+            if not (1 <= self.kld.min_particles <= self.kld.max_particles):
+                raise ValueError(f"kld needs 1 <= min_particles <= max_particles, got {kld}")
+            if self.kld.epsilon <= 0:
+                raise ValueError(f"kld epsilon must be > 0, got {self.kld.epsilon}")
+        self.num_particles_init = int(num_particles)
+        self.log_w_slow: Optional[float] = None
+        self.log_w_fast: Optional[float] = None
+        self.num_reinitializations = 0
+        self.num_updates = 0
+        self.last_update = UpdateInfo()
+        self.particles = torch.zeros(num_particles, 3, dtype=dtype, device=self.device)
+        self.log_weights = torch.full((num_particles,), -math.log(num_particles), dtype=dtype, device=self.device)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def num_particles(self) -> int:
+        return int(self.particles.shape[0])
+
+    @property
+    def weights(self) -> Tensor:
+        """``(P,)`` normalised weights."""
+        return torch.exp(self.log_weights)
+
+    def ess(self) -> float:
+        """Effective sample size ``1 / sum w^2``."""
+        return float(effective_sample_size(self.log_weights))
+
+    def _rand(self, shape, dtype=None) -> Tensor:
+        dev = self.generator.device if self.generator is not None else self.device
+        return torch.rand(shape, generator=self.generator, device=dev, dtype=dtype or self.dtype).to(self.device)
+
+    def _reset_weights(self) -> None:
+        n = self.num_particles
+        self.log_weights = torch.full((n,), -math.log(n), dtype=self.dtype, device=self.device)
+
+    # ------------------------------------------------------------------ initialisation
+    def initialize(self, particles: Tensor, log_weights: Optional[Tensor] = None) -> None:
+        """Set the particles ``(P, 3)`` (and optional log-weights ``(P,)``, normalised here)."""
+        if particles.dim() != 2 or particles.shape[-1] != 3 or particles.shape[0] < 1:
+            raise ValueError(f"particles must be (P >= 1, 3), got {tuple(particles.shape)}")
+        p = particles.to(device=self.device, dtype=self.dtype).clone()
+        p[:, 2] = wrap_angle(p[:, 2])
+        self.particles = p
+        if log_weights is None:
+            self._reset_weights()
+        else:
+            self.log_weights = normalize_log_weights(log_weights.to(device=self.device, dtype=self.dtype))
+        self.log_w_slow = self.log_w_fast = None
+
+    def initialize_gaussian(self, mean, cov, num_particles: Optional[int] = None) -> None:
+        """Particles ``~ N(mean (3,), cov (3, 3))`` (heading wrapped)."""
+        n = num_particles or self.num_particles_init
+        mean = torch.as_tensor(mean, dtype=torch.float64).reshape(3).cpu()
+        cov = torch.as_tensor(cov, dtype=torch.float64).cpu()
+        if cov.dim() == 1:
+            cov = torch.diag(cov)
+        chol = torch.linalg.cholesky(cov + 1e-12 * torch.eye(3, dtype=torch.float64))
+        dev = self.generator.device if self.generator is not None else self.device
+        z = torch.randn(n, 3, generator=self.generator, device=dev, dtype=torch.float64).cpu()
+        self.initialize(mean[None] + z @ chol.T)
+
+    def initialize_global(self, grid: Optional[OccupancyGrid] = None, num_particles: Optional[int] = None) -> None:
+        """Particles uniform over the free space of ``grid`` (default: the filter's grid)."""
+        grid = grid if grid is not None else self.grid
+        if grid is None:
+            raise ValueError("initialize_global needs a grid (pass grid= here or to the filter)")
+        n = num_particles or self.num_particles_init
+        self.initialize(grid.sample_free_poses(n, generator=self.generator, clearance=self.clearance,
+                                               dtype=self.dtype).to(self.device))
+
+    # ------------------------------------------------------------------ filtering
+    def predict(self, odom_prev: Tensor, odom_now: Tensor) -> None:
+        """Motion update: sample ``x_t ~ p(x_t | x_{t-1}, u_t)`` for every particle."""
+        self.particles = self.motion.sample(self.particles, odom_prev, odom_now, self.generator)
+
+    def update(self, scan, resample_if_needed: bool = True) -> UpdateInfo:
+        """Measurement update with ``scan`` (one scan, ``ranges (B,)``); returns (and stores in
+        :attr:`last_update`) an :class:`UpdateInfo`."""
+        self.num_updates += 1
+        info = UpdateInfo(step=self.num_updates)
+        ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=self.dtype)
+        if ll.shape != (self.num_particles,):
+            raise ValueError(f"model.log_likelihood returned shape {tuple(ll.shape)}, expected ({self.num_particles},)")
+        bad = ~torch.isfinite(ll)
+        info.nonfinite = int(bad.sum())
+        ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
+        lw = self.log_weights + ll
+        total = torch.logsumexp(lw.to(torch.float64), dim=0)
+        if not bool(torch.isfinite(total)):
+            info.reinitialized = True
+            self.num_reinitializations += 1
+            if self.grid is not None:
+                self.initialize_global()
+            else:
+                self._reset_weights()
+                self.log_w_slow = self.log_w_fast = None
+            info.ess = float(self.num_particles)
+            info.num_particles = self.num_particles
+            self.last_update = info
+            return info
+        info.log_marginal = float(total)
+        self.log_weights = (lw - total).to(self.dtype)
+        info.ess = self.ess()
+        if self.augmented is not None:
+            a_slow, a_fast = self.augmented
+            lwa = float(total)
+            if self.log_w_slow is None:
+                self.log_w_slow = self.log_w_fast = lwa
+            else:
+                self.log_w_slow = float(torch.logaddexp(torch.tensor(math.log1p(-a_slow) + self.log_w_slow),
+                                                        torch.tensor(math.log(a_slow) + lwa)))
+                self.log_w_fast = float(torch.logaddexp(torch.tensor(math.log1p(-a_fast) + self.log_w_fast),
+                                                        torch.tensor(math.log(a_fast) + lwa)))
+        info.inject_probability = self.inject_probability()
+        if resample_if_needed and (info.ess < self.ess_threshold * self.num_particles or self.kld is not None
+                                   or info.inject_probability > 0):
+            info.injected = self.resample()
+            info.resampled = True
+        info.num_particles = self.num_particles
+        self.last_update = info
+        return info
+
+    def step(self, odom_prev: Tensor, odom_now: Tensor, scan) -> UpdateInfo:
+        """``predict`` then ``update``."""
+        self.predict(odom_prev, odom_now)
+        return self.update(scan)
+
+    def inject_probability(self) -> float:
+        """Augmented MCL's ``max(0, 1 - w_fast / w_slow)`` (0 when disabled)."""
+        if self.augmented is None or self.log_w_slow is None:
+            return 0.0
+        return max(0.0, 1.0 - math.exp(min(0.0, self.log_w_fast - self.log_w_slow)))
+
+    def resample(self) -> int:
+        """Resample (KLD-sized when enabled, with injection when augmented); weights become
+        uniform. Returns the number of injected particles."""
+        if self.kld is not None:
+            idx = self._kld_indices()
+        else:
+            idx = resample(self.log_weights, self.resampling, self.num_particles, self.generator)
+        particles = self.particles[idx.to(self.device)]
+        injected = 0
+        p_inj = self.inject_probability()
+        if p_inj > 0:
+            mask = self._rand((particles.shape[0],), torch.float64) < p_inj
+            injected = int(mask.sum())
+            if injected:
+                new = self.grid.sample_free_poses(injected, generator=self.generator, clearance=self.clearance,
+                                                  dtype=self.dtype).to(self.device)
+                particles = particles.clone()
+                particles[mask] = new
+        self.particles = particles
+        self._reset_weights()
+        return injected
+
+    def _kld_indices(self) -> Tensor:
+        cfg = self.kld
+        n_max = int(cfg.max_particles)
+        idx = resample(self.log_weights, self.resampling, n_max, self.generator)
+        dev = self.generator.device if self.generator is not None else self.device
+        perm = torch.randperm(n_max, generator=self.generator, device=dev).to(idx.device)
+        idx = idx[perm]
+        pts = self.particles[idx.to(self.device)]
+        bs = torch.as_tensor(cfg.bin_size, dtype=torch.float64, device=self.device)
+        b = torch.floor(pts.to(torch.float64) / bs).long()
+        b = b - b.min(dim=0).values  # non-negative
+        span = b.max(dim=0).values + 1
+        key = (b[:, 0] * span[1] + b[:, 1]) * span[2] + b[:, 2]
+        order = torch.sort(key, stable=True).indices  # equal keys keep draw order
+        sk = key[order]
+        first_sorted = torch.ones_like(sk, dtype=torch.bool)
+        first_sorted[1:] = sk[1:] != sk[:-1]
+        first = torch.zeros(n_max, dtype=torch.bool, device=key.device)
+        first[order[first_sorted]] = True
+        k = torch.cumsum(first.long(), dim=0)  # bins occupied by the first n candidates
+        n = torch.arange(1, n_max + 1, device=key.device)
+        bound = kld_bound(k, cfg.epsilon, cfg.z)
+        ok = (n >= bound) & (n >= cfg.min_particles)
+        hits = torch.nonzero(ok)
+        n_star = int(hits[0]) + 1 if hits.numel() else n_max
+        return idx[:n_star]
+
+    # ------------------------------------------------------------------ estimates
+    def estimate(self) -> tuple[Tensor, Tensor]:
+        """Weighted mean ``(3,)`` (circular mean for theta) and covariance ``(3, 3)`` (heading
+        residuals wrapped around the circular mean)."""
+        w = torch.exp(normalize_log_weights(self.log_weights.to(torch.float64)))
+        p = self.particles.to(torch.float64)
+        mx = (w * p[:, 0]).sum()
+        my = (w * p[:, 1]).sum()
+        mth = circular_mean(p[:, 2], w, dim=0)
+        mean = torch.stack([mx, my, mth])
+        d = torch.stack([p[:, 0] - mx, p[:, 1] - my, wrap_angle(p[:, 2] - mth)], dim=-1)
+        cov = (w[:, None] * d).T @ d
+        return mean.to(self.dtype), cov.to(self.dtype)
+
+    def fraction_within(self, pose: Tensor, radius: float) -> float:
+        """Weighted fraction of particles whose position lies within ``radius`` m of ``pose``."""
+        pose = torch.as_tensor(pose, dtype=self.dtype, device=self.device)
+        d = torch.linalg.vector_norm(self.particles[:, :2] - pose[:2], dim=-1)
+        return float((self.weights * (d <= radius).to(self.dtype)).sum())

@@ -1,0 +1,265 @@
+r"""Many small Gaussian beam processes at once: the hand-written batched Cholesky path.
+
+The filter's hot loop evaluates one local Gaussian beam process (GBP) per particle. All
+particles share the beam angles, so every kernel matrix over the angles is one ``B x B``
+matrix; only the replicate means and noise levels differ per particle. This module holds the
+pieces as plain tensor functions (batched over leading dimensions, differentiable, no Python
+loop over particles or beams); :class:`gbptorch.models.gbp.GBPModel` composes them and
+``tests/test_gbp_reference.py`` checks them against GPyTorch ``ExactGP`` models (full
+``S x B`` data and the batched reduced data) to 1e-8 relative in float64.
+
+Math (design notes §4.5): with ``S`` replicate scans ``R (..., S, B)`` of the ``B`` angles,
+
+* replicate moments: ``rbar = mean_s R``, ``z = log(var_s R + floor)`` (unbiased variance);
+* noise smoothing with the noise GP (SE kernel ``K_g``, mean ``m_g``, noise ``s_g^2``):
+  ``g = m_g + W (z - m_g)`` with the fixed smoother ``W = K_g (K_g + s_g^2 I)^{-1}``; ``v = exp(g)``;
+* range posterior given the replicate means (exact replicate reduction): with
+  ``D = diag(v / S)`` and ``A = K + D``,
+  ``mu* = m + K A^{-1} (rbar - m) = rbar - D A^{-1} (rbar - m)`` and
+  ``Sigma* = K - K A^{-1} K + diag(v) = D - D A^{-1} D + diag(v)``.
+  The second forms (``K A^{-1} = I - D A^{-1}``) need only ``L^{-1} D`` and subtract terms of
+  the size of the noise, not of the signal: better conditioned, and one triangular solve
+  with a diagonal right-hand side instead of a full ``K``.
+
+Cost per particle: two ``B x B`` Cholesky factorisations, one triangular solve with ``B``
+right-hand sides and one ``B x B`` product (about ``(2/3 + 1 + 1) B^3`` flops).
+
+Convention:
+    ``angles (B,)`` radians; kernel distances are angular (``"chordal"``: ``2|sin(d/2)|``,
+    default; ``"arc"``: the wrapped arc length), as :mod:`gbptorch.gp.kernels`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "angular_distance",
+    "matern52",
+    "squared_exponential",
+    "replicate_moments",
+    "noise_smoother",
+    "smooth_log_noise",
+    "cholesky_jitter",
+    "reduced_posterior",
+    "predict_reduced",
+    "masked_gaussian_log_prob",
+    "replicate_log_likelihood_correction",
+    "NotPositiveDefiniteError",
+]
+
+_JITTERS = (0.0, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class NotPositiveDefiniteError(RuntimeError):
+    """A covariance matrix stayed non-positive-definite after the jitter escalation."""
+
+
+def angular_distance(a: Tensor, b: Tensor, distance: str = "chordal") -> Tensor:
+    """Pairwise angular distances ``a (n,), b (m,) -> (n, m)`` (radians in, radians out)."""
+    delta = a[..., :, None] - b[..., None, :]
+    if distance == "chordal":
+        return (2.0 * torch.sin(0.5 * delta)).abs()
+    if distance == "arc":
+        return (torch.remainder(delta + math.pi, 2.0 * math.pi) - math.pi).abs()
+    raise ValueError(f"distance must be 'chordal' or 'arc', got {distance!r}")
+
+
+def matern52(dist: Tensor, lengthscale: Tensor | float, outputscale: Tensor | float) -> Tensor:
+    r"""Matérn 5/2: :math:`\sigma_f^2 (1 + \sqrt5 D/l + 5 D^2 / (3 l^2)) e^{-\sqrt5 D / l}`."""
+    s = math.sqrt(5.0) * dist / lengthscale
+    return outputscale * (1.0 + s + s * s / 3.0) * torch.exp(-s)
+
+
+def squared_exponential(dist: Tensor, lengthscale: Tensor | float, outputscale: Tensor | float) -> Tensor:
+    r"""Squared exponential: :math:`\sigma_f^2 e^{-D^2 / (2 l^2)}`."""
+    return outputscale * torch.exp(-0.5 * (dist / lengthscale) ** 2)
+
+
+def replicate_moments(ranges: Tensor, floor: Tensor | float) -> tuple[Tensor, Tensor]:
+    """Replicate means and empirical log-variances of ``ranges (..., S, B)``.
+
+    Returns ``rbar (..., B)`` and ``z = log(var_s + floor) (..., B)``; the variance is the
+    unbiased one (``S - 1`` in the denominator), 0 for ``S = 1``."""
+    s = ranges.shape[-2]
+    rbar = ranges.mean(dim=-2)
+    var = ranges.var(dim=-2, correction=1) if s > 1 else torch.zeros_like(rbar)
+    return rbar, torch.log(var + floor)
+
+
+def noise_smoother(
+    angles: Tensor,
+    lengthscale: Tensor | float,
+    outputscale: Tensor | float,
+    noise: Tensor | float,
+    test_angles: Optional[Tensor] = None,
+    distance: str = "chordal",
+) -> Tensor:
+    """The noise GP's fixed linear smoother ``W = K_g(test, train) (K_g + s_g^2 I)^{-1}``.
+
+    ``angles (B,)`` training angles, ``test_angles (Q,)`` (default: the training angles) ->
+    ``W (Q, B)``; the smoothed log-noise is ``g = m_g + (z - m_g) @ W.T``. Computed in the dtype
+    of ``angles``; build it once per angle set and reuse it for every particle."""
+    test = angles if test_angles is None else test_angles
+    kg = squared_exponential(angular_distance(angles, angles, distance), lengthscale, outputscale)
+    kq = squared_exponential(angular_distance(test, angles, distance), lengthscale, outputscale)
+    b = angles.shape[-1]
+    a = kg + noise * torch.eye(b, dtype=kg.dtype, device=kg.device)
+    lg = cholesky_jitter(a, name="noise GP")
+    # W = kq A^{-1}  <=>  A W^T = kq^T
+    return torch.cholesky_solve(kq.mT, lg).mT
+
+
+def smooth_log_noise(z: Tensor, smoother: Tensor, mean: Tensor | float) -> Tensor:
+    """``g = m_g + (z - m_g) W^T`` for log-variances ``z (..., B)`` and ``W (Q, B)`` -> ``(..., Q)``."""
+    return mean + (z - mean) @ smoother.mT
+
+
+def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:
+    """Batched lower Cholesky factor of ``a (..., n, n)`` with jitter escalation.
+
+    Tries ``a`` as it is, then adds ``j * mean(diag(a)) * I`` for ``j`` in 1e-10 ... 1e-4 to the
+    matrices that failed (only those, still batched). Raises :class:`NotPositiveDefiniteError`
+    naming ``name`` and the (flattened batch) index of the first matrix that still fails."""
+    lower, info = torch.linalg.cholesky_ex(a)
+    if not bool((info != 0).any()):
+        return lower
+    batch = a.shape[:-2]
+    n = a.shape[-1]
+    flat_a = a.reshape(-1, n, n)
+    flat_l = lower.reshape(-1, n, n).clone()
+    bad = torch.nonzero(info.reshape(-1) != 0).squeeze(1)
+    eye = torch.eye(n, dtype=a.dtype, device=a.device)
+    for jitter in _JITTERS[1:]:
+        sub = flat_a[bad]
+        scale = sub.diagonal(dim1=-2, dim2=-1).mean(-1).abs().clamp_min(torch.finfo(a.dtype).tiny)
+        l_sub, info_sub = torch.linalg.cholesky_ex(sub + (jitter * scale)[:, None, None] * eye)
+        ok = info_sub == 0
+        flat_l[bad[ok]] = l_sub[ok]
+        bad = bad[~ok]
+        if bad.numel() == 0:
+            return flat_l.reshape(*batch, n, n)
+    idx = int(bad[0]) + index_offset
+    raise NotPositiveDefiniteError(
+        f"{name}: covariance not positive definite for pose index {idx} (flattened batch index; "
+        f"{bad.numel()} matrices failed) even with relative jitter {_JITTERS[-1]:g}; "
+        f"check the hyper-parameters (lengthscale, variance floor) and for NaN ranges")
+
+
+def reduced_posterior(
+    k: Tensor,
+    rbar: Tensor,
+    v: Tensor,
+    samples: int,
+    mean: Tensor,
+    name: str = "GBP",
+) -> tuple[Tensor, Tensor]:
+    """Predictive distribution of a new scan at the training angles (exact replicate reduction).
+
+    Args:
+        k: A ``B x B`` (or ``... x B x B``) range-kernel matrix over the beam angles.
+        rbar: A ``... x B`` tensor of replicate means.
+        v: A ``... x B`` tensor of noise variances (one replicate's noise, also the test noise).
+        samples: ``S``, the number of replicates behind each mean.
+        mean: A ``...`` tensor: the constant prior mean per local model.
+
+    Returns:
+        ``mu* (..., B)`` and ``Sigma* (..., B, B)`` with
+        ``Sigma* = D - D A^{-1} D + diag(v)``, ``D = diag(v / S)``, ``A = K + D``.
+    """
+    d = v / samples
+    a = k + torch.diag_embed(d)
+    lower = cholesky_jitter(a, name=name)
+    resid = (rbar - mean[..., None])[..., None]
+    alpha = torch.cholesky_solve(resid, lower)[..., 0]  # A^{-1} (rbar - m)
+    mu = rbar - d * alpha
+    y = torch.linalg.solve_triangular(lower, torch.diag_embed(d), upper=False)  # L^{-1} D
+    cov = -(y.mT @ y)
+    cov.diagonal(dim1=-2, dim2=-1).add_(d + v)
+    return mu, cov
+
+
+def predict_reduced(
+    k_train: Tensor,
+    k_cross: Tensor,
+    k_test_diag: Tensor,
+    rbar: Tensor,
+    v: Tensor,
+    v_test: Tensor,
+    samples: int,
+    mean: Tensor,
+    k_test: Optional[Tensor] = None,
+    name: str = "GBP",
+) -> tuple[Tensor, Tensor]:
+    """Predictive ranges at test angles (anywhere, e.g. between beams).
+
+    Args:
+        k_train: ``B x B`` kernel over the training angles.
+        k_cross: ``Q x B`` kernel between test and training angles.
+        k_test_diag: ``Q`` prior variances at the test angles.
+        rbar, v: ``... x B`` replicate means and noise variances at the training angles.
+        v_test: ``... x Q`` noise variances at the test angles (noise GP prediction).
+        samples: ``S``.
+        mean: ``...`` constant prior means.
+        k_test: optional ``Q x Q`` test kernel: then the full covariance is returned.
+
+    Returns:
+        ``mean (..., Q)`` and ``var (..., Q)`` (or ``cov (..., Q, Q)`` when ``k_test`` is given).
+    """
+    d = v / samples
+    lower = cholesky_jitter(k_train + torch.diag_embed(d), name=name)
+    resid = (rbar - mean[..., None])[..., None]
+    alpha = torch.cholesky_solve(resid, lower)[..., 0]
+    mu = mean[..., None] + alpha @ k_cross.mT
+    x = torch.linalg.solve_triangular(lower, k_cross.mT.expand(*lower.shape[:-2], *k_cross.mT.shape),
+                                      upper=False)  # L^{-1} K_bq  (..., B, Q)
+    if k_test is None:
+        var = k_test_diag - x.square().sum(-2) + v_test
+        return mu, var
+    cov = k_test - x.mT @ x
+    cov = cov + torch.diag_embed(v_test)
+    return mu, cov
+
+
+def masked_gaussian_log_prob(x: Tensor, mu: Tensor, cov: Tensor, mask: Optional[Tensor] = None,
+                             name: str = "GBP") -> Tensor:
+    """``log N(x_valid; mu_valid, cov_valid)`` for ``x, mu (..., B)``, ``cov (..., B, B)``.
+
+    ``mask (..., B)`` bool selects the valid entries (``None``: all). Masked rows/columns of the
+    covariance are replaced by the identity and the residual by 0: the log-density of the
+    marginal over the valid entries exactly, with no log-det contribution, batched even when
+    every batch element has a different mask. A batch element without a valid entry gets 0."""
+    resid = x - mu
+    if mask is not None:
+        mask = mask.expand_as(resid)
+        resid = torch.where(mask, resid, torch.zeros_like(resid))
+        if not bool(mask.all()):
+            pair = mask[..., :, None] & mask[..., None, :]
+            eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+            cov = torch.where(pair, cov, eye)
+        n = mask.sum(-1).to(cov.dtype)
+    else:
+        n = torch.full(resid.shape[:-1], resid.shape[-1], dtype=cov.dtype, device=cov.device)
+    lower = cholesky_jitter(cov, name=name)
+    w = torch.linalg.solve_triangular(lower, resid[..., None], upper=False)[..., 0]
+    logdet = 2.0 * torch.log(lower.diagonal(dim1=-2, dim2=-1)).sum(-1)
+    return -0.5 * (w.square().sum(-1) + logdet + n * _LOG_2PI)
+
+
+def replicate_log_likelihood_correction(ranges: Tensor, v: Tensor) -> Tensor:
+    """The term that turns the reduced marginal log-likelihood into the full-data one.
+
+    For replicates ``ranges (..., S, B)`` with noise ``v (..., B)`` per replicate:
+    ``log N(R_full; m, K_full + diag(v_full)) = log N(rbar; m, K + diag(v / S)) + c`` with
+    ``c = sum_i [-(S - 1)/2 log(2 pi v_i) - 1/2 log S - SS_i / (2 v_i)]``,
+    ``SS_i = sum_s (R_si - rbar_i)^2`` (Binois et al. 2018). Returns ``c (...)``; it does not
+    depend on the range kernel, so kernel hyper-parameters can be fitted on the reduced data."""
+    s = ranges.shape[-2]
+    rbar = ranges.mean(-2, keepdim=True)
+    ss = (ranges - rbar).square().sum(-2)
+    return (-(s - 1) / 2.0 * (_LOG_2PI + torch.log(v)) - 0.5 * math.log(s) - ss / (2.0 * v)).sum(-1)

@@ -1,0 +1,317 @@
+"""ROS map_server map files: a yaml description plus a PGM/PNG image.
+
+Convention:
+    The yaml holds ``image`` (a path relative to the yaml's folder, or absolute),
+    ``resolution`` (m per cell, > 0), ``origin`` ``[x, y, yaw]`` (the world pose of the
+    lower-left corner of the lower-left pixel), ``negate`` (0/1), ``occupied_thresh`` and
+    ``free_thresh`` (in ``[0, 1]``, ``free_thresh < occupied_thresh``) and an optional ``mode``
+    (``trinary``, the default, ``scale`` or ``raw``). A pixel of value ``v`` (``0 .. maxval``;
+    RGB(A) images: the mean of the colour channels, alpha excluded) has the occupancy
+    probability ``p = (maxval - v) / maxval`` (``v / maxval`` when ``negate``), so black is
+    occupied: ``p > occupied_thresh`` -> OCCUPIED, ``p < free_thresh`` -> FREE, else UNKNOWN.
+    With the usual thresholds 0.65 / 0.196 an 8-bit pixel is occupied for ``v <= 89`` and free
+    for ``v >= 206``; the map_saver values 0 / 254 / 205 read as occupied / free / unknown.
+
+    ``scale`` mode gives the same three states (our grid has no intermediate values), except
+    that a pixel whose alpha is below full opacity is UNKNOWN (as nav2's map_io). ``raw`` mode reads the pixel as
+    an occupancy percentage (``p = v / 100``, ``negate`` ignored, as in map_server), values above
+    100 (e.g. 255 = ``-1``) are UNKNOWN.
+
+    Image row 0 is the *top* of the map; :class:`~gbptorch.maps.grid.OccupancyGrid` stores row 0
+    at the bottom, so rows are flipped on load and on save.
+
+Example:
+    >>> grid = load_map("../shared/datasets/maps/willow-full-0.05.yaml")  # doctest: +SKIP
+    >>> grid.shape, grid.resolution                                       # doctest: +SKIP
+    ((945, 1165), 0.05)
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+import torch
+
+from gbptorch.maps.grid import CellState, OccupancyGrid
+
+__all__ = ["load_map", "save_map", "read_image", "MODES"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+MODES = ("trinary", "scale", "raw")
+
+# map_saver's pixel values
+_FREE_PIXEL = 254
+_OCCUPIED_PIXEL = 0
+_UNKNOWN_PIXEL = 205
+
+
+# ---------------------------------------------------------------------------- images
+def _read_pnm(path: Path) -> tuple[np.ndarray, int]:
+    """Read a P2/P5 (grey) or P3/P6 (colour) netpbm file -> ``(array, maxval)``; the array is
+    ``(H, W)`` or ``(H, W, 3)``, row 0 at the top."""
+    data = path.read_bytes()
+    magic = data[:2]
+    if magic not in (b"P2", b"P5", b"P3", b"P6"):
+        raise ValueError(f"{path}: not a PGM/PPM file (magic {magic!r})")
+    channels = 3 if magic in (b"P3", b"P6") else 1
+    # header: magic, width, height, maxval, separated by whitespace, '#' comments allowed
+    pos = 2
+    tokens: list[int] = []
+    n = len(data)
+    while len(tokens) < 3:
+        while pos < n and data[pos:pos + 1].isspace():
+            pos += 1
+        if pos < n and data[pos:pos + 1] == b"#":
+            while pos < n and data[pos:pos + 1] not in (b"\n", b"\r"):
+                pos += 1
+            continue
+        start = pos
+        while pos < n and not data[pos:pos + 1].isspace() and data[pos:pos + 1] != b"#":
+            pos += 1
+        if start == pos:
+            raise ValueError(f"{path}: truncated PGM header")
+        tok = data[start:pos]
+        if not tok.isdigit():
+            raise ValueError(f"{path}: malformed PGM header field {tok!r}")
+        tokens.append(int(tok))
+    width, height, maxval = tokens
+    if width <= 0 or height <= 0:
+        raise ValueError(f"{path}: PGM size must be positive, got {width} x {height}")
+    if not 0 < maxval < 65536:
+        raise ValueError(f"{path}: PGM maxval must be in 1..65535, got {maxval}")
+    count = width * height * channels
+    shape = (height, width) if channels == 1 else (height, width, 3)
+    if magic in (b"P5", b"P6"):
+        pos += 1  # exactly one whitespace byte after maxval
+        dtype = np.dtype(">u2") if maxval > 255 else np.dtype("u1")
+        raw = data[pos:pos + count * dtype.itemsize]
+        if len(raw) < count * dtype.itemsize:
+            raise ValueError(f"{path}: truncated image data ({len(raw)} of {count * dtype.itemsize} bytes)")
+        arr = np.frombuffer(raw, dtype=dtype).reshape(shape)
+    else:
+        body = re.sub(rb"#[^\n\r]*", b" ", data[pos:])
+        try:
+            vals = np.array(body.split(), dtype=np.int64)
+        except ValueError as exc:
+            raise ValueError(f"{path}: non-integer pixel in ASCII PGM") from exc
+        if vals.size < count:
+            raise ValueError(f"{path}: truncated image data ({vals.size} of {count} pixels)")
+        arr = vals[:count].reshape(shape)
+    if int(arr.max(initial=0)) > maxval:
+        raise ValueError(f"{path}: pixel value above maxval {maxval}")
+    return arr.astype(np.int64), maxval
+
+
+def read_image(path: PathLike) -> tuple[np.ndarray, int, np.ndarray | None]:
+    """Read a map image -> ``(grey (H, W) float64, maxval, alpha (H, W) float64 in [0, 1] or
+    None)``; row 0 is the top of the image; colour images are averaged over R, G, B."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"map image not found: {path}")
+    with open(path, "rb") as fh:
+        head = fh.read(2)
+    alpha = None
+    if head in (b"P2", b"P5", b"P3", b"P6"):
+        arr, maxval = _read_pnm(path)
+    else:
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with Image.open(path) as img:
+                img.load()
+                mode = img.mode
+                if mode == "P":
+                    img = img.convert("RGBA" if "transparency" in img.info else "RGB")
+                    mode = img.mode
+                elif mode == "1":
+                    img = img.convert("L")
+                    mode = "L"
+                elif mode not in ("L", "LA", "RGB", "RGBA", "I;16", "I;16B", "I;16L", "I", "F"):
+                    img = img.convert("RGBA")
+                    mode = "RGBA"
+                arr = np.array(img)
+        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+            raise ValueError(f"{path}: unreadable or truncated image ({exc})") from exc
+        if mode.startswith("I;16"):
+            maxval = 65535
+        elif mode in ("I", "F"):
+            maxval = 65535 if float(arr.max(initial=0)) > 255 else 255
+        else:
+            maxval = 255
+        if arr.ndim == 3:
+            if mode in ("LA", "RGBA"):
+                alpha = arr[..., -1].astype(np.float64) / 255.0
+                arr = arr[..., :-1]
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.ndim == 3:
+        arr = arr.mean(axis=-1)
+    if arr.ndim != 2 or arr.size == 0:
+        raise ValueError(f"{path}: expected a non-empty 2-D image, got shape {arr.shape}")
+    return arr, int(maxval), alpha
+
+
+# ---------------------------------------------------------------------------- yaml
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
+
+
+def _field(meta: dict, key: str, yaml_path: Path) -> Any:
+    if key not in meta or meta[key] is None:
+        raise ValueError(f"{yaml_path}: missing required field {key!r}")
+    return meta[key]
+
+
+def _parse_yaml(yaml_path: Path) -> dict:
+    import yaml
+
+    try:
+        meta = yaml.safe_load(yaml_path.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{yaml_path}: invalid yaml ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"{yaml_path}: expected a yaml mapping of map fields, got {type(meta).__name__}")
+
+    image = _field(meta, "image", yaml_path)
+    if not isinstance(image, str) or not image.strip():
+        raise ValueError(f"{yaml_path}: field 'image' must be a file name, got {image!r}")
+
+    res = _field(meta, "resolution", yaml_path)
+    if not _is_number(res) or float(res) <= 0:
+        raise ValueError(f"{yaml_path}: field 'resolution' must be a positive number, got {res!r}")
+
+    origin = _field(meta, "origin", yaml_path)
+    if not isinstance(origin, (list, tuple)) or len(origin) != 3 or not all(_is_number(v) for v in origin):
+        raise ValueError(f"{yaml_path}: field 'origin' must be three numbers [x, y, yaw], got {origin!r}")
+
+    negate = _field(meta, "negate", yaml_path)
+    if isinstance(negate, bool):
+        negate = int(negate)
+    if not _is_number(negate) or float(negate) not in (0.0, 1.0):
+        raise ValueError(f"{yaml_path}: field 'negate' must be 0 or 1, got {negate!r}")
+
+    thresh = {}
+    for key in ("occupied_thresh", "free_thresh"):
+        v = _field(meta, key, yaml_path)
+        if not _is_number(v) or not 0.0 <= float(v) <= 1.0:
+            raise ValueError(f"{yaml_path}: field {key!r} must be a number in [0, 1], got {v!r}")
+        thresh[key] = float(v)
+    if thresh["free_thresh"] >= thresh["occupied_thresh"]:
+        raise ValueError(f"{yaml_path}: field 'free_thresh' ({thresh['free_thresh']}) must be below "
+                         f"'occupied_thresh' ({thresh['occupied_thresh']})")
+
+    mode = meta.get("mode", "trinary")
+    if mode is None:
+        mode = "trinary"
+    if not isinstance(mode, str) or mode.lower() not in MODES:
+        raise ValueError(f"{yaml_path}: field 'mode' must be one of {MODES}, got {mode!r}")
+
+    return {
+        "image": image.strip(),
+        "resolution": float(res),
+        "origin": [float(v) for v in origin],
+        "negate": bool(int(negate)),
+        "occupied_thresh": thresh["occupied_thresh"],
+        "free_thresh": thresh["free_thresh"],
+        "mode": mode.lower(),
+    }
+
+
+def _states_from_pixels(grey: np.ndarray, maxval: int, alpha: np.ndarray | None, meta: dict) -> np.ndarray:
+    occ_t, free_t = meta["occupied_thresh"], meta["free_thresh"]
+    if meta["mode"] == "raw":
+        # map_server raw: the (negate-free) pixel value is the occupancy percentage
+        v = np.rint(grey * (255.0 / maxval)) if maxval != 255 else grey
+        p = v / 100.0
+        states = np.full(grey.shape, int(CellState.UNKNOWN), dtype=np.uint8)
+        ok = v <= 100
+        states[ok & (p > occ_t)] = int(CellState.OCCUPIED)
+        states[ok & (p < free_t)] = int(CellState.FREE)
+        return states
+    p = grey / maxval if meta["negate"] else (maxval - grey) / maxval
+    states = np.full(grey.shape, int(CellState.UNKNOWN), dtype=np.uint8)
+    states[p > occ_t] = int(CellState.OCCUPIED)
+    states[p < free_t] = int(CellState.FREE)
+    if meta["mode"] == "scale" and alpha is not None:
+        states[alpha < 1.0] = int(CellState.UNKNOWN)  # as nav2's map_io: transparent is unknown
+    return states
+
+
+def load_map(yaml_path: PathLike, name: str | None = None) -> OccupancyGrid:
+    """Load a ROS map_server map (yaml + PGM/PNG image) as an :class:`OccupancyGrid`.
+
+    Args:
+        yaml_path: the map's yaml file.
+        name: the grid's name (default: the yaml file's stem).
+
+    Returns:
+        The grid, ``states (H, W)`` with row 0 at the bottom (the image flipped).
+
+    Raises:
+        FileNotFoundError: the yaml or the image file does not exist (the message names it).
+        ValueError: a missing or invalid yaml field (named), or an unreadable/truncated image.
+    """
+    yaml_path = Path(yaml_path)
+    if not yaml_path.is_file():
+        raise FileNotFoundError(f"map yaml not found: {yaml_path}")
+    meta = _parse_yaml(yaml_path)
+    image_path = Path(os.path.expanduser(meta["image"]))
+    if not image_path.is_absolute():
+        image_path = yaml_path.parent / image_path
+    if not image_path.is_file():
+        raise FileNotFoundError(f"map image not found: {image_path} (field 'image' of {yaml_path})")
+    grey, maxval, alpha = read_image(image_path)
+    states = _states_from_pixels(grey, maxval, alpha, meta)
+    states = states[::-1].copy()  # image row 0 is the top; ours is the bottom
+    return OccupancyGrid(torch.from_numpy(states), meta["resolution"], meta["origin"],
+                         name=name if name is not None else yaml_path.stem)
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def save_map(grid: OccupancyGrid, yaml_path: PathLike, image_format: str = "pgm") -> Path:
+    """Write ``grid`` as a map_server map: ``yaml_path`` plus an image next to it with the same
+    stem (``.pgm`` binary P5 or ``.png``). Pixels use map_saver's values (free 254, occupied 0,
+    unknown 205) and the yaml the thresholds 0.65 / 0.196, so :func:`load_map` restores the
+    states, resolution and origin exactly.
+
+    Returns:
+        The yaml path.
+    """
+    fmt = image_format.lower().lstrip(".")
+    if fmt not in ("pgm", "png"):
+        raise ValueError(f"image_format must be 'pgm' or 'png', got {image_format!r}")
+    yaml_path = Path(yaml_path)
+    yaml_path.parent.mkdir(parents=True, exist_ok=True)
+    image_path = yaml_path.with_suffix("." + fmt)
+    states = grid.states.cpu().numpy()
+    img = np.full(states.shape, _UNKNOWN_PIXEL, dtype=np.uint8)
+    img[states == int(CellState.FREE)] = _FREE_PIXEL
+    img[states == int(CellState.OCCUPIED)] = _OCCUPIED_PIXEL
+    img = img[::-1].copy()  # row 0 at the top in the file
+    h, w = img.shape
+    if fmt == "pgm":
+        with open(image_path, "wb") as fh:
+            fh.write(f"P5\n# gbptorch map {grid.name}\n{w} {h}\n255\n".encode("ascii"))
+            fh.write(img.tobytes())
+    else:
+        from PIL import Image
+
+        Image.fromarray(img).save(image_path)
+    x, y, yaw = grid.origin
+    yaml_path.write_text(
+        f"image: {image_path.name}\n"
+        f"resolution: {_fmt(grid.resolution)}\n"
+        f"origin: [{_fmt(x)}, {_fmt(y)}, {_fmt(yaw)}]\n"
+        "negate: 0\n"
+        "occupied_thresh: 0.65\n"
+        "free_thresh: 0.196\n"
+        "mode: trinary\n"
+    )
+    return yaml_path

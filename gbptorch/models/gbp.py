@@ -1,0 +1,454 @@
+r"""Gaussian beam process (GBP) measurement model — Plagemann, Kersting, Pfaff, Burgard, RSS 2007.
+
+A scan is a sample of a heteroscedastic Gaussian process over the beam angle. For each pose
+``x`` the model builds a *local* GBP from ``S`` scans ray-cast at poses drawn around ``x``
+(``x_s ~ N(x, diag(sigma_x^2))``, or uniform in a region for :meth:`~GBPModel.region_log_likelihood`)
+and scores the observed scan with the GBP's predictive distribution (paper eq. 9-10):
+
+.. math::
+
+    \bar r &= \mathrm{mean}_s R_{s\cdot}, \quad z = \log(\mathrm{var}_s R_{s\cdot} + \text{floor}),
+    \quad v = \exp(m_g + W (z - m_g)),\quad W = K_g (K_g + s_g^2 I)^{-1} \\
+    A &= K + \mathrm{diag}(v / S), \quad \mu^* = m + K A^{-1} (\bar r - m), \quad
+    \Sigma^* = K - K A^{-1} K + \mathrm{diag}(v) \\
+    \log p(z \mid x) &= \log \mathcal N(z_{\text{valid}}; \mu^*_{\text{valid}}, \Sigma^*_{\text{valid}})
+
+with the range kernel ``K`` (Matérn 5/2 of the angular distance, lengthscale ``l``, outputscale
+``sigma_f^2``), the constant mean ``m`` = the replicate mean averaged over the beams (per pose),
+and the noise GP (SE kernel, mean ``m_g``, observation noise ``s_g^2``) as a fixed ``B x B``
+smoother ``W`` shared by all particles. The ``S x B`` replicate data are reduced exactly to
+``B`` means with noise ``v / S`` (see :mod:`gbptorch.gp.batched`), so each particle costs two
+``B x B`` Cholesky factorisations, batched over particles.
+
+Convention:
+    * hyper-parameters are global (one set per map and sensor), learned once by
+      :func:`gbptorch.gp.fit_gbp.fit_gbp`; angles in radians, ranges in metres, variances m^2.
+    * REP 117: NaN, -Inf and too-close beams drop out (the exact marginal over the valid
+      beams: the local GP is still built on *all* beam angles of the scan, because its training
+      data are ray casts, not the readings); max-range readings (+Inf or >= ``range_max``) are
+      scored as the value ``range_max``, consistent with the casts, which are clamped to
+      ``min(range_max, caster.max_range)`` (use a caster with ``max_range == scan.range_max``).
+      A pose whose scan has no valid beam gets log-likelihood 0 (the empty product).
+    * sampling: by default the ``S`` standard offsets are *common random numbers* — one draw
+      shared by every pose of a call — and *antithetic* (``+e`` and ``-e``), drawn from a
+      generator seeded with ``seed`` when none is passed. The likelihood is then a
+      deterministic, smooth function of the pose (batched == looped), which a particle filter
+      and a histogram filter both want. Pass ``generator=`` for fresh draws; set
+      ``common_random_numbers=False`` for independent draws per pose.
+    * dtypes: the GP linear algebra runs in ``dtype`` (float64 by default); ray casting in
+      the dtype of the poses (float32 in the filters).
+
+Example:
+    >>> from gbptorch.maps.synthetic import office
+    >>> from gbptorch.raycast import make_caster
+    >>> caster = make_caster("exact", office(), max_range=10.0)
+    >>> model = GBPModel(caster, range_lengthscale=0.05, range_outputscale=4.0)
+    >>> angles = torch.linspace(-math.pi / 2, math.pi / 2, 31)
+    >>> pose = torch.tensor([[2.5, 7.0, 0.3]])
+    >>> scan = LaserScan(caster.cast(pose, angles)[0], angles, 0.05, 10.0)
+    >>> model.log_likelihood(scan, pose).shape
+    torch.Size([1])
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Optional, Sequence, Union
+
+import gpytorch
+import torch
+from torch import Tensor
+
+from gbptorch.geometry import wrap_angle
+from gbptorch.gp.batched import (
+    angular_distance,
+    masked_gaussian_log_prob,
+    matern52,
+    noise_smoother,
+    predict_reduced,
+    reduced_posterior,
+    replicate_moments,
+    smooth_log_noise,
+    squared_exponential,
+)
+from gbptorch.gp.kernels import AngularMaternKernel
+from gbptorch.models.base import Extent, MeasurementModel, sample_region_poses
+from gbptorch.raycast.base import RayCaster
+from gbptorch.scans import LaserScan
+
+__all__ = ["GBPModel", "DEFAULT_SIGMA_X"]
+
+DEFAULT_SIGMA_X = (0.05, 0.05, 0.02)
+_HYPER = ("range_lengthscale", "range_outputscale", "noise_mean", "noise_lengthscale",
+          "noise_outputscale", "noise_noise", "variance_floor")
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+def _dtype_name(dtype: torch.dtype) -> str:
+    for k, v in _DTYPES.items():
+        if v == dtype:
+            return k
+    raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
+
+
+class GBPModel(MeasurementModel):
+    """Gaussian beam process measurement model (see module docstring for the math).
+
+    Args:
+        caster: ray caster of the map (``cast(poses (P, 3), angles (B,)) -> (P, B)``).
+        range_lengthscale: ``l`` of the range Matérn 5/2 kernel (radians).
+        range_outputscale: ``sigma_f^2`` (m^2).
+        noise_mean: ``m_g``, the noise GP's constant mean (log m^2).
+        noise_lengthscale: the noise GP's SE lengthscale (radians).
+        noise_outputscale: the noise GP's signal variance ((log m^2)^2).
+        noise_noise: ``s_g^2``, the noise GP's observation noise ((log m^2)^2).
+        variance_floor: added to the empirical replicate variances before the log (m^2); also
+            the smallest noise level a beam effectively gets (think: the sensor's own noise).
+        sigma_x: ``(sigma_x, sigma_y, sigma_theta)`` of the pose samples (m, m, rad); zeros give
+            ``S`` identical scans (the fully peaked model).
+        samples: ``S``, scans ray-cast per pose for :meth:`log_likelihood`.
+        distance: ``"chordal"`` (default, positive definite) or ``"arc"`` angular distance.
+        dtype: dtype of the GP linear algebra (float64 default; float32 is ~2x faster and
+            fine when the variance floor keeps ``Sigma*`` well conditioned).
+        seed: seed of the default (common, antithetic) pose offsets.
+        antithetic: use offsets ``+e, -e`` (the sample mean pose is exactly ``x``).
+        common_random_numbers: share the offsets among the poses of a call.
+        backend: ``"batched"`` (hand-written Cholesky path, default) or ``"gpytorch"`` (a
+            batch GPyTorch ``ExactGP`` on the reduced data; slower, the reference).
+        sensor_offset: the sensor's pose on the robot.
+    """
+
+    def __init__(
+        self,
+        caster: RayCaster,
+        range_lengthscale: float = 0.1,
+        range_outputscale: float = 1.0,
+        noise_mean: float = math.log(1e-2),
+        noise_lengthscale: float = 0.2,
+        noise_outputscale: float = 1.0,
+        noise_noise: float = 0.5,
+        variance_floor: float = 1e-4,
+        sigma_x: Sequence[float] = DEFAULT_SIGMA_X,
+        samples: int = 16,
+        distance: str = "chordal",
+        dtype: Union[torch.dtype, str] = torch.float64,
+        seed: int = 0,
+        antithetic: bool = True,
+        common_random_numbers: bool = True,
+        backend: str = "batched",
+        sensor_offset: Optional[Sequence[float]] = None,
+    ) -> None:
+        super().__init__(sensor_offset)
+        if isinstance(dtype, str):
+            if dtype not in _DTYPES:
+                raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
+            dtype = _DTYPES[dtype]
+        _dtype_name(dtype)
+        if distance not in ("chordal", "arc"):
+            raise ValueError(f"distance must be 'chordal' or 'arc', got {distance!r}")
+        if backend not in ("batched", "gpytorch"):
+            raise ValueError(f"backend must be 'batched' or 'gpytorch', got {backend!r}")
+        if int(samples) < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        values = dict(range_lengthscale=range_lengthscale, range_outputscale=range_outputscale,
+                      noise_mean=noise_mean, noise_lengthscale=noise_lengthscale,
+                      noise_outputscale=noise_outputscale, noise_noise=noise_noise,
+                      variance_floor=variance_floor)
+        for k, val in values.items():
+            val = float(val)
+            if not math.isfinite(val) or (k != "noise_mean" and val <= 0):
+                raise ValueError(f"GBPModel: {k} must be {'finite' if k == 'noise_mean' else 'positive'}, got {val}")
+            self.register_buffer(k, torch.tensor(val, dtype=torch.float64))
+        sx = torch.as_tensor(sigma_x, dtype=torch.float64)
+        if sx.shape != (3,) or bool((sx < 0).any()) or not bool(torch.isfinite(sx).all()):
+            raise ValueError(f"sigma_x must be three non-negative numbers, got {sigma_x}")
+        self.register_buffer("sigma_x", sx)
+        self.caster = caster
+        self.samples = int(samples)
+        self.distance = distance
+        self.dtype = dtype
+        self.seed = int(seed)
+        self.antithetic = bool(antithetic)
+        self.common_random_numbers = bool(common_random_numbers)
+        self.backend = backend
+        self._cache: "OrderedDict[Any, tuple[Tensor, Tensor]]" = OrderedDict()
+        self._offset_cache: dict[Any, Tensor] = {}
+
+    # ------------------------------------------------------------------ config / io
+    @property
+    def config(self) -> dict:
+        """Constructor arguments other than the caster and the hyper-parameter buffers."""
+        return dict(samples=self.samples, distance=self.distance, dtype=_dtype_name(self.dtype),
+                    seed=self.seed, antithetic=self.antithetic,
+                    common_random_numbers=self.common_random_numbers, backend=self.backend)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """The global hyper-parameters as Python numbers (``sigma_x`` as a list)."""
+        out = {k: float(getattr(self, k)) for k in _HYPER}
+        out["sigma_x"] = [float(v) for v in self.sigma_x]
+        return out
+
+    def set_hyperparameters(self, **values: float) -> None:
+        """Overwrite hyper-parameter buffers in place (names as :meth:`hyperparameters`)."""
+        for k, val in values.items():
+            if k not in _HYPER and k != "sigma_x":
+                raise KeyError(f"unknown GBP hyper-parameter {k!r}")
+            buf = getattr(self, k)
+            buf.copy_(torch.as_tensor(val, dtype=buf.dtype, device=buf.device))
+        self._cache.clear()
+
+    def save(self, path: Union[str, Path]) -> None:
+        """Save hyper-parameters (``state_dict``) and config; reload with :meth:`load`."""
+        torch.save({"format": "gbptorch.GBPModel/1", "config": self.config,
+                    "state_dict": {k: v.cpu() for k, v in self.state_dict().items()}}, str(path))
+
+    @classmethod
+    def load(cls, path: Union[str, Path], caster: RayCaster, **overrides: Any) -> "GBPModel":
+        """Rebuild a saved model for ``caster`` (the map's caster; ``overrides`` replace config)."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"GBP model file not found: {path}")
+        blob = torch.load(str(path), map_location="cpu", weights_only=True)
+        if not isinstance(blob, dict) or blob.get("format") != "gbptorch.GBPModel/1":
+            raise ValueError(f"{path}: not a saved GBPModel (missing format 'gbptorch.GBPModel/1')")
+        config = dict(blob["config"])
+        config.update(overrides)
+        model = cls(caster, **config)
+        model.load_state_dict(blob["state_dict"])
+        return model
+
+    def extra_repr(self) -> str:
+        hp = self.hyperparameters()
+        return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in hp.items()) + \
+            f", samples={self.samples}, distance={self.distance!r}, dtype={_dtype_name(self.dtype)}"
+
+    # ------------------------------------------------------------------ matrices (cached)
+    def _hyper(self, name: str, device) -> Tensor:
+        return getattr(self, name).to(device=device, dtype=self.dtype)
+
+    def range_kernel(self, a: Tensor, b: Tensor) -> Tensor:
+        """Range-process covariance ``k(a (n,), b (m,)) -> (n, m)`` in the model dtype."""
+        a, b = a.to(self.dtype), b.to(self.dtype)
+        return matern52(angular_distance(a, b, self.distance), self._hyper("range_lengthscale", a.device),
+                        self._hyper("range_outputscale", a.device))
+
+    def noise_kernel(self, a: Tensor, b: Tensor) -> Tensor:
+        """Noise-process covariance ``(n, m)`` (SE of the angular distance)."""
+        a, b = a.to(self.dtype), b.to(self.dtype)
+        return squared_exponential(angular_distance(a, b, self.distance),
+                                   self._hyper("noise_lengthscale", a.device),
+                                   self._hyper("noise_outputscale", a.device))
+
+    def _matrices(self, angles: Tensor, test_angles: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+        """``(K (B, B), W (Q, B))``: range kernel over the beam angles and the noise smoother
+        (to ``test_angles``, default the beams), cached per angle set and hyper-parameters."""
+        key = (angles.detach().cpu().numpy().tobytes(),
+               None if test_angles is None else test_angles.detach().cpu().numpy().tobytes(),
+               str(angles.device), self.dtype, self.distance,
+               tuple(float(getattr(self, k)) for k in _HYPER))
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        a = angles.to(self.dtype)
+        k = self.range_kernel(a, a)
+        w = noise_smoother(a, self._hyper("noise_lengthscale", a.device), self._hyper("noise_outputscale", a.device),
+                           self._hyper("noise_noise", a.device),
+                           test_angles=None if test_angles is None else test_angles.to(self.dtype),
+                           distance=self.distance)
+        if not torch.is_grad_enabled() or not any(getattr(self, n).requires_grad for n in _HYPER):
+            self._cache[key] = (k, w)
+            while len(self._cache) > 8:
+                self._cache.popitem(last=False)
+        return k, w
+
+    # ------------------------------------------------------------------ sampling and casting
+    def _unit_offsets(self, n: int, kind: str, generator: Optional[torch.Generator], p: int) -> Tensor:
+        """Standard offsets ``(n, 3)`` (common) or ``(p, n, 3)``: N(0, I) or U(-1/2, 1/2)."""
+        common = self.common_random_numbers
+        key = (n, kind, common, p if not common else None)
+        if generator is None and key in self._offset_cache:
+            return self._offset_cache[key]
+        gen = generator if generator is not None else torch.Generator().manual_seed(self.seed)
+        lead = () if common else (p,)
+        half = n // 2 if self.antithetic else n
+        shape = (*lead, half, 3)
+        dev = gen.device
+        if kind == "gaussian":
+            e = torch.randn(shape, generator=gen, device=dev, dtype=torch.float64)
+        else:
+            e = torch.rand(shape, generator=gen, device=dev, dtype=torch.float64) - 0.5
+        if self.antithetic:
+            parts = [e, -e]
+            if n % 2:
+                parts.insert(0, torch.zeros(*lead, 1, 3, dtype=torch.float64, device=dev))
+            e = torch.cat(parts, dim=-2)
+        e = e.cpu()
+        if generator is None:
+            self._offset_cache[key] = e
+        return e
+
+    def sample_poses(self, poses: Tensor, generator: Optional[torch.Generator] = None,
+                     samples: Optional[int] = None) -> Tensor:
+        """The ``S`` poses ``x_s ~ N(x, diag(sigma_x^2))`` behind each local model: ``(P, 3) -> (P, S, 3)``."""
+        s = self.samples if samples is None else int(samples)
+        e = self._unit_offsets(s, "gaussian", generator, poses.shape[0]).to(poses)
+        out = poses[:, None, :] + e * self.sigma_x.to(poses)
+        return torch.cat([out[..., :2], wrap_angle(out[..., 2:])], dim=-1)
+
+    def cast_samples(self, sample_poses: Tensor, angles: Tensor, range_max: Optional[float] = None) -> Tensor:
+        """Ray-cast robot poses ``(P, S, 3)`` at ``angles (B,)`` -> ranges ``(P, S, B)`` in the
+        model dtype, clamped to ``min(range_max, caster.max_range)``."""
+        p, s, _ = sample_poses.shape
+        sensor = self.sensor_poses(sample_poses.reshape(p * s, 3))
+        r = self.caster.cast(sensor, angles.to(sensor.dtype)).reshape(p, s, -1).to(self.dtype)
+        top = self.caster.max_range if range_max is None else min(float(range_max), self.caster.max_range)
+        return r.clamp(max=top)
+
+    # ------------------------------------------------------------------ the local GBP
+    def local_posterior(self, ranges: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
+        """Predictive ``mu* (P, B)``, ``Sigma* (P, B, B)`` of a new scan at the training angles
+        from replicate casts ``ranges (P, S, B)``."""
+        s = ranges.shape[-2]
+        rbar, z, v, m = self._noise(ranges, angles)
+        k, _ = self._matrices(angles)
+        if self.backend == "gpytorch":
+            return self._posterior_gpytorch(angles, rbar, v, s, m)
+        return reduced_posterior(k, rbar, v, s, m, name=f"{type(self).__name__}")
+
+    def _noise(self, ranges: Tensor, angles: Tensor):
+        rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
+        _, w = self._matrices(angles)
+        g = smooth_log_noise(z, w, self._hyper("noise_mean", ranges.device))
+        return rbar, z, torch.exp(g), rbar.mean(-1)
+
+    def _posterior_gpytorch(self, angles: Tensor, rbar: Tensor, v: Tensor, s: int, m: Tensor):
+        """The reference path: a batch (P,) GPyTorch ``ExactGP`` on the reduced data."""
+        p, b = rbar.shape
+        x = angles.to(self.dtype)[:, None].expand(p, b, 1)
+        kernel = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5, distance=self.distance))
+        kernel.base_kernel.lengthscale = self._hyper("range_lengthscale", rbar.device)
+        kernel.outputscale = self._hyper("range_outputscale", rbar.device)
+        kernel = kernel.to(device=rbar.device, dtype=self.dtype)
+        lik = gpytorch.likelihoods.FixedNoiseGaussianLikelihood(noise=v / s).to(self.dtype)
+        gp = _ReducedGP(x, rbar - m[:, None], lik, kernel).to(self.dtype)
+        gp.eval()
+        lik.eval()
+        with gpytorch.settings.fast_computations(False, False, False), \
+                gpytorch.settings.max_cholesky_size(100000):
+            pred = lik(gp(x), noise=v)
+            return pred.mean + m[:, None], pred.covariance_matrix
+
+    def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor) -> Tensor:
+        """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` -> ``(P,)``."""
+        mu, cov = self.local_posterior(ranges, scan.angles)
+        obs = scan.clean_ranges.to(device=mu.device, dtype=self.dtype)
+        valid = scan.valid.to(mu.device)
+        name = type(self).__name__
+        if obs.dim() == 1:
+            if bool(valid.all()):
+                return masked_gaussian_log_prob(obs, mu, cov, None, name=name)
+            idx = torch.nonzero(valid).squeeze(1)
+            if idx.numel() == 0:
+                return torch.zeros(mu.shape[0], dtype=self.dtype, device=mu.device)
+            sub = cov.index_select(-2, idx).index_select(-1, idx)
+            return masked_gaussian_log_prob(obs[idx], mu[:, idx], sub, None, name=name)
+        return masked_gaussian_log_prob(obs, mu, cov, valid, name=name)
+
+    # ------------------------------------------------------------------ the interface
+    def log_likelihood(self, scan: LaserScan, poses: Tensor, generator: Optional[torch.Generator] = None) -> Tensor:
+        """``log p(z | x)`` for robot poses ``(P, 3)`` -> ``(P,)`` (in the model dtype).
+
+        ``generator``: draw fresh pose offsets from it (default: the model's fixed, seeded,
+        common offsets, see the module docstring)."""
+        self.check_inputs(scan, poses)
+        xs = self.sample_poses(poses, generator)
+        ranges = self.cast_samples(xs, scan.angles, scan.range_max)
+        return self.log_likelihood_from_casts(scan, ranges)
+
+    def region_log_likelihood(
+        self,
+        scan: LaserScan,
+        poses: Tensor,
+        extent: Extent,
+        samples: int = 32,
+        generator: Optional[torch.Generator] = None,
+        region: str = "uniform",
+    ) -> Tensor:
+        """``log p(z | X)`` for the region ``X`` around each pose ``(P, 3)`` -> ``(P,)``.
+
+        The local GBP is built from ``samples`` poses drawn in the region directly (uniform in
+        ``pose ± extent / 2``, or Gaussian with std ``extent``; a scalar extent covers x and y),
+        the paper's ``p(z | X)``; ``sigma_x`` is not used."""
+        self.check_inputs(scan, poses)
+        if region not in ("uniform", "gaussian"):
+            raise ValueError(f"region must be 'uniform' or 'gaussian', got {region!r}")
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        if generator is not None and not self.common_random_numbers and not self.antithetic:
+            xs = sample_region_poses(poses, extent, samples, region, generator)
+        else:
+            ext = torch.as_tensor(extent, dtype=poses.dtype, device=poses.device)
+            if ext.dim() == 0:
+                ext = torch.stack([ext, ext, torch.zeros_like(ext)])
+            if ext.shape[-1] != 3:
+                raise ValueError(f"extent must be a scalar or (3,) / (P, 3), got {tuple(ext.shape)}")
+            e = self._unit_offsets(samples, region, generator, poses.shape[0]).to(poses)
+            out = poses[:, None, :] + e * (ext[:, None, :] if ext.dim() == 2 else ext)
+            xs = torch.cat([out[..., :2], wrap_angle(out[..., 2:])], dim=-1)
+        ranges = self.cast_samples(xs, scan.angles, scan.range_max)
+        return self.log_likelihood_from_casts(scan, ranges)
+
+    def predict(
+        self,
+        poses: Tensor,
+        angles: Tensor,
+        test_angles: Optional[Tensor] = None,
+        range_max: Optional[float] = None,
+        full_cov: bool = False,
+        generator: Optional[torch.Generator] = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Predictive ranges of the local GBP at any angles, e.g. between the beams.
+
+        Args:
+            poses: ``(P, 3)`` robot poses.
+            angles: ``(B,)`` beam angles of the training casts.
+            test_angles: ``(Q,)`` angles to predict at (default: ``angles``).
+            range_max: clamp of the casts (default: the caster's max range).
+            full_cov: return ``(P, Q, Q)`` covariances instead of variances.
+
+        Returns:
+            ``mean (P, Q)`` and ``var (P, Q)`` (or ``cov (P, Q, Q)``), including the noise at
+            the test angles (the noise GP's prediction there, ``exp`` of its mean).
+        """
+        test = angles if test_angles is None else test_angles
+        xs = self.sample_poses(poses, generator)
+        ranges = self.cast_samples(xs, angles, range_max)
+        s = ranges.shape[-2]
+        a = angles.to(self.dtype)
+        t = test.to(device=a.device, dtype=self.dtype)
+        rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
+        k, w_train = self._matrices(angles)
+        _, w_test = self._matrices(angles, test)
+        m_g = self._hyper("noise_mean", a.device)
+        v = torch.exp(smooth_log_noise(z, w_train, m_g))
+        v_test = torch.exp(smooth_log_noise(z, w_test, m_g))
+        k_cross = self.range_kernel(t, a)
+        k_diag = self._hyper("range_outputscale", a.device).expand(t.shape[0])
+        k_test = self.range_kernel(t, t) if full_cov else None
+        return predict_reduced(k, k_cross, k_diag, rbar, v, v_test, s, rbar.mean(-1), k_test=k_test,
+                               name=type(self).__name__)
+
+
+class _ReducedGP(gpytorch.models.ExactGP):
+    """Zero-mean GPyTorch ``ExactGP`` on centred replicate means (batch over poses)."""
+
+    def __init__(self, x: Tensor, y: Tensor, likelihood, kernel) -> None:
+        super().__init__(x, y, likelihood)
+        self.mean_module = gpytorch.means.ZeroMean()
+        self.covar_module = kernel
+
+    def forward(self, x: Tensor):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))

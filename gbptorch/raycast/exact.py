@@ -1,0 +1,161 @@
+"""Exact ray casting by grid traversal (Amanatides & Woo 1987): the reference caster.
+
+Convention:
+    Rays are flat ``x, y, theta (N,)`` in the grid frame (metres, radians counter-clockwise
+    from the grid's +x axis = the column direction). The range is the distance from the ray's
+    start to the *entry* of the first obstacle cell it visits, clamped to ``max_range``. A ray
+    that leaves the map without a hit returns ``max_range``; space off the map is free, so a
+    ray that starts off the map is first advanced to where it enters the map (and returns
+    ``max_range`` if it never does). A ray starting inside an obstacle cell returns 0.
+    Obstacles are occupied cells (plus unknown cells when ``unknown_is_occupied``). When a ray
+    passes exactly through a cell corner (a tie), the x crossing is taken first.
+
+Every active ray advances one cell boundary per step, all rays together; finished rays are
+compacted out after each step, so the cost per step falls as rays hit walls. A ray crosses at
+most ``max_range / resolution * sqrt(2)`` boundaries (283 for 10 m at 5 cm).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.raycast.base import RayCaster
+
+__all__ = ["ExactCaster", "clip_rays_to_box"]
+
+_BIG = 1e30
+
+
+def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: float, height: float
+                     ) -> tuple[Tensor, Tensor]:
+    """Slab test of rays ``p + t d`` (``t >= 0``) against the box ``[0, width] x [0, height]``.
+
+    Returns ``(t_enter, t_exit)`` (same units as ``p``, for a unit ``d``): ``t_enter >= 0`` is
+    where the ray is first inside the box (0 for a start inside) and ``t_exit`` where it leaves;
+    ``t_exit <= t_enter`` means the ray misses the box.
+    """
+    big = torch.full_like(px, _BIG)
+    inv_x = torch.where(dx != 0, 1.0 / torch.where(dx != 0, dx, torch.ones_like(dx)), big)
+    inv_y = torch.where(dy != 0, 1.0 / torch.where(dy != 0, dy, torch.ones_like(dy)), big)
+    ax, bx = (0.0 - px) * inv_x, (width - px) * inv_x
+    ay, by = (0.0 - py) * inv_y, (height - py) * inv_y
+    # rays parallel to an axis: inside the slab -> (-inf, inf), outside -> empty
+    inside_x = (px >= 0) & (px <= width)
+    inside_y = (py >= 0) & (py <= height)
+    lo_x = torch.where(dx != 0, torch.minimum(ax, bx), torch.where(inside_x, -big, big))
+    hi_x = torch.where(dx != 0, torch.maximum(ax, bx), torch.where(inside_x, big, -big))
+    lo_y = torch.where(dy != 0, torch.minimum(ay, by), torch.where(inside_y, -big, big))
+    hi_y = torch.where(dy != 0, torch.maximum(ay, by), torch.where(inside_y, big, -big))
+    t_enter = torch.maximum(torch.maximum(lo_x, lo_y), torch.zeros_like(px))
+    t_exit = torch.minimum(hi_x, hi_y)
+    return t_enter, t_exit
+
+
+class ExactCaster(RayCaster):
+    """Exact batched grid traversal (Amanatides–Woo), the reference for the other casters.
+
+    Args:
+        grid: the occupancy grid.
+        max_range: maximum range (m).
+        unknown_is_occupied: unknown cells stop rays (default: free).
+        dtype: computation dtype (``torch.float32``; ``torch.float64`` for a tighter reference).
+
+    Accuracy: matches an independent float64 traversal to ~1e-4 cells in float32 (ties at cell
+    corners aside). Speed: roughly 1 M rays/s on 2 CPU threads for 10 m rays at 5 cm; use
+    :class:`~gbptorch.raycast.marching.MarchingCaster` or the lookup table for throughput.
+
+    Example:
+        >>> occ = torch.zeros(20, 20, dtype=torch.bool); occ[:, 15] = True
+        >>> caster = ExactCaster(OccupancyGrid.from_occupancy(occ, 0.1), max_range=5.0)
+        >>> round(float(caster.cast_rays(torch.tensor([0.5]), torch.tensor([1.0]), torch.tensor([0.0]))), 4)
+        1.0
+    """
+
+    def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
+                 dtype: torch.dtype = torch.float32) -> None:
+        super().__init__(grid, max_range, unknown_is_occupied)
+        self.dtype = dtype
+        h, w = grid.shape
+        # obstacle codes with a one-cell border: 0 free, 1 obstacle, 2 off the map
+        padded = torch.full((h + 2, w + 2), 2, dtype=torch.uint8)
+        padded[1:-1, 1:-1] = self.obstacle_mask().cpu().to(torch.uint8)
+        self._codes_cpu = padded.reshape(-1)
+        self._codes: dict[torch.device, Tensor] = {}
+
+    def _codes_on(self, device: torch.device) -> Tensor:
+        if device not in self._codes:
+            self._codes[device] = self._codes_cpu.to(device)
+        return self._codes[device]
+
+    def cast_rays(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
+        """Ranges (m) ``(N,)`` for grid-frame rays ``x, y, theta (N,)``."""
+        device, dt = x.device, self.dtype
+        shape = x.shape
+        x, y, theta = (v.reshape(-1).to(dt) for v in (x, y, theta))
+        n = x.numel()
+        out = torch.full((n,), self.max_range, dtype=dt, device=device)
+        if n == 0:
+            return out.reshape(shape)
+        h, w = self.grid.shape
+        res = self.grid.resolution
+        max_cells = self.max_range / res
+        codes = self._codes_on(device)
+        wp = w + 2
+
+        px, py = x / res, y / res
+        dx, dy = torch.cos(theta), torch.sin(theta)
+        t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
+        t_lim = torch.clamp(t_exit, max=max_cells)
+        sx0, sy0 = px + t_enter * dx, py + t_enter * dy
+        ix = torch.clamp(torch.floor(sx0), 0, w - 1)
+        iy = torch.clamp(torch.floor(sy0), 0, h - 1)
+        fx = torch.clamp(sx0 - ix, 0.0, 1.0)
+        fy = torch.clamp(sy0 - iy, 0.0, 1.0)
+        adx, ady = dx.abs(), dy.abs()
+        nzx, nzy = adx > 0, ady > 0
+        tdx = torch.where(nzx, 1.0 / torch.where(nzx, adx, torch.ones_like(adx)), torch.zeros_like(adx))
+        tdy = torch.where(nzy, 1.0 / torch.where(nzy, ady, torch.ones_like(ady)), torch.zeros_like(ady))
+        # distance (cells along the ray) from the start to the first x / y boundary
+        tmx0 = torch.where(nzx, torch.where(dx > 0, 1.0 - fx, fx) * tdx, torch.full_like(fx, math.inf))
+        tmy0 = torch.where(nzy, torch.where(dy > 0, 1.0 - fy, fy) * tdy, torch.full_like(fy, math.inf))
+        stx = torch.sign(dx)
+        sty = torch.sign(dy)
+
+        # rays that miss the map or enter it beyond max range keep max_range
+        start_code = codes[((iy + 1) * wp + ix + 1).long()]
+        enters = t_enter < t_lim
+        hit0 = enters & (start_code == 1)
+        out = torch.where(hit0, t_enter * res, out)
+        active = torch.nonzero(enters & ~hit0).squeeze(1)
+        # state rows: ix, iy, kx, ky, tmx0, tmy0, tdx, tdy, stx, sty, t_enter, t_lim
+        st = torch.stack([ix, iy, torch.zeros_like(ix), torch.zeros_like(iy), tmx0, tmy0, tdx, tdy,
+                          stx, sty, t_enter, t_lim])[:, active]
+        idx = active
+        while idx.numel() > 0:
+            ix, iy, kx, ky, tmx0, tmy0, tdx, tdy, stx, sty, t0, tl = st.unbind(0)
+            tmx = tmx0 + kx * tdx
+            tmy = tmy0 + ky * tdy
+            xs = tmx <= tmy
+            t = torch.where(xs, tmx, tmy)
+            xsf = xs.to(dt)
+            ysf = 1.0 - xsf
+            ix.add_(stx * xsf)
+            kx.add_(xsf)
+            iy.add_(sty * ysf)
+            ky.add_(ysf)
+            code = codes[((iy + 1) * wp + ix + 1).long()]
+            ttot = t0 + t
+            past = ttot >= tl
+            hit = (code == 1) & ~past
+            done = past | (code != 0)
+            if bool(hit.any()):
+                out[idx[hit]] = ttot[hit] * res
+            keep = torch.nonzero(~done).squeeze(1)
+            if keep.numel() < idx.numel():
+                st = st[:, keep]
+                idx = idx[keep]
+        return torch.clamp(out, max=self.max_range).reshape(shape)

@@ -1,0 +1,213 @@
+"""Ray casters: closed-form ranges, the map frame, the reference traversal, casters vs exact."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gbptorch.maps.grid import CellState, OccupancyGrid
+from gbptorch.raycast import CASTERS, ExactCaster, RayCaster, make_caster
+
+REF = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "maps" / "raycast_reference_queries.npz"
+needs_ref = pytest.mark.skipif(not REF.exists(), reason=f"reference queries not found at {REF}")
+
+# name -> constructor kwargs used in the tests (small LUT: coarse but fast to build)
+CASTER_KW = {"exact": {}, "marching": {}, "lut": {"theta_bins": 360}}
+NAMES = [n for n in ("exact", "marching", "lut") if n in CASTERS]
+# |error| vs the closed form (m) in the room tests: exact / marching are exact up to float32 and
+# the marching's 1e-3-cell crossing nudge; the LUT is tested separately against the exact caster
+ROOM_TOL = {"exact": 2e-4, "marching": 5e-4}
+
+
+# ----------------------------------------------------------------------------- helpers
+def room_grid(h=40, w=60, res=0.1, origin=(0.0, 0.0, 0.0)) -> OccupancyGrid:
+    """A closed room: a one-cell wall around ``h x w`` cells; the free interior in the grid
+    frame is ``[res, (w - 1) res] x [res, (h - 1) res]``."""
+    occ = torch.zeros(h, w, dtype=torch.bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    return OccupancyGrid.from_occupancy(occ, res, origin)
+
+
+def box_ranges(x, y, theta, x0, x1, y0, y1, max_range):
+    """Closed-form distance from inside the box ``[x0, x1] x [y0, y1]`` to its boundary."""
+    c, s = np.cos(theta), np.sin(theta)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (x1 - x) / c, np.where(c < 0, (x0 - x) / c, np.inf))
+        ty = np.where(s > 0, (y1 - y) / s, np.where(s < 0, (y0 - y) / s, np.inf))
+    return np.minimum(np.minimum(tx, ty), max_range)
+
+
+def random_rects_grid(seed=0, h=160, w=200, res=0.05, n=40) -> OccupancyGrid:
+    """Random axis-aligned boxes and single-cell posts inside a walled room."""
+    rng = np.random.default_rng(seed)
+    occ = np.zeros((h, w), dtype=bool)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = True
+    for _ in range(n):
+        r0, c0 = rng.integers(0, h), rng.integers(0, w)
+        occ[r0:r0 + rng.integers(1, 12), c0:c0 + rng.integers(1, 12)] = True
+    for _ in range(60):
+        occ[rng.integers(0, h), rng.integers(0, w)] = True
+    return OccupancyGrid.from_occupancy(torch.from_numpy(occ), res)
+
+
+def random_rays(grid: OccupancyGrid, n: int, seed: int = 0):
+    """Grid-frame rays uniform over free space with uniform headings."""
+    gen = torch.Generator().manual_seed(seed)
+    poses = grid.world_to_grid(grid.sample_free_poses(n, generator=gen))
+    return poses[:, 0].contiguous(), poses[:, 1].contiguous(), poses[:, 2].contiguous()
+
+
+def load_reference(prefix: str):
+    """``(grid, x, y, theta, ref, max_range)`` in metres from the npz (our row order)."""
+    d = np.load(REF)
+    occ = d[prefix + "occupied"]
+    res = float(d[prefix + "resolution_m"])
+    h = occ.shape[0]
+    grid = OccupancyGrid.from_occupancy(torch.from_numpy(occ[::-1].copy()), res, name=prefix or "stata")
+    # image coords (row 0 at the top, theta toward +row) -> grid frame (row 0 at the bottom)
+    x = torch.from_numpy(d[prefix + "x_px"].astype(np.float64) * res).float()
+    y = torch.from_numpy((h - d[prefix + "y_px"].astype(np.float64)) * res).float()
+    th = torch.from_numpy(-d[prefix + "theta"].astype(np.float64)).float()
+    ref = d[prefix + "ref_dda"].astype(np.float64) * res
+    return grid, x, y, th, ref, float(d[prefix + "max_range_px"]) * res
+
+
+# ----------------------------------------------------------------------------- API
+def test_make_caster_names():
+    grid = room_grid()
+    for name in NAMES:
+        c = make_caster(name, grid, 5.0, **CASTER_KW[name])
+        assert isinstance(c, RayCaster)
+    with pytest.raises(ValueError, match="unknown ray caster"):
+        make_caster("nope", grid, 5.0)
+    with pytest.raises(ValueError):
+        ExactCaster(grid, 0.0)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shapes_and_dtype(name):
+    grid = room_grid()
+    c = make_caster(name, grid, 5.0, **CASTER_KW[name])
+    poses = torch.tensor([[3.0, 2.0, 0.1], [1.0, 1.0, -2.0]])
+    angles = torch.linspace(-1.5, 1.5, 7)
+    r = c.cast(poses, angles)
+    assert r.shape == (2, 7) and r.dtype == torch.float32
+    assert c.cast_rays(torch.zeros(0), torch.zeros(0), torch.zeros(0)).shape == (0,)
+
+
+# ----------------------------------------------------------------------------- closed form
+@pytest.mark.parametrize("name", [n for n in NAMES if n in ROOM_TOL])
+def test_room_axes_and_diagonals(name):
+    grid = room_grid()  # interior [0.1, 5.9] x [0.1, 3.9]
+    c = make_caster(name, grid, 10.0, **CASTER_KW[name])
+    x0, y0 = 3.03, 2.01  # off the cell lattice, so diagonals do not pass through corners
+    th = torch.tensor([0.0, math.pi, math.pi / 2, -math.pi / 2, math.pi / 4, 3 * math.pi / 4,
+                       -math.pi / 4, -3 * math.pi / 4])
+    r = c.cast_rays(torch.full((8,), x0), torch.full((8,), y0), th).double().numpy()
+    d2 = math.sqrt(2.0)
+    expect = [5.9 - x0, x0 - 0.1, 3.9 - y0, y0 - 0.1,
+              min(5.9 - x0, 3.9 - y0) * d2, min(x0 - 0.1, 3.9 - y0) * d2,
+              min(5.9 - x0, y0 - 0.1) * d2, min(x0 - 0.1, y0 - 0.1) * d2]
+    np.testing.assert_allclose(r, expect, atol=ROOM_TOL[name])
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if n in ROOM_TOL])
+def test_room_random_rays_closed_form(name):
+    grid = room_grid()
+    c = make_caster(name, grid, 4.0, **CASTER_KW[name])
+    rng = np.random.default_rng(1)
+    n = 5000
+    x = rng.uniform(0.1, 5.9, n)
+    y = rng.uniform(0.1, 3.9, n)
+    th = rng.uniform(-math.pi, math.pi, n)
+    r = c.cast_rays(torch.tensor(x).float(), torch.tensor(y).float(), torch.tensor(th).float())
+    expect = box_ranges(x, y, th, 0.1, 5.9, 0.1, 3.9, 4.0)
+    err = np.abs(r.double().numpy() - expect)
+    assert err.max() < ROOM_TOL[name] + 1e-5 * expect.max()
+    assert (r.numpy() == 4.0).sum() == (expect >= 4.0).sum()  # max-range rays exact
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if n in ROOM_TOL])
+def test_room_corners_and_special_starts(name):
+    grid = room_grid()
+    c = make_caster(name, grid, 10.0, **CASTER_KW[name])
+    tol = ROOM_TOL[name]
+    # rays aimed exactly at the interior corners from the centre
+    x0, y0 = 3.0, 2.0
+    corners = [(5.9, 3.9), (0.1, 3.9), (0.1, 0.1), (5.9, 0.1)]
+    th = torch.tensor([math.atan2(cy - y0, cx - x0) for cx, cy in corners])
+    r = c.cast_rays(torch.full((4,), x0), torch.full((4,), y0), th)
+    expect = [math.hypot(cx - x0, cy - y0) for cx, cy in corners]
+    np.testing.assert_allclose(r.numpy(), expect, atol=tol)
+    # just inside a corner cell, looking along the walls and into the corner
+    r = c.cast_rays(torch.tensor([0.12, 0.12, 0.12]), torch.tensor([0.13, 0.13, 0.13]),
+                    torch.tensor([math.pi, -math.pi / 2, -3 * math.pi / 4]))
+    np.testing.assert_allclose(r.numpy(), [0.02, 0.03, 0.02 * math.sqrt(2)], atol=tol)
+    # inside a wall -> 0; off the map looking in -> distance to the wall cell; away -> max range
+    r = c.cast_rays(torch.tensor([0.05, -1.0, -1.0, 7.0, 3.0]),
+                    torch.tensor([2.0, 2.0, 2.0, -1.0, 2.0]),
+                    torch.tensor([0.0, 0.0, math.pi, math.pi / 2, 0.0]))
+    np.testing.assert_allclose(r[:4].numpy(), [0.0, 1.0, 10.0, 10.0], atol=tol)
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if n in ROOM_TOL])
+def test_max_range_and_unknown(name):
+    h, w, res = 20, 200, 0.1  # 20 m long corridor
+    occ = torch.zeros(h, w, dtype=torch.bool)
+    occ[:, -1] = True
+    unknown = torch.zeros(h, w, dtype=torch.bool)
+    unknown[:, 100] = True  # an unknown column at x = 10 m
+    grid = OccupancyGrid.from_occupancy(occ, res, unknown=unknown)
+    x, y, th = torch.tensor([0.55, 6.05, 12.0, 19.0]), torch.full((4,), 1.0), torch.zeros(4)
+    c = make_caster(name, grid, 5.0, **CASTER_KW[name])
+    np.testing.assert_allclose(c.cast_rays(x, y, th).numpy(), [5.0, 5.0, 5.0, 0.9], atol=ROOM_TOL[name])
+    c = make_caster(name, grid, 5.0, unknown_is_occupied=True, **CASTER_KW[name])
+    np.testing.assert_allclose(c.cast_rays(x, y, th).numpy(), [5.0, 3.95, 5.0, 0.9], atol=ROOM_TOL[name])
+    assert grid.states[0, 100] == CellState.UNKNOWN
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_origin_with_yaw_matches_axis_aligned(name):
+    """A map with a non-zero origin and yaw 3.14 (as the Stata basement map) gives the same
+    ranges as the axis-aligned map for corresponding poses."""
+    plain = room_grid()
+    origin = (25.9, 48.5, 3.14)
+    rotated = room_grid(origin=origin)
+    c0 = make_caster(name, plain, 10.0, **CASTER_KW[name])
+    c1 = make_caster(name, rotated, 10.0, **CASTER_KW[name])
+    gen = torch.Generator().manual_seed(3)
+    grid_poses = plain.sample_free_poses(200, generator=gen, dtype=torch.float64)
+    world_poses = rotated.grid_to_world(grid_poses)
+    angles = torch.linspace(-math.pi / 2, math.pi / 2, 31)
+    r0 = c0.cast(grid_poses.float(), angles)
+    r1 = c1.cast(world_poses.float(), angles)
+    # float32 world coordinates near (26, 48) carry ~4e-6 m rounding
+    tol = 2e-3 if name == "lut" else 1e-3
+    assert (r0 - r1).abs().max() < tol
+    # and against the closed form for the exact caster (the room is convex: no jumps)
+    if name == "exact":
+        g = grid_poses.numpy()
+        th = (g[:, 2:3] + angles.double().numpy()[None, :])
+        x = np.broadcast_to(g[:, 0:1], th.shape)
+        y = np.broadcast_to(g[:, 1:2], th.shape)
+        expect = box_ranges(x, y, th, 0.1, 5.9, 0.1, 3.9, 10.0)
+        assert np.abs(r1.double().numpy() - expect).max() < 1e-3
+
+
+# ----------------------------------------------------------------------------- reference
+@needs_ref
+@pytest.mark.parametrize("prefix", ["", "willow_"])
+def test_exact_matches_reference_traversal(prefix):
+    """ExactCaster vs the npz's independent float64 traversal (``ref_dda``), 1000 rays per map.
+    Measured: max 4e-4 px in float32 (0 in float64)."""
+    grid, x, y, th, ref, max_range = load_reference(prefix)
+    res = grid.resolution
+    r = ExactCaster(grid, max_range).cast_rays(x, y, th).double().numpy()
+    err_px = np.abs(r - ref) / res
+    assert err_px.max() < 2e-3
+    r64 = ExactCaster(grid, max_range, dtype=torch.float64).cast_rays(x.double(), y.double(), th.double())
+    assert (np.abs(r64.double().numpy() - ref) / res).max() < 2e-3

@@ -1,0 +1,64 @@
+"""The Hydra entry point: every config composes, the default job runs and writes its outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+
+
+def group_options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+@pytest.fixture()
+def hydra_conf():
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        yield
+    GlobalHydra.instance().clear()
+
+
+@pytest.mark.parametrize("group", ["map", "sensor", "experiment"])
+def test_every_option_composes(hydra_conf, group):
+    for option in group_options(group):
+        cfg = compose(config_name="config", overrides=[f"{group}={option}"], return_hydra_config=True)
+        assert cfg[group] is not None
+        if group == "experiment":
+            assert "_target_" in cfg.experiment and cfg.experiment.name
+
+
+def test_unknown_option_is_hydras_error(hydra_conf):
+    with pytest.raises(ConfigCompositionException):
+        compose(config_name="config", overrides=["map=no_such_map"])
+
+
+def test_key_typo_is_rejected(hydra_conf):
+    with pytest.raises(ConfigCompositionException):
+        compose(config_name="config", overrides=["experiment.num_posess=3"])
+
+
+def test_default_job_writes_results_and_plot(tmp_path):
+    """`python train_eval.py` with its default config (shrunk with overrides) runs end to end."""
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}",
+           "experiment.num_poses=2", "sensor=laser_31"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["num_beams"] == 31
+    assert len(results["poses"]) == 2
+    assert all(0.0 < f <= 1.0 for f in results["valid_fraction"])
+    assert (run_dir / "simulate.png").stat().st_size > 10_000
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    assert cfg.map._target_.endswith("office")
