@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy import ndimage
 
-from gbptorch.maps import CellState, OccupancyGrid, cluttered, office, office_waypoints, rectangular_room
+from gbptorch.maps import OccupancyGrid, cluttered, office, office_waypoints, rectangular_room
 from gbptorch.maps.synthetic import office_layout
 
 
@@ -162,7 +162,8 @@ def test_cluttered_size_and_small_obstacles(lab0):
     small = int((sizes <= 4).sum())  # single cells and 2 x 2 legs
     assert small >= 80, small
     assert n >= 90
-    assert (sizes >= 100).sum() >= 2  # the walls and solid shelves
+    walls = 2 * (200 + 160) * 3
+    assert sizes.max() > walls + 200  # the walls with the solid shelves standing against them
     free = float(lab0.free.float().mean())
     assert 0.75 < free < 0.95, free
     # the free space is one region (the legs do not wall anything off)

@@ -32,7 +32,7 @@ __all__ = ["normalize_log_weights", "effective_sample_size", "systematic", "stra
 def normalize_log_weights(log_weights: Tensor) -> Tensor:
     """``log_weights - logsumexp(log_weights)``; an all ``-inf`` input gives uniform weights
     (never NaN). NaN entries count as ``-inf``."""
-    lw = torch.nan_to_num(log_weights, nan=-math.inf, posinf=math.inf)
+    lw = torch.where(torch.isnan(log_weights), torch.full_like(log_weights, -math.inf), log_weights)
     if bool(torch.isposinf(lw).any()):  # +inf dominates: uniform over the +inf entries
         lw = torch.where(torch.isposinf(lw), torch.zeros_like(lw), torch.full_like(lw, -math.inf))
     total = torch.logsumexp(lw, dim=-1, keepdim=True)

@@ -44,6 +44,7 @@ __all__ = [
     "replicate_moments",
     "noise_smoother",
     "smooth_log_noise",
+    "masked_smooth_log_noise",
     "cholesky_jitter",
     "reduced_posterior",
     "predict_reduced",
@@ -151,12 +152,32 @@ def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tens
         f"check the hyper-parameters (lengthscale, variance floor) and for NaN ranges")
 
 
+def masked_smooth_log_noise(z: Tensor, kg: Tensor, noise: Tensor | float, mean: Tensor | float,
+                            mask: Tensor, name: str = "GBP noise GP") -> Tensor:
+    """The noise smoother restricted to each batch element's valid angles (batched).
+
+    ``z, mask (..., B)``, ``kg (B, B)`` the noise kernel: for each element, the noise GP's
+    posterior mean at its valid angles given ``z`` at those angles only (masked rows/columns
+    of ``K_g + s_g^2 I`` replaced by the identity, masked residuals by 0). Entries at masked
+    angles are ``mean`` (not used)."""
+    b = kg.shape[-1]
+    eye = torch.eye(b, dtype=kg.dtype, device=kg.device)
+    pair = mask[..., :, None] & mask[..., None, :]
+    a = torch.where(pair, kg + noise * eye, eye)
+    lower = cholesky_jitter(a, name=name)
+    resid = torch.where(mask, z - mean, torch.zeros_like(z))
+    alpha = torch.cholesky_solve(resid[..., None], lower)[..., 0]
+    g = mean + torch.where(mask, alpha @ kg.mT, torch.zeros_like(z))
+    return g
+
+
 def reduced_posterior(
     k: Tensor,
     rbar: Tensor,
     v: Tensor,
     samples: int,
     mean: Tensor,
+    mask: Optional[Tensor] = None,
     name: str = "GBP",
 ) -> tuple[Tensor, Tensor]:
     """Predictive distribution of a new scan at the training angles (exact replicate reduction).
@@ -167,16 +188,26 @@ def reduced_posterior(
         v: A ``... x B`` tensor of noise variances (one replicate's noise, also the test noise).
         samples: ``S``, the number of replicates behind each mean.
         mean: A ``...`` tensor: the constant prior mean per local model.
+        mask: optional ``... x B`` bool: each element's GP is built on (and predicts at) its
+            valid angles only — exactly the model on the scan with the other beams removed.
+            Masked rows/columns of the result are 0 (``masked_gaussian_log_prob`` ignores them).
 
     Returns:
         ``mu* (..., B)`` and ``Sigma* (..., B, B)`` with
         ``Sigma* = D - D A^{-1} D + diag(v)``, ``D = diag(v / S)``, ``A = K + D``.
     """
     d = v / samples
-    a = k + torch.diag_embed(d)
+    resid = rbar - mean[..., None]
+    if mask is None:
+        a = k + torch.diag_embed(d)
+    else:
+        d = torch.where(mask, d, torch.zeros_like(d))
+        v = torch.where(mask, v, torch.zeros_like(v))
+        resid = torch.where(mask, resid, torch.zeros_like(resid))
+        eye = torch.eye(k.shape[-1], dtype=k.dtype, device=k.device)
+        a = torch.where(mask[..., :, None] & mask[..., None, :], k + torch.diag_embed(d), eye)
     lower = cholesky_jitter(a, name=name)
-    resid = (rbar - mean[..., None])[..., None]
-    alpha = torch.cholesky_solve(resid, lower)[..., 0]  # A^{-1} (rbar - m)
+    alpha = torch.cholesky_solve(resid[..., None], lower)[..., 0]  # A^{-1} (rbar - m)
     mu = rbar - d * alpha
     y = torch.linalg.solve_triangular(lower, torch.diag_embed(d), upper=False)  # L^{-1} D
     cov = -(y.mT @ y)

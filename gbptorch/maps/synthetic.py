@@ -100,8 +100,10 @@ class _Piece:
         return local @ rot.T + np.array([self.cx, self.cy])
 
     def bbox(self) -> Rect:
-        p = self.corners()
-        return float(p[:, 0].min()), float(p[:, 1].min()), float(p[:, 0].max()), float(p[:, 1].max())
+        c, s = abs(math.cos(self.heading)), abs(math.sin(self.heading))
+        ex = c * self.length / 2 + s * self.depth / 2
+        ey = s * self.length / 2 + c * self.depth / 2
+        return self.cx - ex, self.cy - ey, self.cx + ex, self.cy + ey
 
     @property
     def radius(self) -> float:
@@ -134,7 +136,10 @@ def _seg_point_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _piece_clear_of(piece: _Piece, segments: Sequence[tuple[np.ndarray, np.ndarray]], clearance: float) -> bool:
     """True when no point of the piece's rectangle comes within ``clearance`` of a segment."""
-    if not segments:
+    centre = np.array([[piece.cx, piece.cy]])
+    segments = [(a, b) for a, b in segments
+                if float(_seg_point_dist(centre, a, b)[0]) < piece.radius + clearance]
+    if not segments:  # every segment is farther than the piece's circumcircle
         return True
     # sample the rectangle's boundary densely (a segment cannot cross the interior without
     # crossing the boundary, except when fully inside, which the centre sample catches)

@@ -53,6 +53,7 @@ Example:
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Optional, Sequence, Union
@@ -65,6 +66,7 @@ from gbptorch.geometry import wrap_angle
 from gbptorch.gp.batched import (
     angular_distance,
     masked_gaussian_log_prob,
+    masked_smooth_log_noise,
     matern52,
     noise_smoother,
     predict_reduced,
@@ -96,6 +98,9 @@ def _dtype_name(dtype: torch.dtype) -> str:
 class GBPModel(MeasurementModel):
     """Gaussian beam process measurement model (see module docstring for the math).
 
+    The default hyper-parameters are round values of what :func:`~gbptorch.gp.fit_gbp.fit_gbp`
+    learns on ``office()`` with 31 beams over 180 degrees; fit them for your map and sensor.
+
     Args:
         caster: ray caster of the map (``cast(poses (P, 3), angles (B,)) -> (P, B)``).
         range_lengthscale: ``l`` of the range Matérn 5/2 kernel (radians).
@@ -123,12 +128,12 @@ class GBPModel(MeasurementModel):
     def __init__(
         self,
         caster: RayCaster,
-        range_lengthscale: float = 0.1,
-        range_outputscale: float = 1.0,
-        noise_mean: float = math.log(1e-2),
-        noise_lengthscale: float = 0.2,
-        noise_outputscale: float = 1.0,
-        noise_noise: float = 0.5,
+        range_lengthscale: float = 0.2,
+        range_outputscale: float = 2.0,
+        noise_mean: float = -4.0,
+        noise_lengthscale: float = 0.12,
+        noise_outputscale: float = 2.5,
+        noise_noise: float = 1.2,
         variance_floor: float = 1e-4,
         sigma_x: Sequence[float] = DEFAULT_SIGMA_X,
         samples: int = 16,
@@ -173,7 +178,7 @@ class GBPModel(MeasurementModel):
         self.antithetic = bool(antithetic)
         self.common_random_numbers = bool(common_random_numbers)
         self.backend = backend
-        self._cache: "OrderedDict[Any, tuple[Tensor, Tensor]]" = OrderedDict()
+        self._cache: "OrderedDict[Any, tuple[Tensor, Tensor, Tensor]]" = OrderedDict()
         self._offset_cache: dict[Any, Tensor] = {}
 
     # ------------------------------------------------------------------ config / io
@@ -241,9 +246,10 @@ class GBPModel(MeasurementModel):
                                    self._hyper("noise_lengthscale", a.device),
                                    self._hyper("noise_outputscale", a.device))
 
-    def _matrices(self, angles: Tensor, test_angles: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
-        """``(K (B, B), W (Q, B))``: range kernel over the beam angles and the noise smoother
-        (to ``test_angles``, default the beams), cached per angle set and hyper-parameters."""
+    def _matrices(self, angles: Tensor, test_angles: Optional[Tensor] = None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(K (B, B), W (Q, B), K_g (B, B))``: range kernel over the beam angles, the noise
+        smoother (to ``test_angles``, default the beams) and the noise kernel, cached per angle
+        set and hyper-parameters (the same angles for every particle: computed once)."""
         key = (angles.detach().cpu().numpy().tobytes(),
                None if test_angles is None else test_angles.detach().cpu().numpy().tobytes(),
                str(angles.device), self.dtype, self.distance,
@@ -258,11 +264,11 @@ class GBPModel(MeasurementModel):
                            self._hyper("noise_noise", a.device),
                            test_angles=None if test_angles is None else test_angles.to(self.dtype),
                            distance=self.distance)
-        if not torch.is_grad_enabled() or not any(getattr(self, n).requires_grad for n in _HYPER):
-            self._cache[key] = (k, w)
-            while len(self._cache) > 8:
-                self._cache.popitem(last=False)
-        return k, w
+        kg = self.noise_kernel(a, a)
+        self._cache[key] = (k, w, kg)
+        while len(self._cache) > 8:
+            self._cache.popitem(last=False)
+        return k, w, kg
 
     # ------------------------------------------------------------------ sampling and casting
     def _unit_offsets(self, n: int, kind: str, generator: Optional[torch.Generator], p: int) -> Tensor:
@@ -308,54 +314,87 @@ class GBPModel(MeasurementModel):
         return r.clamp(max=top)
 
     # ------------------------------------------------------------------ the local GBP
-    def local_posterior(self, ranges: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
+    def local_posterior(self, ranges: Tensor, angles: Tensor, mask: Optional[Tensor] = None
+                        ) -> tuple[Tensor, Tensor]:
         """Predictive ``mu* (P, B)``, ``Sigma* (P, B, B)`` of a new scan at the training angles
-        from replicate casts ``ranges (P, S, B)``."""
-        s = ranges.shape[-2]
-        rbar, z, v, m = self._noise(ranges, angles)
-        k, _ = self._matrices(angles)
-        if self.backend == "gpytorch":
-            return self._posterior_gpytorch(angles, rbar, v, s, m)
-        return reduced_posterior(k, rbar, v, s, m, name=f"{type(self).__name__}")
+        from replicate casts ``ranges (P, S, B)``.
 
-    def _noise(self, ranges: Tensor, angles: Tensor):
-        rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
-        _, w = self._matrices(angles)
-        g = smooth_log_noise(z, w, self._hyper("noise_mean", ranges.device))
-        return rbar, z, torch.exp(g), rbar.mean(-1)
+        ``mask (P, B)``: build each pose's GBP on its valid angles only (the model of the scan
+        with the other beams removed; masked rows/columns of ``Sigma*`` are 0)."""
+        s = ranges.shape[-2]
+        floor = self._hyper("variance_floor", ranges.device)
+        rbar, z = replicate_moments(ranges, floor)
+        k, w, kg = self._matrices(angles)
+        m_g = self._hyper("noise_mean", ranges.device)
+        if mask is None:
+            v = torch.exp(smooth_log_noise(z, w, m_g))
+            m = rbar.mean(-1)
+            if self.backend == "gpytorch":
+                return self._posterior_gpytorch(angles, rbar, v, s, m)
+        else:
+            g = masked_smooth_log_noise(z, kg, self._hyper("noise_noise", ranges.device), m_g, mask,
+                                        name=f"{type(self).__name__} noise GP")
+            v = torch.exp(g)
+            n = mask.sum(-1).clamp_min(1).to(rbar.dtype)
+            m = torch.where(mask, rbar, torch.zeros_like(rbar)).sum(-1) / n
+        return reduced_posterior(k, rbar, v, s, m, mask=mask, name=type(self).__name__)
 
     def _posterior_gpytorch(self, angles: Tensor, rbar: Tensor, v: Tensor, s: int, m: Tensor):
         """The reference path: a batch (P,) GPyTorch ``ExactGP`` on the reduced data."""
         p, b = rbar.shape
-        x = angles.to(self.dtype)[:, None].expand(p, b, 1)
+        x = angles.to(device=rbar.device, dtype=self.dtype)[:, None].expand(p, b, 1)
         kernel = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5, distance=self.distance))
+        kernel = kernel.to(device=rbar.device, dtype=self.dtype)
         kernel.base_kernel.lengthscale = self._hyper("range_lengthscale", rbar.device)
         kernel.outputscale = self._hyper("range_outputscale", rbar.device)
-        kernel = kernel.to(device=rbar.device, dtype=self.dtype)
-        lik = gpytorch.likelihoods.FixedNoiseGaussianLikelihood(noise=v / s).to(self.dtype)
-        gp = _ReducedGP(x, rbar - m[:, None], lik, kernel).to(self.dtype)
+        lik = gpytorch.likelihoods.FixedNoiseGaussianLikelihood(noise=v / s).to(device=rbar.device, dtype=self.dtype)
+        gp = _ReducedGP(x, rbar - m[:, None], lik, kernel).to(device=rbar.device, dtype=self.dtype)
         gp.eval()
         lik.eval()
-        with gpytorch.settings.fast_computations(False, False, False), \
-                gpytorch.settings.max_cholesky_size(100000):
-            pred = lik(gp(x), noise=v)
+        with torch.no_grad(), gpytorch.settings.fast_computations(False, False, False), \
+                gpytorch.settings.max_cholesky_size(100000), warnings.catch_warnings():
+            warnings.simplefilter("ignore", gpytorch.utils.warnings.GPInputWarning)
+            pred = lik(gp(x), noise=v)  # noise= : the test noise, not the training noise v / S
             return pred.mean + m[:, None], pred.covariance_matrix
 
+    def _split_scan(self, scan: LaserScan) -> tuple[Optional[Tensor], Optional[Tensor]]:
+        """``(index, mask)``: ``index`` of the beams every pose shares as valid (``None``: all),
+        or a per-pose ``mask (P, B)`` when the scans' valid sets differ (``index`` all beams)."""
+        valid = scan.valid
+        if valid.dim() == 2 and not bool((valid == valid[:1]).all()):
+            return None, valid
+        v1 = valid if valid.dim() == 1 else valid[0]
+        if bool(v1.all()):
+            return None, None
+        return torch.nonzero(v1).squeeze(1), None
+
     def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor) -> Tensor:
-        """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` -> ``(P,)``."""
-        mu, cov = self.local_posterior(ranges, scan.angles)
-        obs = scan.clean_ranges.to(device=mu.device, dtype=self.dtype)
-        valid = scan.valid.to(mu.device)
-        name = type(self).__name__
-        if obs.dim() == 1:
-            if bool(valid.all()):
-                return masked_gaussian_log_prob(obs, mu, cov, None, name=name)
-            idx = torch.nonzero(valid).squeeze(1)
-            if idx.numel() == 0:
-                return torch.zeros(mu.shape[0], dtype=self.dtype, device=mu.device)
-            sub = cov.index_select(-2, idx).index_select(-1, idx)
-            return masked_gaussian_log_prob(obs[idx], mu[:, idx], sub, None, name=name)
-        return masked_gaussian_log_prob(obs, mu, cov, valid, name=name)
+        """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` at ``scan.angles``
+        -> ``(P,)`` in the model dtype (REP 117 as in the module docstring)."""
+        index, mask = self._split_scan(scan)
+        if index is not None:
+            ranges = ranges[..., index]
+        return self._score(scan, ranges, index, mask)
+
+    def _score(self, scan: LaserScan, ranges: Tensor, index: Optional[Tensor], mask: Optional[Tensor]) -> Tensor:
+        obs = scan.clean_ranges.to(device=ranges.device, dtype=self.dtype)
+        angles = scan.angles.to(ranges.device)
+        if index is not None:
+            if index.numel() == 0:
+                return torch.zeros(ranges.shape[0], dtype=self.dtype, device=ranges.device)
+            obs, angles = obs[..., index], angles[index]
+        if mask is not None:
+            mask = mask.to(ranges.device)
+        mu, cov = self.local_posterior(ranges, angles, mask)
+        return masked_gaussian_log_prob(obs, mu, cov, mask, name=type(self).__name__)
+
+    def _log_likelihood_at(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
+        index, mask = self._split_scan(scan)
+        if index is not None and index.numel() == 0:
+            return torch.zeros(sample_poses.shape[0], dtype=out_dtype, device=sample_poses.device)
+        angles = scan.angles if index is None else scan.angles[index]
+        ranges = self.cast_samples(sample_poses, angles, scan.range_max)  # only the beams used
+        return self._score(scan, ranges, None if index is None else index, mask).to(out_dtype)
 
     # ------------------------------------------------------------------ the interface
     def log_likelihood(self, scan: LaserScan, poses: Tensor, generator: Optional[torch.Generator] = None) -> Tensor:
@@ -364,9 +403,7 @@ class GBPModel(MeasurementModel):
         ``generator``: draw fresh pose offsets from it (default: the model's fixed, seeded,
         common offsets, see the module docstring)."""
         self.check_inputs(scan, poses)
-        xs = self.sample_poses(poses, generator)
-        ranges = self.cast_samples(xs, scan.angles, scan.range_max)
-        return self.log_likelihood_from_casts(scan, ranges)
+        return self._log_likelihood_at(scan, self.sample_poses(poses, generator), poses.dtype)
 
     def region_log_likelihood(
         self,
@@ -398,8 +435,7 @@ class GBPModel(MeasurementModel):
             e = self._unit_offsets(samples, region, generator, poses.shape[0]).to(poses)
             out = poses[:, None, :] + e * (ext[:, None, :] if ext.dim() == 2 else ext)
             xs = torch.cat([out[..., :2], wrap_angle(out[..., 2:])], dim=-1)
-        ranges = self.cast_samples(xs, scan.angles, scan.range_max)
-        return self.log_likelihood_from_casts(scan, ranges)
+        return self._log_likelihood_at(scan, xs, poses.dtype)
 
     def predict(
         self,
@@ -430,8 +466,8 @@ class GBPModel(MeasurementModel):
         a = angles.to(self.dtype)
         t = test.to(device=a.device, dtype=self.dtype)
         rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
-        k, w_train = self._matrices(angles)
-        _, w_test = self._matrices(angles, test)
+        k, w_train, _ = self._matrices(angles)
+        _, w_test, _ = self._matrices(angles, test)
         m_g = self._hyper("noise_mean", a.device)
         v = torch.exp(smooth_log_noise(z, w_train, m_g))
         v_test = torch.exp(smooth_log_noise(z, w_test, m_g))

@@ -1,0 +1,483 @@
+"""The beam (ray-cast) mixture model — Probabilistic Robotics §6.3, design §4.2.
+
+Math:
+    For a beam with measured range ``z``, expected range ``z*`` (ray cast from the pose, clamped
+    to ``[0, z_max]``) and maximum range ``z_max``::
+
+        p(z | x) = w_hit p_hit + w_short p_short + w_max p_max + w_rand p_rand
+
+        p_hit   = eta N(z; z*, sigma_hit^2) on [0, z_max],
+                  eta = 1 / (Phi((z_max - z*) / sigma_hit) - Phi(-z* / sigma_hit))
+        p_short = lambda e^{-lambda z} / (1 - e^{-lambda z*})  for 0 <= z <= z*, else 0
+        p_max   = point mass at z_max (a max-range reading)
+        p_rand  = 1 / z_max on [0, z_max)
+
+    and ``log p(z | x) = sum_b log p(z_b | x)`` over the valid beams (REP 117: NaN, -Inf and
+    below-``range_min`` beams are dropped; +Inf and finite readings ``>= range_max`` are max-range
+    readings). The mixture weights ``w_*`` are normalised to sum to one.
+
+The max-range reading, exactly:
+    ``p`` is a density with respect to the measure ``Lebesgue on [0, z_max) + Dirac at z_max``.
+    With ``max_bin = 0`` (default) a max-range reading has probability ``w_max`` (the continuous
+    components put no mass on a single point) and a reading ``z < z_max`` has density
+    ``w_hit p_hit + w_short p_short + w_rand / z_max``; the total mass is exactly
+    ``w_hit + w_short + w_rand + w_max = 1``. (Probabilistic Robotics instead adds the continuous
+    densities at ``z_max`` to ``w_max``, mixing a density with a probability.) With
+    ``max_bin = w > 0`` every reading in ``[z_max - w, z_max]`` is a max-range event whose
+    probability is ``w_max`` plus the continuous components' mass in that bin: then a max-range
+    reading also says "the expected range is near or beyond z_max", and the model is still
+    normalised, over ``[0, z_max - w)`` plus the bin.
+
+Numerics:
+    Everything is in log space (``logaddexp``; ``log eta`` from two non-negative ``erf`` terms,
+    so no cancellation). For ``z* -> 0`` (a pose inside a wall) ``p_short`` would collapse to a
+    point mass at 0: its support is floored at ``short_floor`` (1 mm), which keeps it normalised
+    and finite. Far-tail beams give large negative but finite log-densities (``p_rand`` floors
+    them when ``w_rand > 0``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping, Optional, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from gbptorch.models.base import MeasurementModel, scan_beams
+from gbptorch.raycast.base import RayCaster
+from gbptorch.scans import LaserScan
+
+__all__ = [
+    "BeamModel",
+    "beam_component_log_densities",
+    "beam_log_density",
+    "sample_beam_ranges",
+    "fit_beam_model",
+]
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+_LN2 = math.log(2.0)
+_COMPONENTS = ("z_hit", "z_short", "z_max", "z_rand")
+_SHORT_FLOOR = 1e-3
+
+
+def _log1mexp(x: Tensor) -> Tensor:
+    """``log(1 - exp(x))`` for ``x <= 0``, stable at both ends (Mächler 2012)."""
+    x = x.clamp(max=0.0)
+    return torch.where(x > -_LN2, torch.log(-torch.expm1(x)), torch.log1p(-torch.exp(x)))
+
+
+def _log_ndtr_diff(a: Tensor, b: Tensor) -> Tensor:
+    """``log(Phi(b) - Phi(a))`` for ``a <= b`` elementwise, stable in both tails."""
+    straddle = (a <= 0) & (b >= 0)
+    mid = torch.log1p(-(torch.special.ndtr(a.clamp(max=0.0)) + torch.special.ndtr(-b.clamp(min=0.0))))
+    left = b < 0  # both in the left tail; else both in the right tail (mirror)
+    lo = torch.where(left, a, -b)
+    hi = torch.where(left, b, -a)
+    lhi = torch.special.log_ndtr(hi)
+    tail = lhi + _log1mexp(torch.special.log_ndtr(lo) - lhi)
+    return torch.where(straddle, mid, tail)
+
+
+def beam_component_log_densities(
+    z: Tensor,
+    z_star: Tensor,
+    is_max: Tensor,
+    z_max: float,
+    sigma_hit: Tensor,
+    lambda_short: Tensor,
+    max_bin: float = 0.0,
+    short_floor: float = _SHORT_FLOOR,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Log-densities of the four components (unweighted), w.r.t. Lebesgue on ``[0, z_max)`` plus
+    the max-range point (see the module docstring).
+
+    Args:
+        z: ``(...)`` measured ranges in metres (finite; max-range readings may hold anything).
+        z_star: ``(...)`` expected ranges (broadcast with ``z``), clamped to ``[0, z_max]``.
+        is_max: ``(...)`` bool, the max-range readings.
+        z_max: maximum range (m).
+        sigma_hit, lambda_short: 0-dim tensors (std of p_hit in m, rate of p_short in 1/m).
+        max_bin: width (m) of the max-range bin, 0 for a pure point mass.
+
+    Returns:
+        ``(log_hit, log_short, log_max, log_rand)``, each broadcast to ``z``'s shape.
+    """
+    zs = z_star.clamp(0.0, z_max)
+    s2 = sigma_hit * math.sqrt(2.0)
+    # log(1/eta): two non-negative erf terms (z* in [0, z_max]) -> no cancellation
+    log_norm = torch.log(0.5 * (torch.erf(zs / s2) + torch.erf((z_max - zs) / s2)))
+    zs_short = zs.clamp(min=short_floor)
+    log_short_norm = torch.log(lambda_short) - _log1mexp(-lambda_short * zs_short)
+    neg_inf = torch.tensor(-math.inf, dtype=z.dtype, device=z.device)
+    if max_bin > 0.0:
+        lo = z_max - max_bin
+        is_max = is_max | (z >= lo)
+    zc = torch.where(is_max, torch.zeros_like(z), z)  # safe value for the continuous branch
+    res = (zc - zs) / sigma_hit
+    c_hit = -0.5 * res * res - torch.log(sigma_hit) - _LOG_SQRT_2PI - log_norm
+    c_short = torch.where(zc <= zs_short, log_short_norm - lambda_short * zc, neg_inf)
+    c_rand = torch.full_like(c_hit, -math.log(z_max))
+    if max_bin > 0.0:
+        m_hit = _log_ndtr_diff((lo - zs) / sigma_hit, (z_max - zs) / sigma_hit) - log_norm
+        top = zs_short.clamp(max=z_max)
+        gap = (top - lo).clamp(min=0.0)
+        m_short = torch.where(top > lo, -lambda_short * lo + _log1mexp(-lambda_short * gap)
+                              + log_short_norm - torch.log(lambda_short), neg_inf)
+        m_rand = math.log(max_bin / z_max)
+        log_hit = torch.where(is_max, m_hit, c_hit)
+        log_short = torch.where(is_max, m_short, c_short)
+        log_rand = torch.where(is_max, torch.full_like(c_rand, m_rand), c_rand)
+    else:
+        log_hit = torch.where(is_max, neg_inf, c_hit)
+        log_short = torch.where(is_max, neg_inf, c_short)
+        log_rand = torch.where(is_max, neg_inf, c_rand)
+    log_max = torch.where(is_max, torch.zeros_like(c_hit), neg_inf)
+    return log_hit, log_short, log_max, log_rand
+
+
+def beam_log_density(
+    z: Tensor,
+    z_star: Tensor,
+    is_max: Tensor,
+    z_max: float,
+    log_weights: Tensor,
+    sigma_hit: Tensor,
+    lambda_short: Tensor,
+    max_bin: float = 0.0,
+    short_floor: float = _SHORT_FLOOR,
+) -> Tensor:
+    """Per-beam ``log p(z | z*)`` of the mixture, shape of ``z`` (broadcast with ``z_star``).
+
+    ``log_weights (4,)``: log of the normalised weights ``(w_hit, w_short, w_max, w_rand)``.
+    Other arguments as :func:`beam_component_log_densities`."""
+    comps = beam_component_log_densities(z, z_star, is_max, z_max, sigma_hit, lambda_short, max_bin, short_floor)
+    out = comps[0] + log_weights[0]
+    for k in (1, 3, 2):
+        out = torch.logaddexp(out, comps[k] + log_weights[k])
+    return out
+
+
+def _check_weights(weights: Sequence[float]) -> Tensor:
+    w = torch.as_tensor([float(v) for v in weights], dtype=torch.float64)
+    if w.shape != (4,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) <= 0:
+        raise ValueError(f"mixture weights (z_hit, z_short, z_max, z_rand) must be 4 finite non-negative numbers "
+                         f"with a positive sum, got {list(weights)}")
+    return w / w.sum()
+
+
+def _check_positive(value: float, name: str) -> float:
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a positive finite number, got {value}")
+    return value
+
+
+class BeamModel(MeasurementModel):
+    """The ray-cast beam mixture model (module docstring has the math).
+
+    Args:
+        caster: any :class:`~gbptorch.raycast.base.RayCaster`; expected ranges are
+            ``caster.cast(sensor_poses, scan.angles)``. Its ``max_range`` should be at least the
+            scans' ``range_max`` (expected ranges are clamped to ``range_max``).
+        z_hit, z_short, z_max, z_rand: mixture weights (non-negative, normalised to sum 1).
+        sigma_hit: std (m) of the hit component.
+        lambda_short: rate (1/m) of the short component.
+        max_bin: width (m) of the max-range bin (0: point mass, the default).
+        max_range: ``z_max`` (m); ``None`` uses each scan's ``range_max``.
+        trainable: make the raw parameters require gradients (off by default: the filter's
+            hot loop then builds no autograd graph).
+        chunk_beams: poses are processed in chunks of about this many beams (bounds memory).
+        sensor_offset: the sensor's pose on the robot.
+
+    Parameters are stored unconstrained: ``raw_log_weights (4,)`` (``log_softmax`` gives the log
+    weights; ``-inf`` for a zero weight), ``raw_sigma_hit = log sigma_hit``,
+    ``raw_lambda_short = log lambda_short``.
+
+    Example:
+        >>> model = BeamModel(make_caster("exact", grid, 10.0), sigma_hit=0.1)
+        >>> model.log_likelihood(scan, particles)  # particles (P, 3) -> (P,)
+    """
+
+    def __init__(
+        self,
+        caster: RayCaster,
+        z_hit: float = 0.8,
+        z_short: float = 0.1,
+        z_max: float = 0.05,
+        z_rand: float = 0.05,
+        sigma_hit: float = 0.2,
+        lambda_short: float = 0.1,
+        max_bin: float = 0.0,
+        max_range: Optional[float] = None,
+        trainable: bool = False,
+        chunk_beams: int = 1 << 21,
+        sensor_offset: Optional[Sequence[float]] = None,
+    ) -> None:
+        super().__init__(sensor_offset)
+        if not isinstance(caster, RayCaster) and not hasattr(caster, "cast"):
+            raise TypeError(f"caster must be a RayCaster, got {type(caster).__name__}")
+        self.caster = caster
+        w = _check_weights((z_hit, z_short, z_max, z_rand))
+        self.raw_log_weights = nn.Parameter(torch.log(w).float(), requires_grad=trainable)
+        self.raw_sigma_hit = nn.Parameter(torch.tensor(math.log(_check_positive(sigma_hit, "sigma_hit"))),
+                                          requires_grad=trainable)
+        self.raw_lambda_short = nn.Parameter(
+            torch.tensor(math.log(_check_positive(lambda_short, "lambda_short"))), requires_grad=trainable)
+        if not (math.isfinite(max_bin) and max_bin >= 0):
+            raise ValueError(f"max_bin must be >= 0, got {max_bin}")
+        self.max_bin = float(max_bin)
+        self.max_range = None if max_range is None else _check_positive(max_range, "max_range")
+        self.chunk_beams = int(chunk_beams)
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def log_weights(self) -> Tensor:
+        """``(4,)`` log of the normalised weights ``(z_hit, z_short, z_max, z_rand)``."""
+        return torch.log_softmax(self.raw_log_weights, dim=0)
+
+    @property
+    def weights(self) -> dict:
+        """The normalised mixture weights as floats."""
+        return dict(zip(_COMPONENTS, self.log_weights.exp().tolist()))
+
+    def set_weights(self, z_hit: float, z_short: float, z_max: float, z_rand: float) -> None:
+        w = _check_weights((z_hit, z_short, z_max, z_rand))
+        with torch.no_grad():
+            self.raw_log_weights.copy_(torch.log(w))
+
+    @property
+    def sigma_hit(self) -> Tensor:
+        return self.raw_sigma_hit.exp()
+
+    @sigma_hit.setter
+    def sigma_hit(self, value: float) -> None:
+        with torch.no_grad():
+            self.raw_sigma_hit.fill_(math.log(_check_positive(value, "sigma_hit")))
+
+    @property
+    def lambda_short(self) -> Tensor:
+        return self.raw_lambda_short.exp()
+
+    @lambda_short.setter
+    def lambda_short(self, value: float) -> None:
+        with torch.no_grad():
+            self.raw_lambda_short.fill_(math.log(_check_positive(value, "lambda_short")))
+
+    @classmethod
+    def from_fit(cls, caster: RayCaster, fit: Mapping[str, float], **kwargs) -> "BeamModel":
+        """A model with the parameters returned by :func:`fit_beam_model`."""
+        keys = _COMPONENTS + ("sigma_hit", "lambda_short")
+        return cls(caster, **{k: float(fit[k]) for k in keys}, **kwargs)
+
+    # ------------------------------------------------------------------ evaluation
+    def expected_ranges(self, poses: Tensor, angles: Tensor) -> Tensor:
+        """Ray-cast ranges ``(P, B)`` for robot poses ``(P, 3)`` (world) and beam angles ``(B,)``,
+        in the poses' dtype and device (the caster runs on its grid's device)."""
+        dev = getattr(getattr(self.caster, "grid", None), "device", poses.device)
+        sp = self.sensor_poses(poses)
+        z = self.caster.cast(sp.to(dev), angles.to(device=dev, dtype=poses.dtype))
+        return z.to(dtype=poses.dtype, device=poses.device)
+
+    def beam_log_likelihoods(self, scan: LaserScan, poses: Tensor) -> Tensor:
+        """Per-beam ``log p(z_b | x)`` ``(P, B)`` (0 for invalid beams)."""
+        self.check_inputs(scan, poses)
+        ranges, valid, is_max = scan_beams(scan, poses)
+        z_star = self.expected_ranges(poses, scan.angles)
+        z_max = scan.range_max if self.max_range is None else self.max_range
+        lw = self.log_weights.to(poses.dtype)
+        lp = beam_log_density(ranges.clamp(max=z_max), z_star, is_max | (ranges >= z_max), z_max, lw,
+                              self.sigma_hit.to(poses.dtype), self.lambda_short.to(poses.dtype), self.max_bin)
+        return torch.where(valid, lp, torch.zeros_like(lp))
+
+    def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:
+        """``log p(z | x)`` for robot poses ``poses (P, 3)`` (world) -> ``(P,)``: the sum over valid
+        beams (a scan with no valid beam scores 0 at every pose)."""
+        self.check_inputs(scan, poses)
+        p = poses.shape[0]
+        if scan.ranges.dim() == 1:
+            keep = torch.nonzero(scan.valid).squeeze(1)
+            if keep.numel() == 0:
+                return torch.zeros(p, dtype=poses.dtype, device=poses.device)
+            if keep.numel() < scan.num_beams:  # cast only the beams that count
+                scan = scan.select(keep.to(scan.angles.device))
+        step = max(1, self.chunk_beams // scan.num_beams)
+        if p <= step:
+            return self.beam_log_likelihoods(scan, poses).sum(-1)
+        out = []
+        for s in range(0, p, step):
+            sub = scan if scan.ranges.dim() == 1 else scan[s:s + step]
+            out.append(self.beam_log_likelihoods(sub, poses[s:s + step]).sum(-1))
+        return torch.cat(out)
+
+
+# ---------------------------------------------------------------------- simulation and fitting
+def sample_beam_ranges(
+    expected: Tensor,
+    z_max: float,
+    z_hit: float = 0.8,
+    z_short: float = 0.1,
+    z_max_weight: float = 0.05,
+    z_rand: float = 0.05,
+    sigma_hit: float = 0.2,
+    lambda_short: float = 0.1,
+    generator: Optional[torch.Generator] = None,
+    return_components: bool = False,
+):
+    """Draw ranges from the beam mixture (``max_bin = 0``): for each expected range in
+    ``expected (N,)`` (clamped to ``[0, z_max]``) pick a component with the given weights, then
+    draw from it (inverse CDFs; max-range draws are exactly ``z_max``). Returns ``(N,)`` ranges
+    (and the ``(N,)`` long component indices 0..3 = hit, short, max, rand when
+    ``return_components``). Uses ``generator`` for all randomness (CPU draws, moved to the
+    input's device)."""
+    w = _check_weights((z_hit, z_short, z_max_weight, z_rand))
+    zs = expected.detach().to(torch.float64).cpu().clamp(0.0, z_max)
+    n = zs.shape[0]
+    comp = torch.multinomial(w, n, replacement=True, generator=generator)
+    u = torch.rand(n, generator=generator, dtype=torch.float64).clamp(1e-12, 1 - 1e-12)
+    # hit: truncated normal by inverse CDF
+    a = torch.special.ndtr(-zs / sigma_hit)
+    b = torch.special.ndtr((z_max - zs) / sigma_hit)
+    hit = (zs + sigma_hit * torch.special.ndtri(a + u * (b - a))).clamp(0.0, z_max * (1 - 1e-12))
+    # short: truncated exponential on [0, max(z*, floor)]
+    top = zs.clamp(min=_SHORT_FLOOR)
+    short = -torch.log1p(u * torch.expm1(-lambda_short * top)) / lambda_short
+    rand = u * z_max
+    out = torch.where(comp == 0, hit, torch.where(comp == 1, short, torch.where(comp == 2, torch.full_like(u, z_max),
+                                                                                rand)))
+    out = out.to(dtype=expected.dtype, device=expected.device)
+    return (out, comp.to(expected.device)) if return_components else out
+
+
+def _maximise_1d(f, t: Tensor, steps: int = 8) -> Tensor:
+    """A few safeguarded Newton steps maximising the scalar function ``f`` of a 0-dim ``t``."""
+    t = t.detach().clone()
+    with torch.no_grad():
+        f0 = f(t)
+    for _ in range(steps):
+        tt = t.clone().requires_grad_(True)
+        val = f(tt)
+        (g,) = torch.autograd.grad(val, tt, create_graph=True)
+        (h,) = torch.autograd.grad(g, tt)
+        g, h = g.detach(), h.detach()
+        if not bool(torch.isfinite(g)):
+            break
+        step = -g / h if bool(h < 0) else torch.sign(g) * 0.5
+        step = step.clamp(-1.0, 1.0)
+        accepted = False
+        with torch.no_grad():
+            for _ in range(20):
+                fc = f(t + step)
+                if bool(torch.isfinite(fc)) and bool(fc >= f0):
+                    t, f0, accepted = t + step, fc, True
+                    break
+                step = step / 2
+        if not accepted or float(step.abs()) < 1e-12:
+            break
+    return t
+
+
+def fit_beam_model(
+    measured: Tensor,
+    expected: Tensor,
+    z_max: float,
+    init: Optional[Mapping[str, float]] = None,
+    iters: int = 200,
+    tol: float = 1e-8,
+    exact_m_step: bool = True,
+) -> dict:
+    """Learn the beam model's intrinsic parameters by EM (Probabilistic Robotics Table 6.2).
+
+    Args:
+        measured: ``(N,)`` measured ranges (REP 117: NaN, -Inf and negative values are dropped;
+            +Inf and values ``>= z_max`` are max-range readings).
+        expected: ``(N,)`` expected (ray-cast) ranges for the same beams.
+        z_max: maximum range (m).
+        init: starting values for any of ``z_hit, z_short, z_max, z_rand, sigma_hit,
+            lambda_short`` (defaults 0.4, 0.2, 0.2, 0.2, 0.5, 1.0).
+        iters: maximum EM iterations.
+        tol: stop when the mean log-likelihood improves by less than ``tol``.
+        exact_m_step: maximise the exact expected log-likelihood for ``sigma_hit`` and
+            ``lambda_short`` (a few Newton steps that account for the truncations of p_hit to
+            [0, z_max] and of p_short to [0, z*]); ``False`` uses Table 6.2's closed forms
+            ``sigma^2 = sum e_hit (z - z*)^2 / sum e_hit`` and
+            ``lambda = sum e_short / sum e_short z``, which ignore them.
+
+    Unlike Table 6.2 the responsibilities include the current mixture weights (proper EM; the
+    table's version omits them). The max-range reading is a point mass (``max_bin = 0``), so
+    ``z_max``'s weight is the fraction of max-range readings. Everything is batched over the N
+    pairs, in float64.
+
+    Returns:
+        dict with ``z_hit, z_short, z_max, z_rand, sigma_hit, lambda_short`` (floats),
+        ``log_likelihood`` (mean per-beam log-likelihood at the end), ``iterations`` and
+        ``converged``. Pass it to :meth:`BeamModel.from_fit`.
+    """
+    if measured.shape != expected.shape or measured.dim() != 1:
+        raise ValueError(f"measured and expected must both be (N,), got {tuple(measured.shape)} and "
+                         f"{tuple(expected.shape)}")
+    z_max = _check_positive(z_max, "z_max")
+    z = measured.detach().to(torch.float64)
+    zs = expected.detach().to(torch.float64, device=z.device).clamp(0.0, z_max)
+    keep = ~torch.isnan(z) & (z >= 0) & torch.isfinite(zs)
+    z, zs = z[keep], zs[keep]
+    if z.numel() == 0:
+        raise ValueError("fit_beam_model: no valid (measured, expected) pair")
+    is_max = z >= z_max
+    z = torch.where(is_max, torch.full_like(z, z_max), z)
+    p = dict(z_hit=0.4, z_short=0.2, z_max=0.2, z_rand=0.2, sigma_hit=0.5, lambda_short=1.0)
+    p.update(init or {})
+    lw = torch.log(_check_weights([p[k] for k in _COMPONENTS])).to(z.device)
+    t_sigma = torch.tensor(math.log(_check_positive(p["sigma_hit"], "sigma_hit")), dtype=torch.float64,
+                           device=z.device)
+    t_lambda = torch.tensor(math.log(_check_positive(p["lambda_short"], "lambda_short")), dtype=torch.float64,
+                            device=z.device)
+    prev = -math.inf
+    converged = False
+    it = 0
+    ll = -math.inf
+    for it in range(1, iters + 1):
+        with torch.no_grad():
+            comps = torch.stack(beam_component_log_densities(z, zs, is_max, z_max, t_sigma.exp(),
+                                                             t_lambda.exp()))  # (4, N)
+            joint = comps + lw[:, None]
+            lse = torch.logsumexp(joint, dim=0)
+            ll = float(lse.mean())
+            resp = torch.exp(joint - lse)  # (4, N)
+        if ll - prev < tol and it > 1:
+            converged = True
+            break
+        prev = ll
+        # M-step: weights
+        nk = resp.sum(dim=1)
+        lw = torch.log(nk / nk.sum())
+        e_hit, e_short = resp[0], resp[1]
+        cont = ~is_max
+        if float(e_hit.sum()) > 0:
+            if exact_m_step:
+                def f_sigma(t):
+                    s = t.exp()
+                    lh = beam_component_log_densities(z[cont], zs[cont], is_max[cont], z_max, s, t_lambda.exp())[0]
+                    return (e_hit[cont] * lh).sum()
+                t_sigma = _maximise_1d(f_sigma, t_sigma)
+            else:
+                var = (e_hit * (z - zs) ** 2).sum() / e_hit.sum()
+                t_sigma = 0.5 * torch.log(var.clamp(min=1e-12))
+        if float(e_short.sum()) > 0:
+            if exact_m_step:
+                sel = cont & (e_short > 0)
+
+                def f_lambda(t):
+                    lam = t.exp()
+                    top = zs[sel].clamp(min=_SHORT_FLOOR)
+                    ls = t - lam * z[sel] - _log1mexp(-lam * top)
+                    return (e_short[sel] * ls).sum()
+                t_lambda = _maximise_1d(f_lambda, t_lambda)
+            else:
+                t_lambda = torch.log(e_short.sum() / (e_short * z).sum().clamp(min=1e-12))
+    w = lw.exp().tolist()
+    out = dict(zip(_COMPONENTS, w))
+    out.update(sigma_hit=float(t_sigma.exp()), lambda_short=float(t_lambda.exp()), log_likelihood=ll,
+               iterations=it, converged=converged)
+    return out

@@ -1,0 +1,182 @@
+"""GBPModel: the shared measurement-model checks plus GBP-specific behaviour.
+
+The GP math against GPyTorch references lives in ``tests/test_gbp_reference.py``."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from gbptorch.gp.batched import NotPositiveDefiniteError
+from gbptorch.models.gbp import GBPModel
+from gbptorch.scans import LaserScan, beam_angles
+from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, small_test_grid
+
+
+def make_model(grid=None, max_range=5.0, **kw) -> GBPModel:
+    grid = small_test_grid() if grid is None else grid
+    kw.setdefault("samples", 8)
+    return GBPModel(BruteForceCaster(grid, max_range), **kw)
+
+
+class TestGBPModel(BaseMeasurementModelTestCase):
+    def create_model(self, grid, dtype, device):
+        return GBPModel(BruteForceCaster(grid, self.max_range), samples=8).to(device)
+
+    @pytest.mark.parametrize("dtype", (torch.float32, torch.float64))
+    def test_region_log_likelihood(self, dtype):
+        # The base check expects a zero-size region to equal the point model. For the GBP a
+        # zero-size region is the fully peaked GBP (sigma_x = 0) built from ``samples``
+        # identical casts, so compare with that model instead; the rest as the base check.
+        grid, model, scan, poses = self._setup(dtype)
+        g = torch.Generator().manual_seed(3)
+        with torch.no_grad():
+            r = model.region_log_likelihood(scan, poses, extent=torch.tensor([0.1, 0.1, 0.05]), samples=8,
+                                            generator=g)
+            assert r.shape == (poses.shape[0],) and r.dtype == dtype and bool(torch.isfinite(r).all())
+            rg = model.region_log_likelihood(scan, poses, extent=0.05, samples=4, region="gaussian")
+            assert rg.shape == (poses.shape[0],) and bool(torch.isfinite(rg).all())
+            r0 = model.region_log_likelihood(scan, poses, extent=torch.zeros(3), samples=2)
+            peaked = GBPModel(model.caster, samples=2, sigma_x=(0.0, 0.0, 0.0))
+            torch.testing.assert_close(r0, peaked.log_likelihood(scan, poses), **self.tols(dtype))
+            # a Gaussian region with std sigma_x and the same offsets is the point model
+            rs = model.region_log_likelihood(scan, poses, extent=model.sigma_x.to(dtype), samples=model.samples,
+                                             region="gaussian")
+            torch.testing.assert_close(rs, model.log_likelihood(scan, poses), **self.tols(dtype))
+
+
+# ---------------------------------------------------------------------------- GBP specifics
+def _scan_and_poses(num_beams=31, dtype=torch.float64, n=5, seed=0):
+    grid = small_test_grid()
+    model = make_model(grid)
+    angles = beam_angles(num_beams, 1.5 * math.pi, dtype=dtype)
+    true = torch.tensor([[1.1, 1.0, 0.4]], dtype=dtype)
+    g = torch.Generator().manual_seed(seed)
+    r = model.caster.cast(true, angles)[0]
+    r = r + 0.02 * torch.randn(r.shape, generator=g, dtype=dtype)
+    scan = LaserScan(r, angles, 0.02, 5.0)
+    d = (torch.rand(n, 3, generator=g, dtype=dtype) - 0.5) * 0.4
+    d[0] = 0
+    return model, scan, true + d
+
+
+def test_per_pose_masks_equal_scans_with_beams_removed():
+    model, scan, poses = _scan_and_poses()
+    r = scan.ranges.expand(poses.shape[0], -1).clone()
+    removed = [[], [0, 5], [3, 4, 5, 6], list(range(0, 31, 2)), list(range(31))]
+    for i, idx in enumerate(removed):
+        r[i, idx] = math.nan
+    batched = model.log_likelihood(LaserScan(r, scan.angles, 0.02, 5.0), poses)
+    for i, idx in enumerate(removed):
+        keep = torch.tensor([j for j in range(31) if j not in idx], dtype=torch.long)
+        if keep.numel() == 0:
+            assert float(batched[i]) == 0.0
+            continue
+        ref = model.log_likelihood(scan.select(keep), poses[i:i + 1])
+        torch.testing.assert_close(batched[i:i + 1], ref, rtol=1e-9, atol=1e-8)
+
+
+def test_sigma_x_zero_gives_identical_scans_and_is_more_peaked():
+    model, scan, poses = _scan_and_poses()
+    peaked = GBPModel(model.caster, samples=8, sigma_x=(0.0, 0.0, 0.0))
+    xs = peaked.sample_poses(poses)
+    torch.testing.assert_close(xs, poses[:, None, :].expand_as(xs), rtol=0, atol=1e-15)
+    ll_s, ll_0 = model.log_likelihood(scan, poses), peaked.log_likelihood(scan, poses)
+    assert int(torch.argmax(ll_0)) == 0
+    # smoothing: the spread of log-likelihoods over nearby poses is smaller with sigma_x > 0
+    assert float(ll_s.max() - ll_s.min()) < float(ll_0.max() - ll_0.min())
+
+
+def test_predict_between_beams_and_at_beams():
+    model, scan, poses = _scan_and_poses()
+    a = scan.angles
+    mid = 0.5 * (a[1:] + a[:-1])
+    mean, var = model.predict(poses, a, mid)
+    assert mean.shape == (poses.shape[0], 30) and var.shape == mean.shape
+    assert bool((var > 0).all())
+    # at the beam angles, predict == the posterior used by log_likelihood
+    mean_b, cov_b = model.predict(poses, a, a, full_cov=True)
+    ranges = model.cast_samples(model.sample_poses(poses), a)
+    mu, cov = model.local_posterior(ranges, a)
+    torch.testing.assert_close(mean_b, mu, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(cov_b, cov, rtol=1e-8, atol=1e-10)
+    _, var_b = model.predict(poses, a, a)
+    torch.testing.assert_close(var_b, cov.diagonal(dim1=-2, dim2=-1), rtol=1e-8, atol=1e-10)
+    # the prediction between two beams lies near their predictions
+    lo = torch.minimum(mean_b[:, 1:], mean_b[:, :-1]) - 3 * var_b[:, 1:].sqrt()
+    hi = torch.maximum(mean_b[:, 1:], mean_b[:, :-1]) + 3 * var_b[:, 1:].sqrt()
+    assert float(((mean >= lo) & (mean <= hi)).double().mean()) > 0.9
+
+
+def test_save_load_round_trip(tmp_path):
+    model, scan, poses = _scan_and_poses()
+    model.set_hyperparameters(range_lengthscale=0.15, noise_mean=-3.0)
+    path = tmp_path / "gbp.pt"
+    model.save(path)
+    loaded = GBPModel.load(path, model.caster)
+    assert loaded.hyperparameters() == model.hyperparameters()
+    assert loaded.config == model.config
+    torch.testing.assert_close(loaded.log_likelihood(scan, poses), model.log_likelihood(scan, poses))
+    with pytest.raises(FileNotFoundError):
+        GBPModel.load(tmp_path / "missing.pt", model.caster)
+    torch.save({"x": 1}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not a saved GBPModel"):
+        GBPModel.load(tmp_path / "bad.pt", model.caster)
+
+
+def test_state_dict_holds_hyperparameters_in_float64():
+    model = make_model()
+    sd = model.state_dict()
+    for k in ("range_lengthscale", "range_outputscale", "noise_mean", "noise_lengthscale",
+              "noise_outputscale", "noise_noise", "variance_floor", "sigma_x"):
+        assert k in sd and sd[k].dtype == torch.float64
+
+
+def test_float32_gp_dtype_close_to_float64():
+    model, scan, poses = _scan_and_poses()
+    m32 = GBPModel(model.caster, samples=8, dtype=torch.float32)
+    a, b = model.log_likelihood(scan, poses), m32.log_likelihood(scan, poses)
+    torch.testing.assert_close(b, a, rtol=1e-3, atol=0.5)
+
+
+def test_fresh_generator_draws_and_seeded_determinism():
+    model, scan, poses = _scan_and_poses()
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a, b = model.log_likelihood(scan, poses, generator=g1), model.log_likelihood(scan, poses, generator=g2)
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, model.log_likelihood(scan, poses))
+    indep = GBPModel(model.caster, samples=8, common_random_numbers=False, antithetic=False)
+    xs = indep.sample_poses(poses, generator=torch.Generator().manual_seed(1))
+    assert not torch.allclose(xs[0] - poses[0], xs[1] - poses[1])
+    # antithetic common offsets: the sample mean is the pose itself
+    xs = model.sample_poses(poses)
+    torch.testing.assert_close(xs[..., :2].mean(1), poses[:, :2])
+
+
+def test_bad_arguments():
+    caster = make_model().caster
+    with pytest.raises(ValueError, match="range_lengthscale"):
+        GBPModel(caster, range_lengthscale=0.0)
+    with pytest.raises(ValueError, match="sigma_x"):
+        GBPModel(caster, sigma_x=(0.1, 0.1))
+    with pytest.raises(ValueError, match="distance"):
+        GBPModel(caster, distance="euclid")
+    with pytest.raises(ValueError, match="dtype"):
+        GBPModel(caster, dtype="float16")
+
+
+def test_not_positive_definite_error_names_model_and_pose():
+    model, scan, poses = _scan_and_poses()
+    ranges = model.cast_samples(model.sample_poses(poses), scan.angles)
+    ranges[2, :, 3] = math.nan  # a NaN cast poisons pose 2's covariance
+    with pytest.raises(NotPositiveDefiniteError, match=r"GBPModel.*pose index 2"):
+        model.log_likelihood_from_casts(scan, ranges)
+
+
+def test_gpytorch_backend_matches_batched():
+    model, scan, poses = _scan_and_poses()
+    ref = GBPModel(model.caster, samples=8, backend="gpytorch")
+    torch.testing.assert_close(ref.log_likelihood(scan, poses), model.log_likelihood(scan, poses),
+                               rtol=1e-8, atol=1e-8)

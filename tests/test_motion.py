@@ -1,0 +1,143 @@
+"""Odometry motion model: sampler and density agree; exact without noise; backwards motion."""
+
+import math
+
+import pytest
+import torch
+
+from gbptorch.geometry import compose, relative, wrap_angle
+from gbptorch.motion import OdometryMotionModel, compose_increment, decompose_odometry
+
+D = torch.float64
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+@pytest.mark.parametrize("odom_now", [(0.3, 0.1, 0.4), (-0.25, 0.05, -0.2), (0.0, 0.0, 0.6), (1.0, -0.5, 2.5)])
+def test_zero_noise_is_exact_increment(odom_now):
+    m = OdometryMotionModel(0.0, 0.0, 0.0, 0.0)
+    odom_prev = torch.tensor([2.0, -1.0, 0.7], dtype=D)
+    odom_now = compose(odom_prev, torch.tensor(odom_now, dtype=D))
+    poses = torch.tensor([[0.0, 0.0, 0.0], [1.0, 2.0, -3.0], [-4.0, 0.5, 3.1]], dtype=D)
+    out = m.sample(poses, odom_prev, odom_now, _gen())
+    expected = compose(poses, relative(odom_prev, odom_now))
+    assert torch.allclose(out[:, :2], expected[:, :2], atol=1e-9)
+    assert torch.allclose(wrap_angle(out[:, 2] - expected[:, 2]), torch.zeros(3, dtype=D), atol=1e-9)
+
+
+def test_decomposition_rules():
+    prev = torch.tensor([0.0, 0.0, 0.3], dtype=D)
+    # backwards: drive 0.4 m backwards with a small turn
+    now = compose(prev, torch.tensor([-0.4, 0.02, 0.1], dtype=D))
+    r1, t, r2 = decompose_odometry(prev, now)
+    assert t < 0 and abs(float(r1)) < 0.1 and abs(float(t) + math.hypot(0.4, 0.02)) < 1e-12
+    assert torch.allclose(compose_increment(prev, r1, t, r2), now, atol=1e-12)
+    # pure rotation: everything in rot2
+    now = torch.tensor([0.001, 0.0, 1.0], dtype=D)
+    r1, t, r2 = decompose_odometry(prev, now)
+    assert float(r1) == 0.0 and abs(float(r2) - 0.7) < 1e-12
+
+
+def test_backwards_motion_pose_and_noise_scale():
+    # driving straight backwards: with translation-only alphas there is no heading noise from rot1
+    m = OdometryMotionModel(alpha1=0.2, alpha2=0.0, alpha3=0.0, alpha4=0.0)
+    prev = torch.tensor([0.0, 0.0, 0.0], dtype=D)
+    now = torch.tensor([-0.5, 0.0, 0.0], dtype=D)
+    poses = torch.tensor([[1.0, 1.0, math.pi / 2]], dtype=D).repeat(1000, 1)
+    out = m.sample(poses, prev, now, _gen(1))
+    # rot1 = rot2 = 0 after the flip: alpha1 rot^2 = 0, so the result is exact: (1, 0.5, pi/2)
+    assert torch.allclose(out, torch.tensor([[1.0, 0.5, math.pi / 2]], dtype=D).expand(1000, 3), atol=1e-12)
+
+
+def _grid(prev, now, m, n=(121, 121, 180), pad=0.6):
+    inc = relative(prev, now)
+    c = compose(prev, inc)
+    # grid nodes offset by a third of a cell from the start pose: the pose-space density has an
+    # integrable 1/|trans| singularity there
+    xs = torch.linspace(float(c[0]) - pad, float(c[0]) + pad, n[0], dtype=D) + pad / (3 * (n[0] - 1))
+    ys = torch.linspace(float(c[1]) - pad, float(c[1]) + pad, n[1], dtype=D) + pad / (3 * (n[1] - 1))
+    ts = torch.linspace(-math.pi, math.pi, n[2] + 1, dtype=D)[:-1]
+    X, Y, T = torch.meshgrid(xs, ys, ts, indexing="ij")
+    P = torch.stack([X, Y, T], -1).reshape(-1, 3)
+    vol = float((xs[1] - xs[0]) * (ys[1] - ys[0]) * (ts[1] - ts[0]))
+    return P, vol
+
+
+@pytest.mark.parametrize("odom_now,min_var", [((0.3, 0.1, 0.4), 0.0), ((-0.3, 0.05, 0.2), 0.0),
+                                               ((0.0, 0.0, 0.5), 1e-2)])
+def test_density_integrates_to_one(odom_now, min_var):
+    # a rotation in place is degenerate without a variance floor (rot1 := 0 exactly)
+    m = OdometryMotionModel(0.05, 0.05, 0.05, 0.05, min_var=min_var)
+    prev = torch.zeros(3, dtype=D)
+    now = torch.tensor(odom_now, dtype=D)
+    P, vol = _grid(prev, now, m)
+    ld = m.log_density(P, torch.zeros_like(P), prev, now)
+    assert torch.isfinite(ld).all()
+    assert abs(float(ld.exp().sum()) * vol - 1.0) < 0.02
+
+
+def test_sample_moments_match_density():
+    """Mean and covariance of the sampled poses equal those of the density on a grid, and the
+    sample's mean log-density equals the density's negative entropy."""
+    m = OdometryMotionModel(0.05, 0.05, 0.05, 0.05)
+    prev = torch.zeros(3, dtype=D)
+    now = torch.tensor([0.3, 0.1, 0.4], dtype=D)
+    P, vol = _grid(prev, now, m)
+    ld = m.log_density(P, torch.zeros_like(P), prev, now)
+    w = ld.exp() * vol
+    w = w / w.sum()
+    mean_d = (w[:, None] * P).sum(0)
+    dev_d = P - mean_d
+    cov_d = (w[:, None] * dev_d).T @ dev_d
+    neg_entropy = float((w * ld).sum())
+
+    s = m.sample(torch.zeros(200_000, 3, dtype=D), prev, now, _gen(2))
+    mean_s = s.mean(0)
+    cov_s = torch.cov(s.T)
+    assert torch.allclose(mean_s, mean_d, atol=3e-3)
+    assert torch.allclose(cov_s, cov_d, atol=1e-3, rtol=0.05)
+    ld_s = m.log_density(s, torch.zeros_like(s), prev, now)
+    assert abs(float(ld_s.mean()) - neg_entropy) < 0.05
+
+
+def test_trans_marginal_ks():
+    """The sampled translation is N(trans, alpha3 trans^2 + alpha4 (rot1^2 + rot2^2)) (KS test)."""
+    m = OdometryMotionModel(0.02, 0.03, 0.04, 0.05)
+    prev = torch.tensor([1.0, 2.0, 0.5], dtype=D)
+    inc = torch.tensor([0.4, 0.1, 0.3], dtype=D)
+    now = compose(prev, inc)
+    r1, t, r2 = decompose_odometry(prev, now)
+    std = math.sqrt(0.04 * float(t) ** 2 + 0.05 * (float(r1) ** 2 + float(r2) ** 2))
+    poses = torch.zeros(20_000, 3, dtype=D)
+    s = m.sample(poses, prev, now, _gen(3))
+    _, ts, _ = decompose_odometry(poses, s, eps=0.0)
+    z = torch.sort((ts - t) / std).values
+    cdf = 0.5 * (1 + torch.erf(z / math.sqrt(2)))
+    emp = torch.arange(1, z.numel() + 1, dtype=D) / z.numel()
+    ks = float((cdf - emp).abs().max())
+    assert ks < 1.63 / math.sqrt(z.numel())  # 1 % level
+
+
+def test_increment_space_is_book_product():
+    m = OdometryMotionModel(0.1, 0.1, 0.1, 0.1)
+    prev = torch.zeros(3, dtype=D)
+    now = torch.tensor([0.5, 0.0, 0.0], dtype=D)
+    ld = m.log_density(now[None], prev[None], prev, now, space="increment")
+    var_r, var_t = 0.1 * 0.25, 0.1 * 0.25
+    expected = -0.5 * (2 * math.log(2 * math.pi * var_r) + math.log(2 * math.pi * var_t))
+    assert abs(float(ld) - expected) < 1e-9
+
+
+def test_generator_determinism_and_batching():
+    m = OdometryMotionModel(0.1, 0.1, 0.1, 0.1)
+    poses = torch.randn(50, 3, generator=_gen(4))
+    a = m.sample(poses, torch.zeros(3), torch.tensor([0.2, 0.0, 0.1]), _gen(5))
+    b = m.sample(poses, torch.zeros(3), torch.tensor([0.2, 0.0, 0.1]), _gen(5))
+    assert torch.equal(a, b) and a.dtype == torch.float32
+
+
+def test_bad_alphas():
+    with pytest.raises(ValueError):
+        OdometryMotionModel(-1.0, 0.0, 0.0, 0.0)
