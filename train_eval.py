@@ -8,6 +8,7 @@ the sweep goes on with the next job.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import traceback
 from pathlib import Path
@@ -31,8 +32,15 @@ def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
     name = exp_cfg.pop("name")
     experiment = instantiate(exp_cfg, _partial_=True)
     sensor = OmegaConf.to_container(cfg.sensor, resolve=True)
+    # the model / filter configs go to experiments that take them (simulate does not)
+    params = inspect.signature(experiment.func).parameters
+    extra = {}
+    for key in ("model", "model_library", "filter"):
+        if key in params and key in cfg:
+            extra[key] = OmegaConf.to_container(cfg[key], resolve=True)
     log.info("experiment %s on map %s (%s)", name, grid.name, grid)
-    results = experiment(grid=grid, sensor=sensor, output_dir=output_dir, seed=cfg.seed, device=cfg.device)
+    results = experiment(grid=grid, sensor=sensor, output_dir=output_dir, seed=cfg.seed, device=cfg.device,
+                         **extra)
     log.info("results written to %s", output_dir)
     return results
 

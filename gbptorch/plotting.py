@@ -14,7 +14,7 @@ from matplotlib.transforms import Affine2D  # noqa: E402
 
 from gbptorch.maps.grid import CellState, OccupancyGrid  # noqa: E402
 
-__all__ = ["plot_map", "plot_poses", "plot_beams", "save_figure"]
+__all__ = ["plot_map", "plot_poses", "plot_beams", "plot_curves", "save_figure"]
 
 
 def plot_map(grid: OccupancyGrid, ax: Optional[plt.Axes] = None) -> plt.Axes:
@@ -67,6 +67,32 @@ def plot_beams(ax: plt.Axes, pose: torch.Tensor, angles: torch.Tensor, ranges: t
                              np.stack([np.full(sel.sum(), y), ey[sel]], 1)], 1)
             ax.plot(segs[:, 0].T, segs[:, 1].T, color=col, lw=0.3, alpha=0.5)
             ax.plot(ex[sel], ey[sel], ".", color=col, ms=2)
+
+
+def plot_curves(ax: plt.Axes, curves: dict, xlabel: str = "", ylabel: str = "", markers: bool = False,
+                logx: bool = False, logy: bool = False, band: bool = True) -> plt.Axes:
+    """Curves with confidence intervals: ``curves = {label: (x, y, low, high)}`` (``low`` and
+    ``high`` may be ``None``). Intervals are drawn as shaded bands (``band``) or error bars."""
+    for i, (label, (x, y, lo, hi)) in enumerate(curves.items()):
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        color = f"C{i % 10}"
+        ax.plot(x, y, "-o" if markers else "-", color=color, label=str(label), ms=4, lw=1.5)
+        if lo is not None and hi is not None:
+            lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+            if band and x.size > 1:
+                ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
+            else:
+                ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="none", ecolor=color, capsize=3)
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    if curves:
+        ax.legend(fontsize=8)
+    return ax
 
 
 def save_figure(fig: plt.Figure, path) -> None:

@@ -165,12 +165,40 @@ N_GRID = 720
 GRID = torch.linspace(-math.pi, math.pi, N_GRID + 1, dtype=DT)[:-1].unsqueeze(-1)  # 0.5 deg
 
 
-def rel_min_eig(kind, distance, ls):
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Dense eigen-decompositions on a shared 2-core box: one thread avoids oversubscription."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def circle_eigenvalues(kind, distance, ls):
+    """Exact eigenvalues of the kernel matrix on the uniform grid.
+
+    The matrix is symmetric circulant (checked), so its eigenvalues are the real DFT of its first
+    row -- O(n log n) instead of a dense eigen-decomposition.
+    """
     k = make(kind, distance)
     k.lengthscale = ls
     with torch.no_grad():
-        ev = torch.linalg.eigvalsh(k(GRID).to_dense())
+        K = k(GRID).to_dense()
+    for shift in (1, 7, N_GRID // 2):  # circulant: row i is row 0 rolled by i
+        torch.testing.assert_close(K[shift], torch.roll(K[0], shift), rtol=0, atol=1e-12)
+    return torch.fft.fft(K[0]).real.sort().values, K
+
+
+def rel_min_eig(kind, distance, ls):
+    ev, _ = circle_eigenvalues(kind, distance, ls)
     return (ev[0] / ev[-1]).item()
+
+
+@pytest.mark.parametrize("kind,distance,ls", [(2.5, "chordal", 2.0), (2.5, "arc", 2.0), ("rbf", "arc", 1.0)])
+def test_circulant_eigenvalues_match_dense(kind, distance, ls):
+    ev, K = circle_eigenvalues(kind, distance, ls)
+    dense = torch.linalg.eigvalsh(K)
+    torch.testing.assert_close(ev, dense, rtol=0, atol=1e-10 * dense[-1].item())
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -39,10 +39,19 @@ def homo_nlpd(gp: MostLikelyHeteroscedasticGP, x, y) -> float:
     return nlpd(p.mean, p.variance, y)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Small (n = 200) problems: one thread avoids oversubscription on a shared 2-core box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def hetero_fit():
     g = torch.Generator().manual_seed(0)
-    x, y, _ = make_data(300, g, hetero=True)
+    x, y, _ = make_data(200, g, hetero=True)
     xt, yt, st = make_data(1000, g, hetero=True)
     return MostLikelyHeteroscedasticGP().fit(x, y), (x, y), (xt, yt, st)
 
@@ -50,7 +59,7 @@ def hetero_fit():
 @pytest.fixture(scope="module")
 def const_fit():
     g = torch.Generator().manual_seed(1)
-    x, y, _ = make_data(300, g, hetero=False)
+    x, y, _ = make_data(200, g, hetero=False)
     xt, yt, _ = make_data(1000, g, hetero=False)
     return MostLikelyHeteroscedasticGP().fit(x, y), (x, y), (xt, yt)
 
@@ -59,7 +68,7 @@ def test_heteroscedastic_beats_homoscedastic(hetero_fit):
     gp, _, (xt, yt, st) = hetero_fit
     m, vf, vn = gp.predict(xt)
     het, hom = nlpd(m, vf + vn, yt), homo_nlpd(gp, xt, yt)
-    # measured (seed 0): hetero -0.115, homo 0.684 nats/point -> margin 0.80
+    # measured (seed 0, n = 200): hetero -0.159, homo 0.721 nats/point -> margin 0.88
     assert hom - het > 0.2, (het, hom)
     # the learned noise follows the truth: low where std = 0.05, high where std = 0.8
     low = gp.noise_variance(torch.tensor([[-math.pi / 2]], dtype=DT)).sqrt().item()
@@ -71,7 +80,7 @@ def test_constant_noise_matches_homoscedastic(const_fit):
     gp, _, (xt, yt) = const_fit
     m, vf, vn = gp.predict(xt)
     het, hom = nlpd(m, vf + vn, yt), homo_nlpd(gp, xt, yt)
-    # measured (seed 1): hetero 0.279, homo 0.259 nats/point
+    # measured (seed 1, n = 200): hetero 0.2129, homo 0.2132 nats/point
     assert abs(het - hom) < 0.05, (het, hom)
     # learned noise almost constant (std 0.3 true)
     s = gp.noise_variance(torch.linspace(-math.pi, math.pi, 50, dtype=DT)).sqrt()
@@ -186,7 +195,6 @@ def test_replicated_inputs_two_dims():
     gp = MostLikelyHeteroscedasticGP(
         range_kernel=gpytorch.kernels.ScaleKernel(AngularMaternKernel(ard_num_dims=2)),
         noise_kernel=gpytorch.kernels.ScaleKernel(AngularRBFKernel(ard_num_dims=2)),
-        max_iter=5,
     ).fit(x, y)
     v = gp.noise_variance(ang)
     assert v.shape == (B,)
@@ -210,7 +218,7 @@ def test_errors():
 @pytest.mark.slow
 def test_latent_residual_variance_underestimates_noise():
     """The "latent" variant (sigma_i^2 = var f only) is biased low by ~2 nats in log noise and
-    overfits: measured NLPD 6.4 vs 0.26 nats/point on constant-noise data (seed 1)."""
+    overfits: measured NLPD 6.4 vs 0.26 nats/point on constant-noise data (seed 1, n = 300)."""
     g = torch.Generator().manual_seed(1)
     x, y, _ = make_data(300, g, hetero=False)
     xt, yt, _ = make_data(1000, g, hetero=False)

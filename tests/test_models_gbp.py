@@ -180,3 +180,52 @@ def test_gpytorch_backend_matches_batched():
     ref = GBPModel(model.caster, samples=8, backend="gpytorch")
     torch.testing.assert_close(ref.log_likelihood(scan, poses), model.log_likelihood(scan, poses),
                                rtol=1e-8, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------- fit_gbp
+def test_fit_gbp_small_map_and_real_scans(tmp_path):
+    from gbptorch.gp.fit_gbp import fit_gbp
+
+    grid = small_test_grid()
+    caster = BruteForceCaster(grid, 5.0)
+    angles = beam_angles(21, 1.5 * math.pi, dtype=torch.float64)
+    hist = []
+    model = fit_gbp(grid, caster, angles, num_poses=6, samples=8, generator=torch.Generator().manual_seed(0),
+                    iterations=2, max_iter=30, history=hist)
+    hp = model.hyperparameters()
+    assert all(math.isfinite(v) for k, v in hp.items() if k != "sigma_x")
+    assert hp["range_lengthscale"] > 0 and hp["noise_noise"] > 0
+    assert hist[0]["step"] == "homoscedastic" and len(hist) >= 2
+    # the heteroscedastic noise explains the replicates better than one constant noise
+    assert max(h["objective"] for h in hist[1:]) > hist[0]["objective"]
+    path = tmp_path / "fit.pt"
+    model.save(path)
+    assert GBPModel.load(path, caster).hyperparameters() == hp
+    # real scans at known poses: refinement raises their predictive log-likelihood
+    g = torch.Generator().manual_seed(1)
+    poses = grid.sample_free_poses(5, generator=g, clearance=0.3, dtype=torch.float64)
+    r = caster.cast(poses, angles) + 0.02 * torch.randn(5, 21, generator=g, dtype=torch.float64)
+    scans = LaserScan(r, angles, 0.02, 5.0)
+    hist2 = []
+    refined = fit_gbp(None, caster, angles, samples=8, generator=g, scans=scans, poses=poses, iterations=1,
+                      max_iter=20, history=hist2)
+    assert hist2[-1]["step"] == "refine on scans"
+    assert hist2[-1]["objective"] > hist2[-1]["objective_before"]
+    assert bool(torch.isfinite(refined.log_likelihood(scans, poses)).all())
+    with pytest.raises(ValueError, match="poses"):
+        fit_gbp(None, caster, angles, scans=scans)
+
+
+@pytest.mark.slow
+def test_fit_gbp_office_recovers_plausible_values():
+    from gbptorch.gp.fit_gbp import fit_gbp
+    from gbptorch.maps.synthetic import office
+    from gbptorch.raycast import CASTERS, make_caster
+
+    grid = office()
+    caster = make_caster("marching" if "marching" in CASTERS else "exact", grid, 10.0)
+    model = fit_gbp(grid, caster, beam_angles(31), num_poses=10, samples=16,
+                    generator=torch.Generator().manual_seed(0))
+    hp = model.hyperparameters()
+    assert 0.02 < hp["range_lengthscale"] < 1.0
+    assert -8.0 < hp["noise_mean"] < 0.0

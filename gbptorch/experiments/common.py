@@ -1,12 +1,35 @@
-"""Pieces shared by the experiments: building the sensor from its config, writing results."""
+"""Pieces shared by the experiments: the sensor, measurement models and filters built from their
+configs, seeding, incremental (resumable) results files, CSV tables and confidence intervals.
+
+Model configs (``conf/model/<name>.yaml``) hold ``_target_`` (the model class), the model's
+constructor arguments, and a few keys :func:`build_model` handles itself:
+
+- ``name``: the label in results and plots;
+- ``learn`` (beam model): learn the intrinsic parameters with
+  :func:`gbptorch.models.beam.fit_beam_model` from simulated ``(measured, expected)`` pairs
+  (``learn_poses`` random free poses, scans from the sensor's simulator); the learned values
+  replace the configured ones;
+- ``fit`` (GBP): arguments of :func:`gbptorch.gp.fit_gbp.fit_gbp` (``enabled``, ``num_poses``,
+  ``samples``, ``iterations``, ``max_iter``, ...). The fitted hyper-parameters are cached in
+  ``cache_dir`` (default ``outputs/cache``) under a key of the map's cells, the beam angles,
+  the range limit and the fit settings, so a sweep fits each map + sensor once.
+
+The caster (beam model, GBP) or the grid (likelihood field) is passed in by the constructor's
+parameter name (``caster`` / ``grid``), so any model class with such a parameter works.
+"""
 
 from __future__ import annotations
 
+import csv
+import hashlib
+import inspect
 import json
+import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -16,7 +39,15 @@ from gbptorch.raycast import RayCaster, make_caster
 from gbptorch.scans import beam_angles
 from gbptorch.sim import ScanSimulator
 
-__all__ = ["Sensor", "build_sensor", "write_json", "to_jsonable"]
+__all__ = [
+    "Sensor", "build_sensor", "write_json", "to_jsonable", "build_model", "build_filter", "build_motion",
+    "make_generator", "derive_seed", "grid_key", "ResultsStore", "write_csv", "mean_ci", "wilson_interval",
+    "model_configs", "filter_fraction_within", "filter_estimate",
+]
+
+log = logging.getLogger("gbptorch")
+
+_MODEL_KEYS = ("name", "learn", "learn_poses", "learn_iters", "fit", "cache_dir")
 
 
 @dataclass
@@ -29,17 +60,239 @@ class Sensor:
     range_min: float
     range_max: float
 
+    @property
+    def num_beams(self) -> int:
+        return int(self.angles.numel())
 
-def build_sensor(grid: OccupancyGrid, cfg: Mapping[str, Any], device="cpu", dtype=torch.float32) -> Sensor:
+
+def build_sensor(grid: OccupancyGrid, cfg: Mapping[str, Any], device="cpu", dtype=torch.float32,
+                 caster: Optional[RayCaster] = None, num_beams: Optional[int] = None) -> Sensor:
     """Build a :class:`Sensor` from a ``conf/sensor`` mapping (num_beams, fov, range_min,
-    range_max, caster, noise)."""
-    caster = make_caster(str(cfg.get("caster", "exact")), grid, float(cfg["range_max"]))
+    range_max, caster, noise). ``caster`` reuses an existing caster (it must match the map and
+    ``range_max``); ``num_beams`` overrides the config's beam count."""
+    if caster is None:
+        caster = make_caster(str(cfg.get("caster", "exact")), grid, float(cfg["range_max"]))
     noise = dict(cfg.get("noise", {}) or {})
     sim = ScanSimulator(caster, range_min=float(cfg.get("range_min", 0.0)), **noise)
-    angles = beam_angles(int(cfg["num_beams"]), float(cfg.get("fov", math.pi)), dtype=dtype, device=device)
+    b = int(cfg["num_beams"] if num_beams is None else num_beams)
+    angles = canonical_angles(b, float(cfg.get("fov", math.pi)), dtype=dtype, device=device)
     return Sensor(angles, caster, sim, float(cfg.get("range_min", 0.0)), float(cfg["range_max"]))
 
 
+def canonical_angles(num_beams: int, fov: float = math.pi, dtype=torch.float32, device=None) -> torch.Tensor:
+    """:func:`gbptorch.scans.beam_angles` computed in float64 and rounded to 1e-9 rad before the
+    cast to ``dtype``: beams that coincide in two beam counts (31 beams are every 6th of 181)
+    get bit-identical angles, so shared casts and resumed runs reproduce exactly."""
+    a = beam_angles(int(num_beams), float(fov), dtype=torch.float64)
+    return (torch.round(a * 1e9) / 1e9).to(dtype=dtype, device=device)
+
+
+# ------------------------------------------------------------------------------ randomness
+def derive_seed(seed: int, *parts: Any) -> int:
+    """A 63-bit seed from ``seed`` and labels (stable across runs and Python versions), so each
+    unit of an experiment has its own stream whatever else ran before it."""
+    h = hashlib.sha256(repr((int(seed),) + tuple(str(p) for p in parts)).encode()).digest()
+    return int.from_bytes(h[:8], "little") & ((1 << 63) - 1)
+
+
+def make_generator(seed: int, *parts: Any, device="cpu") -> torch.Generator:
+    """A ``torch.Generator`` seeded with :func:`derive_seed` (CPU draws are moved by callers)."""
+    return torch.Generator(device="cpu").manual_seed(derive_seed(seed, *parts))
+
+
+def grid_key(grid: OccupancyGrid) -> str:
+    """A short hash of the map's cells, resolution and origin (the cache key of a map)."""
+    h = hashlib.sha256()
+    h.update(grid.states.detach().cpu().numpy().tobytes())
+    h.update(repr((tuple(grid.shape), float(grid.resolution), tuple(float(v) for v in grid.origin))).encode())
+    return h.hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------ models
+def model_configs(models: Any, default: Optional[Mapping[str, Any]] = None,
+                  library: Optional[Mapping[str, Mapping[str, Any]]] = None) -> dict[str, dict]:
+    """Resolve an experiment's ``models`` entry to ``{label: model_cfg}``.
+
+    ``models`` may be ``None`` (use ``default``, the ``model`` group's choice), a name, a
+    comma-separated string or a list of names (looked up in ``library``, the composed
+    ``model_library``) or a mapping ``{label: cfg}``."""
+    if models is None:
+        if default is None:
+            raise ValueError("no model: set experiment.models or the model group")
+        cfg = dict(default)
+        return {str(cfg.get("name", "model")): cfg}
+    if isinstance(models, Mapping):
+        return {str(k): dict(v) for k, v in models.items()}
+    names = [m.strip() for m in models.split(",")] if isinstance(models, str) else [str(m) for m in models]
+    library = library or {}
+    out = {}
+    for name in names:
+        if name not in library:
+            raise ValueError(f"unknown model {name!r}; the model library has {sorted(library)}")
+        out[name] = dict(library[name])
+    return out
+
+
+def _locate(target: str):
+    from hydra.utils import get_class, get_method
+
+    try:
+        return get_class(target)
+    except Exception:  # a factory function
+        return get_method(target)
+
+
+def build_model(model_cfg: Mapping[str, Any], grid: OccupancyGrid, sensor: Sensor,
+                generator: Optional[torch.Generator] = None, cache_dir: Optional[str] = None):
+    """Instantiate the measurement model of ``model_cfg`` for ``grid`` and ``sensor``.
+
+    Injects ``caster`` / ``grid`` by the constructor's parameter names, learns the beam model's
+    parameters when ``learn: true`` and fits (or loads the cached fit of) the GBP's
+    hyper-parameters when its ``fit.enabled`` is true. ``generator`` drives the learning data;
+    ``cache_dir`` overrides the config's ``cache_dir``. Returns the model in eval mode."""
+    cfg = dict(model_cfg)
+    target = cfg.pop("_target_")
+    special = {k: cfg.pop(k) for k in _MODEL_KEYS if k in cfg}
+    cls = _locate(target)
+    params = inspect.signature(cls).parameters
+    kwargs = dict(cfg)
+    if "caster" in params:
+        kwargs["caster"] = sensor.caster
+    if "grid" in params:
+        kwargs["grid"] = grid
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    name = special.get("name", target.rsplit(".", 1)[-1])
+    if special.get("learn"):
+        kwargs.update(_learn_beam(grid, sensor, gen, int(special.get("learn_poses", 50)),
+                                  int(special.get("learn_iters", 200))))
+    fit = dict(special.get("fit") or {})
+    if fit.pop("enabled", False):
+        kwargs.update(_fit_gbp_cached(grid, sensor, fit, kwargs, gen,
+                                      cache_dir if cache_dir is not None else special.get("cache_dir",
+                                                                                        "outputs/cache")))
+    model = cls(**kwargs)
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    model.label = name  # type: ignore[attr-defined]
+    return model
+
+
+def _learn_beam(grid, sensor: Sensor, gen, num_poses: int, iters: int) -> dict:
+    from gbptorch.models.beam import fit_beam_model
+
+    poses = grid.sample_free_poses(num_poses, generator=gen, clearance=0.2)
+    scan = sensor.simulator.simulate(poses, sensor.angles, generator=gen)
+    expected = sensor.caster.cast(poses, sensor.angles)
+    fit = fit_beam_model(scan.ranges.reshape(-1), expected.reshape(-1), sensor.range_max, iters=iters)
+    keys = ("z_hit", "z_short", "z_max", "z_rand", "sigma_hit", "lambda_short")
+    out = {k: float(fit[k]) for k in keys}
+    log.info("beam model learned from %d beams: %s", scan.ranges.numel(), out)
+    return out
+
+
+def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, cache_dir) -> dict:
+    """Fitted GBP hyper-parameters (a dict of constructor arguments), from the cache if there."""
+    from gbptorch.gp.fit_gbp import fit_gbp
+
+    sigma_x = [float(v) for v in model_kwargs.get("sigma_x", fit.get("sigma_x", (0.05, 0.05, 0.02)))]
+    fit.pop("sigma_x", None)
+    fit_seed = int(fit.pop("seed", 0))
+    key_src = json.dumps({"grid": grid_key(grid), "angles": [round(float(a), 9) for a in sensor.angles],
+                          "range_max": sensor.range_max, "caster": type(sensor.caster).__name__,
+                          "sigma_x": sigma_x, "fit": fit, "seed": fit_seed,
+                          "distance": model_kwargs.get("distance", "chordal")}, sort_keys=True)
+    key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
+    path = Path(cache_dir) / "gbp" / f"{key}.json" if cache_dir else None
+    if path is not None and path.exists():
+        hyper = json.loads(path.read_text())["hyperparameters"]
+        log.info("GBP hyper-parameters from cache %s", path)
+    else:
+        t0 = time.perf_counter()
+        g = torch.Generator().manual_seed(fit_seed)
+        fitted = fit_gbp(grid, sensor.caster, sensor.angles, sigma_x=sigma_x, generator=g,
+                         range_max=sensor.range_max, distance=model_kwargs.get("distance", "chordal"), **fit)
+        hyper = fitted.hyperparameters()
+        log.info("GBP fitted in %.1f s: %s", time.perf_counter() - t0, hyper)
+        if path is not None:
+            write_json({"key": json.loads(key_src), "hyperparameters": hyper,
+                        "fit_seconds": time.perf_counter() - t0}, path)
+    hyper = dict(hyper)
+    hyper.pop("sigma_x", None)
+    return hyper
+
+
+# ------------------------------------------------------------------------------ filters
+def build_motion(cfg: Optional[Mapping[str, Any]]):
+    """An :class:`~gbptorch.motion.OdometryMotionModel` from ``{alpha1..alpha4}``."""
+    from gbptorch.motion import OdometryMotionModel
+
+    cfg = dict(cfg or {})
+    return OdometryMotionModel(*(float(cfg.get(f"alpha{i}", 0.01)) for i in range(1, 5)))
+
+
+def build_filter(filter_cfg: Mapping[str, Any], model, grid: OccupancyGrid, generator: torch.Generator,
+                 num_particles: Optional[int] = None):
+    """The filter of ``filter_cfg`` (``conf/filter``): ``_target_`` plus its arguments, with
+    ``motion: {alpha1..alpha4}`` and (particle filter) ``num_particles`` overridable."""
+    cfg = dict(filter_cfg)
+    target = cfg.pop("_target_")
+    cfg.pop("name", None)
+    motion = build_motion(cfg.pop("motion", None))
+    cls = _locate(target)
+    params = inspect.signature(cls).parameters
+    if "num_particles" in params and num_particles is not None:
+        cfg["num_particles"] = int(num_particles)
+    for k in ("augmented",):
+        if cfg.get(k) is not None:
+            cfg[k] = tuple(cfg[k])
+    return cls(model=model, motion=motion, grid=grid, generator=generator, **cfg)
+
+
+def filter_estimate(filt) -> torch.Tensor:
+    """The filter's pose estimate ``(3,)`` (weighted mean, circular in theta)."""
+    return filt.estimate()[0]
+
+
+def filter_fraction_within(filt, pose: torch.Tensor, radius: float) -> float:
+    """Probability mass within ``radius`` m of ``pose`` (particle weights or histogram cells)."""
+    if hasattr(filt, "fraction_within"):
+        return float(filt.fraction_within(pose, radius))
+    cells = filt.cell_poses()
+    p = filt.probabilities().reshape(-1)
+    d = torch.linalg.vector_norm(cells[:, :2] - pose[:2].to(cells), dim=-1)
+    return float((p * (d <= radius).to(p.dtype)).sum())
+
+
+# ------------------------------------------------------------------------------ statistics
+def mean_ci(values: Sequence[float], level: float = 0.95) -> dict:
+    """Mean, standard deviation and a Student-t confidence interval of ``values``."""
+    from scipy import stats
+
+    x = np.asarray([float(v) for v in values], dtype=np.float64)
+    n = x.size
+    if n == 0:
+        return {"mean": float("nan"), "std": float("nan"), "n": 0, "ci_low": float("nan"), "ci_high": float("nan")}
+    mean = float(x.mean())
+    std = float(x.std(ddof=1)) if n > 1 else 0.0
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * std / math.sqrt(n)) if n > 1 else 0.0
+    return {"mean": mean, "std": std, "n": int(n), "ci_low": mean - half, "ci_high": mean + half}
+
+
+def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``)."""
+    from scipy import stats
+
+    if n == 0:
+        return 0.0, 1.0
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+# ------------------------------------------------------------------------------ output
 def to_jsonable(obj: Any) -> Any:
     """Tensors/arrays/numpy scalars -> lists and floats; non-finite floats -> strings (valid JSON)."""
     if isinstance(obj, torch.Tensor):
@@ -51,6 +304,8 @@ def to_jsonable(obj: Any) -> Any:
         return v if math.isfinite(v) else str(v)
     if isinstance(obj, (np.integer,)):
         return int(obj)
+    if isinstance(obj, (np.bool_,)):
+        return bool(obj)
     if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -67,3 +322,65 @@ def write_json(obj: Any, path) -> Path:
     tmp.write_text(json.dumps(to_jsonable(obj), indent=2))
     tmp.replace(path)
     return path
+
+
+def write_csv(rows: Iterable[Mapping[str, Any]], path) -> Path:
+    """Write dict rows as CSV atomically (columns: the union of keys, first-seen order)."""
+    rows = [dict(r) for r in rows]
+    cols: list[str] = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: to_jsonable(v) for k, v in r.items()})
+    tmp.replace(path)
+    return path
+
+
+class ResultsStore:
+    """An incrementally written ``results.json``: ``{"config": ..., "units": {key: result}}``.
+
+    Each finished unit (e.g. one model and beam count) is written at once (atomically); a rerun
+    in the same folder with the same ``config`` signature skips the units already there, so an
+    interrupted run loses at most the unit in progress. A folder whose stored signature differs
+    is not mixed: the old units are dropped (and a warning logged)."""
+
+    def __init__(self, path, signature: Mapping[str, Any], header: Optional[Mapping[str, Any]] = None) -> None:
+        self.path = Path(path)
+        self.signature = to_jsonable(dict(signature))
+        self.data: dict = {"signature": self.signature, **to_jsonable(dict(header or {})), "units": {}}
+        if self.path.exists():
+            try:
+                old = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                old = None
+            if old is not None and old.get("signature") == self.signature:
+                self.data["units"] = dict(old.get("units", {}))
+            elif old is not None:
+                log.warning("%s was written with other settings; starting afresh", self.path)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.data["units"]
+
+    def __getitem__(self, key: str):
+        return self.data["units"][key]
+
+    @property
+    def units(self) -> dict:
+        return self.data["units"]
+
+    def put(self, key: str, value: Any) -> None:
+        self.data["units"][key] = to_jsonable(value)
+        self.save()
+
+    def update(self, **fields: Any) -> None:
+        self.data.update(to_jsonable(fields))
+        self.save()
+
+    def save(self) -> None:
+        write_json(self.data, self.path)

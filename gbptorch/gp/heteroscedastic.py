@@ -211,7 +211,17 @@ class MostLikelyHeteroscedasticGP:
         noise_kernel: covariance of the log-noise process; default
             ``ScaleKernel(AngularRBFKernel())``.
         residual_variance: ``"target"`` (default, the paper's estimate) or ``"latent"``.
-        max_iter: maximal number of heteroscedastic iterations (steps 2-4).
+        debias: add ``-E log`` of the estimator's chi-square factor to ``z`` (0.160 nats for
+            ``"target"``, 1.964 for ``"latent"``). Off by default (the paper's estimate): without
+            it the iteration's fixed point (neglecting var f) lies at about 0.66 x the true noise
+            variance (``c = exp(E log(0.5 (chi2_1 + c)))``), though the marginal-likelihood stop
+            usually ends the loop before it gets there. With it the fits took about twice as many
+            iterations in our tests.
+        max_iter: maximal number of heteroscedastic iterations (steps 2-4). Starting from the
+            homoscedastic noise the log-noise error roughly halves per iteration (the
+            ``sigma_i^2`` term carries the previous noise), so a 100x noise contrast takes about
+            ten iterations. Iteration 1 is always kept as the first heteroscedastic candidate;
+            ``history[0]`` holds the homoscedastic GP's log marginal likelihood for comparison.
         tol: minimal improvement of the log marginal likelihood, in nats per training point, for
             an iteration to count as better; the loop stops at the first that is not.
         optimizer, max_steps, lr: marginal-likelihood optimiser (see :func:`fit_exact_gp`).

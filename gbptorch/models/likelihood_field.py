@@ -86,7 +86,7 @@ class LikelihoodFieldModel(MeasurementModel):
         interpolation: str = "bilinear",
         off_map: str = "max_dist",
         max_range: Optional[float] = None,
-        chunk_beams: int = 1 << 18,
+        chunk_beams: int = 1 << 16,
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)

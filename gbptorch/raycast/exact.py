@@ -25,9 +25,14 @@ from torch import Tensor
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast.base import RayCaster
 
-__all__ = ["ExactCaster", "clip_rays_to_box"]
+__all__ = ["ExactCaster", "clip_rays_to_box", "traverse_cells"]
 
 _BIG = 1e30
+
+
+def safe_direction(d: Tensor) -> Tensor:
+    """``d`` with zeros replaced by a signed ``1e-20`` (so ``1 / d`` is finite, keeps the sign)."""
+    return torch.copysign(torch.clamp(d.abs(), min=1e-20), d)
 
 
 def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: float, height: float
@@ -36,22 +41,15 @@ def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: floa
 
     Returns ``(t_enter, t_exit)`` (same units as ``p``, for a unit ``d``): ``t_enter >= 0`` is
     where the ray is first inside the box (0 for a start inside) and ``t_exit`` where it leaves;
-    ``t_exit <= t_enter`` means the ray misses the box.
+    ``t_exit <= t_enter`` means the ray misses the box. Branch-free (no ``torch.where``, which is
+    slow on CPU): an axis-parallel ray gets a huge finite slab interval.
     """
-    big = torch.full_like(px, _BIG)
-    inv_x = torch.where(dx != 0, 1.0 / torch.where(dx != 0, dx, torch.ones_like(dx)), big)
-    inv_y = torch.where(dy != 0, 1.0 / torch.where(dy != 0, dy, torch.ones_like(dy)), big)
-    ax, bx = (0.0 - px) * inv_x, (width - px) * inv_x
-    ay, by = (0.0 - py) * inv_y, (height - py) * inv_y
-    # rays parallel to an axis: inside the slab -> (-inf, inf), outside -> empty
-    inside_x = (px >= 0) & (px <= width)
-    inside_y = (py >= 0) & (py <= height)
-    lo_x = torch.where(dx != 0, torch.minimum(ax, bx), torch.where(inside_x, -big, big))
-    hi_x = torch.where(dx != 0, torch.maximum(ax, bx), torch.where(inside_x, big, -big))
-    lo_y = torch.where(dy != 0, torch.minimum(ay, by), torch.where(inside_y, -big, big))
-    hi_y = torch.where(dy != 0, torch.maximum(ay, by), torch.where(inside_y, big, -big))
-    t_enter = torch.maximum(torch.maximum(lo_x, lo_y), torch.zeros_like(px))
-    t_exit = torch.minimum(hi_x, hi_y)
+    ivx = 1.0 / safe_direction(dx)
+    ivy = 1.0 / safe_direction(dy)
+    ax, bx = (0.0 - px) * ivx, (width - px) * ivx
+    ay, by = (0.0 - py) * ivy, (height - py) * ivy
+    t_enter = torch.maximum(torch.minimum(ax, bx), torch.minimum(ay, by)).clamp_(min=0.0)
+    t_exit = torch.minimum(torch.maximum(ax, bx), torch.maximum(ay, by))
     return t_enter, t_exit
 
 
@@ -159,3 +157,68 @@ class ExactCaster(RayCaster):
                 st = st[:, keep]
                 idx = idx[keep]
         return torch.clamp(out, max=self.max_range).reshape(shape)
+
+
+def traverse_cells(x: Tensor, y: Tensor, theta: Tensor, t_max: Tensor, shape: tuple[int, int],
+                   resolution: float):
+    """Every cell each ray visits, step by step: the Amanatides–Woo traversal of
+    :class:`ExactCaster` without the obstacle test (for free-space carving in mapping).
+
+    Args:
+        x, y, theta: ``(N,)`` grid-frame rays (metres, radians), as :meth:`ExactCaster.cast_rays`.
+        t_max: ``(N,)`` length (m) of each ray: a cell is visited when the ray enters it at a
+            distance ``<= t_max``.
+        shape: ``(H, W)`` of the grid; rays are clipped to it (a ray starting off the map is
+            first advanced to where it enters it, one that never does yields nothing).
+        resolution: cell side (m).
+
+    Yields, once per boundary crossing (the first yield holds the start cells), a tuple
+    ``(ray, row, col, t_in, t_out)`` over the rays still active: ``ray`` long indices into the
+    inputs, ``row, col`` long cells inside the grid, ``t_in``/``t_out`` the distances (m, in the
+    rays' dtype) from the ray's start to where it enters and leaves the cell (``t_out`` is not
+    clipped to ``t_max``). A ray stops after the cell it leaves the map from or the cell that
+    holds ``t_max``. Ties at cell corners take the x crossing first, as :class:`ExactCaster`.
+    """
+    dt = x.dtype
+    h, w = int(shape[0]), int(shape[1])
+    px, py = x.reshape(-1) / resolution, y.reshape(-1) / resolution
+    theta = theta.reshape(-1).to(dt)
+    dx, dy = torch.cos(theta), torch.sin(theta)
+    t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
+    t_lim = torch.minimum(t_exit, t_max.reshape(-1).to(dt) / resolution)
+    sx0, sy0 = px + t_enter * dx, py + t_enter * dy
+    ix = torch.clamp(torch.floor(sx0), 0, w - 1)
+    iy = torch.clamp(torch.floor(sy0), 0, h - 1)
+    fx = torch.clamp(sx0 - ix, 0.0, 1.0)
+    fy = torch.clamp(sy0 - iy, 0.0, 1.0)
+    adx, ady = dx.abs(), dy.abs()
+    nzx, nzy = adx > 0, ady > 0
+    tdx = torch.where(nzx, 1.0 / torch.where(nzx, adx, torch.ones_like(adx)), torch.zeros_like(adx))
+    tdy = torch.where(nzy, 1.0 / torch.where(nzy, ady, torch.ones_like(ady)), torch.zeros_like(ady))
+    # distance (cells, from the map entry point) to the first x / y boundary
+    tmx0 = torch.where(nzx, torch.where(dx > 0, 1.0 - fx, fx) * tdx, torch.full_like(fx, math.inf))
+    tmy0 = torch.where(nzy, torch.where(dy > 0, 1.0 - fy, fy) * tdy, torch.full_like(fy, math.inf))
+    stx, sty = torch.sign(dx), torch.sign(dy)
+    idx = torch.nonzero(t_enter <= t_lim).squeeze(1)
+    # state rows: ix, iy, kx, ky, tmx0, tmy0, tdx, tdy, stx, sty, t_enter, t_lim, t_in (from t_enter)
+    st = torch.stack([ix, iy, torch.zeros_like(ix), torch.zeros_like(iy), tmx0, tmy0, tdx, tdy,
+                      stx, sty, t_enter, t_lim, torch.zeros_like(ix)])[:, idx]
+    while idx.numel() > 0:
+        ix, iy, kx, ky, tmx0, tmy0, tdx, tdy, stx, sty, t0, tl, tin = st.unbind(0)
+        tmx = tmx0 + kx * tdx
+        tmy = tmy0 + ky * tdy
+        xs = tmx <= tmy
+        t_next = torch.where(xs, tmx, tmy)
+        yield (idx, iy.long(), ix.long(), (t0 + tin) * resolution,
+               torch.minimum(t0 + t_next, t_exit[idx]) * resolution)
+        xsf = xs.to(dt)
+        ysf = 1.0 - xsf
+        ix.add_(stx * xsf)
+        kx.add_(xsf)
+        iy.add_(sty * ysf)
+        ky.add_(ysf)
+        tin.copy_(t_next)
+        keep = torch.nonzero((t0 + t_next <= tl) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)).squeeze(1)
+        if keep.numel() < idx.numel():
+            st = st[:, keep]
+            idx = idx[keep]

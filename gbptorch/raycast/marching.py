@@ -32,7 +32,7 @@ from torch import Tensor
 
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast.base import RayCaster
-from gbptorch.raycast.exact import _BIG, clip_rays_to_box
+from gbptorch.raycast.exact import clip_rays_to_box, safe_direction
 
 __all__ = ["MarchingCaster", "safe_step_table"]
 
@@ -74,9 +74,10 @@ class MarchingCaster(RayCaster):
     """
 
     def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
-                 chunk_size: int = 1 << 16) -> None:
+                 chunk_size: int = 1 << 16, compact_every: int = 4) -> None:
         super().__init__(grid, max_range, unknown_is_occupied)
         self.chunk_size = int(chunk_size)
+        self.compact_every = max(1, int(compact_every))
         h, w = grid.shape
         obstacles = self.obstacle_mask().cpu().numpy()
         if obstacles.any():
@@ -98,7 +99,8 @@ class MarchingCaster(RayCaster):
         padded[1:-1, 1:-1] = g
         self._field_cpu = torch.from_numpy(padded.reshape(-1))
         self._fields: dict[torch.device, Tensor] = {}
-        # flat indices are carried in the state as exact integers in float
+        # flat indices are carried in the state as exact integers in float (float64 state for
+        # maps of more than 2^24 cells)
         self._state_dtype = torch.float32 if padded.size < (1 << 24) else torch.float64
 
     @property
@@ -116,80 +118,92 @@ class MarchingCaster(RayCaster):
         """Ranges (m) ``(N,)`` for grid-frame rays ``x, y, theta (N,)``."""
         shape = x.shape
         x, y, theta = (v.reshape(-1).to(torch.float32) for v in (x, y, theta))
-        n = x.numel()
-        out = torch.empty(n, dtype=torch.float32, device=x.device)
-        step = max(1, self.chunk_size)
-        for s in range(0, n, step):
-            out[s:s + step] = self._cast_chunk(x[s:s + step], y[s:s + step], theta[s:s + step])
-        return out.reshape(shape)
+        return self._march(x, y, theta).reshape(shape)
 
-    def _cast_chunk(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
-        device = x.device
+    def _initial_state(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
+        """``(17, N)`` state of fresh rays (rows documented in :meth:`_march`); branch-free."""
         h, w = self.grid.shape
         res = self.grid.resolution
-        wp = w + 2
-        field = self._field_on(device)
-        last = field.numel() - 1
-        max_cells = self.max_range / res
-        out = torch.full_like(x, self.max_range)
-
         px, py = x / res, y / res
         dx, dy = torch.cos(theta), torch.sin(theta)
         t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
-        t_lim = torch.clamp(t_exit, max=max_cells) - t_enter
-        sx0, sy0 = px + t_enter * dx, py + t_enter * dy
-        ix = torch.clamp(torch.floor(sx0), 0, w - 1)
-        iy = torch.clamp(torch.floor(sy0), 0, h - 1)
-        fx = torch.clamp(sx0 - ix, 0.0, 1.0)
-        fy = torch.clamp(sy0 - iy, 0.0, 1.0)
-        big = torch.full_like(dx, _BIG)
-        # boundary offsets and inverse directions: t_x = (cx + ox) * ivx is the distance to the
-        # next x boundary of local cell cx (dx == 0: +BIG, never chosen)
-        pos_x, pos_y = dx >= 0, dy >= 0
-        ox = torch.where(pos_x, 1.0 - fx, -fx)
-        oy = torch.where(pos_y, 1.0 - fy, -fy)
-        ivx = torch.where(dx != 0, 1.0 / torch.where(dx != 0, dx, torch.ones_like(dx)), big)
-        ivy = torch.where(dy != 0, 1.0 / torch.where(dy != 0, dy, torch.ones_like(dy)), big)
-        stx = torch.where(pos_x, 1.0, -1.0).to(x)
-        sty = torch.where(pos_y, 1.0, -1.0).to(x)
+        t_lim = torch.clamp(t_exit, max=self.max_range / res) - t_enter
+        sx0, sy0 = torch.addcmul(px, t_enter, dx), torch.addcmul(py, t_enter, dy)
+        ix = torch.floor(sx0).clamp_(0, w - 1)
+        iy = torch.floor(sy0).clamp_(0, h - 1)
+        fx = (sx0 - ix).clamp_(0.0, 1.0)
+        fy = (sy0 - iy).clamp_(0.0, 1.0)
+        sdx, sdy = safe_direction(dx), safe_direction(dy)
+        stx, sty = torch.sign(sdx), torch.sign(sdy)
+        # t_x = (cx + ox) * ivx: distance to the next x boundary of the local cell cx
+        ox = 0.5 * stx + 0.5 - fx
+        oy = 0.5 * sty + 0.5 - fy
         sd = self._state_dtype
-        base = ((iy + 1) * wp + (ix + 1)).to(sd)
-        g0 = field[base.long()]
-        enters = t_enter < torch.clamp(t_exit, max=max_cells)
-        hit0 = enters & (g0 < 0)
-        out = torch.where(hit0, t_enter * res, out)
-        active = torch.nonzero(enters & ~hit0).squeeze(1)
+        base = (iy.to(sd) + 1) * (w + 2) + (ix.to(sd) + 1)
+        g0 = torch.index_select(self._field_on(x.device), 0, base.to(torch.int64))
         zeros = torch.zeros_like(x)
-        # state rows: 0 fx, 1 fy, 2 dx, 3 dy, 4 ox, 5 oy, 6 ivx, 7 ivy, 8 stx, 9 sty, 10 t_lim,
-        # 11 t_enter, 12 t, 13 cx, 14 cy, 15 g  (cx, cy: cell relative to the start cell)
-        st = torch.stack([fx, fy, dx, dy, ox, oy, ivx, ivy, stx, sty, t_lim, t_enter,
-                          zeros, zeros, zeros, g0])[:, active]
-        flat_base = base[active]
-        idx = active
+        rows = [fx, fy, dx, dy, ox, oy, 1.0 / sdx, 1.0 / sdy, stx, sty, t_lim, t_enter, base,
+                zeros, zeros, zeros, g0]
+        return torch.stack([r.to(sd) for r in rows])
+
+    def _march(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
+        n = x.numel()
+        device = x.device
+        out = torch.full((n,), self.max_range, dtype=torch.float32, device=device)
+        if n == 0:
+            return out
+        res = self.grid.resolution
+        max_range = self.max_range
+        wp = torch.tensor(float(self.grid.shape[1] + 2), dtype=self._state_dtype, device=device)
+        field = self._field_on(device)
+        last = field.numel() - 1
+        big = 1e30
+        # A pool of up to ``chunk_size`` rays marches together; every ``compact_every`` steps the
+        # finished rays write their ranges and leave, and fresh rays refill the pool, so the
+        # working set stays cache-sized and the long tail of grazing rays is paid for once.
+        # State rows: 0 fx, 1 fy (start offset in the start cell), 2 dx, 3 dy, 4 ox, 5 oy,
+        # 6 ivx, 7 ivy, 8 stx, 9 sty, 10 t_lim (cells after the start), 11 t_enter, 12 base (flat
+        # index of the start cell in the padded field), 13 t, 14 cx, 15 cy (cell relative to the
+        # start cell), 16 g (safe step of that cell: -1 obstacle, 0 exact crossing, >= 1 sphere)
+        pool_size = max(1024, self.chunk_size)
+        taken = min(n, pool_size)
+        st = self._initial_state(x[:taken], y[:taken], theta[:taken])
+        idx = torch.arange(taken, device=device)
+        every = self.compact_every
         while idx.numel() > 0:
-            (fx, fy, dx, dy, ox, oy, ivx, ivy, stx, sty, tl, t0, t, cx, cy, g) = st.unbind(0)
-            dda = g <= 0
-            tx = (cx + ox) * ivx
-            ty = (cy + oy) * ivy
-            xs = tx <= ty
-            t_d = torch.maximum(torch.where(xs, tx, ty), t)
-            t_new = torch.where(dda, t_d, t + g)
-            # cells: exact neighbour after a boundary crossing, floor of the position otherwise
-            cx_new = torch.where(dda, cx + torch.where(xs, stx, 0.0), torch.floor(torch.addcmul(fx, t_new, dx)))
-            cy_new = torch.where(dda, cy + torch.where(xs, 0.0, sty), torch.floor(torch.addcmul(fy, t_new, dy)))
-            t.copy_(t_new)
-            cx.copy_(cx_new)
-            cy.copy_(cy_new)
-            flat = torch.addcmul(flat_base + cx_new.to(sd), cy_new.to(sd), torch.tensor(float(wp), dtype=sd))
-            g_new = field[flat.long().clamp_(0, last)]
-            g.copy_(g_new)
-            past = t_new >= tl
-            done = past | (g_new < 0)
-            if bool(done.any()):
-                hit = done & ~past
-                out[idx[hit]] = (t0[hit] + t_new[hit]) * res
-                keep = torch.nonzero(~done).squeeze(1)
-                st = st[:, keep]
-                idx = idx[keep]
-                flat_base = flat_base[keep]
-        return torch.clamp(out, max=self.max_range)
+            (fx, fy, dx, dy, ox, oy, ivx, ivy, stx, sty, tl, t0, base, t, cx, cy, g) = st.unbind(0)
+            for _ in range(every):
+                # branch-free step (torch.where and bool ops are slow on CPU): finished rays
+                # (g = -1) stand still, rays beyond t_lim keep going and are dropped below
+                sph = g.clamp(0.0, 1.0)                      # 1: sphere step of g cells
+                dda = 1.0 - g.abs().clamp_(max=1.0)          # 1: exact boundary crossing
+                tx = (cx + ox).mul_(ivx)
+                ty = (cy + oy).mul_(ivy)
+                xs = (ty - tx).mul_(big).add_(1.0).clamp_(0.0, 1.0)   # x boundary first (ties: x)
+                dtd = torch.minimum(tx, ty).sub_(t).clamp_(min=0.0)
+                t.addcmul_(sph, g).addcmul_(dda, dtd)
+                ddx = dda.mul(xs)
+                dda.sub_(ddx)                                # now: y crossing
+                csx = torch.addcmul(fx, t, dx).floor_().sub_(cx)
+                csy = torch.addcmul(fy, t, dy).floor_().sub_(cy)
+                cx.addcmul_(sph, csx).addcmul_(ddx, stx)
+                cy.addcmul_(sph, csy).addcmul_(dda, sty)
+                flat = torch.addcmul(base + cx, cy, wp).clamp_(0, last)
+                torch.index_select(field, 0, flat.to(torch.int64), out=g)
+            # hit: in an obstacle cell before t_lim; alive: neither hit nor past t_lim
+            before = (tl - t).mul_(big).clamp_(0.0, 1.0)
+            hit = g.neg().clamp_(0.0, 1.0).mul_(before)
+            r = ((t0 + t).mul_(res).clamp_(max=max_range).sub_(max_range)).mul_(hit).add_(max_range)
+            out.index_copy_(0, idx, r.to(torch.float32))
+            alive = (g + 1.0).clamp_(0.0, 1.0).mul_(before)
+            keep = torch.nonzero(alive > 0).squeeze(1)
+            if keep.numel() < idx.numel() or taken < n:
+                st = torch.index_select(st, 1, keep)
+                idx = torch.index_select(idx, 0, keep)
+                if taken < n and st.shape[1] < pool_size * 3 // 4:
+                    m = min(n - taken, pool_size - st.shape[1])
+                    fresh = self._initial_state(x[taken:taken + m], y[taken:taken + m], theta[taken:taken + m])
+                    st = torch.cat([st, fresh], dim=1)
+                    idx = torch.cat([idx, torch.arange(taken, taken + m, device=device)])
+                    taken += m
+        return out

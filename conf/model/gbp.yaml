@@ -1,0 +1,21 @@
+# Gaussian beam process (Plagemann et al., RSS 2007). The caster comes from the sensor; the global
+# hyper-parameters are fitted by gbptorch.gp.fit_gbp.fit_gbp once per map + sensor + fit settings
+# and cached as JSON under cache_dir (a sweep fits each map's model once). fit.enabled=false uses
+# the class defaults (round values fitted on office() with 31 beams).
+name: gbp
+_target_: gbptorch.models.gbp.GBPModel
+samples: 16                  # S casts per particle in log_likelihood
+sigma_x: [0.05, 0.05, 0.02]  # pose-sample std (m, m, rad): the model's smoothness
+distance: chordal
+dtype: float64
+seed: 0
+cache_dir: outputs/cache
+fit:
+  enabled: true
+  num_poses: 20
+  samples: 16
+  iterations: 4
+  max_iter: 60
+  noise_targets: mlhgp
+  clearance: 0.3
+  seed: 0

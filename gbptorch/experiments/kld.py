@@ -1,0 +1,352 @@
+r"""``experiment=kld``: KL-divergence of the pose posterior on a 3-D cell grid (paper Fig. 6).
+
+Setting:
+    A grid of cells ``X_i`` (``cell_size`` m x ``cell_size`` m x ``360 / heading_bins`` deg) over
+    ``bounds = [xmin, xmax, ymin, ymax]`` of the map (``null``: the whole map). A cell belongs to
+    the state space when at least ``min_free_fraction`` of it is free (estimated from
+    ``oversample * samples`` uniform candidate poses). ``X_i`` is the *free* part of the cell:
+    its ``samples`` poses are uniform candidates that landed in free space (a robot cannot
+    stand inside a table).
+
+    For each true cell ``j`` (``num_true_cells`` of them, a seeded subset; ``null``: all) ``m =
+    test_scans`` poses are drawn uniformly in the free part of ``X_j`` and their scans simulated
+    with the sensor's noise (``conf/sensor``). For every model and cell::
+
+        L_i = sum_m log p(z_m | X_i),        q_i = exp(L_i) / sum_k exp(L_k)
+
+    with ``log p(z | X_i)`` the region log-likelihood: ``log (1/S) sum_s p(z | x_s)`` for point
+    models (exactly :meth:`MeasurementModel.region_log_likelihood` on the cell's poses) and the
+    GBP built from the ``S`` casts of the cell (:meth:`GBPModel.local_posterior`). The ground
+    truth is binary with a tiny value ``epsilon`` added to every other cell and normalised,
+    ``p_j = 1 / (1 + (C - 1) eps)``, ``p_i = eps / (1 + (C - 1) eps)``, and the reported number is
+    ``KL(p || q) = sum_i p_i log(p_i / q_i)``, averaged over the true cells (mean, std and a 95 %
+    Student-t interval). For the uniform model ``q_i = 1/C`` and ``KL = log C - H(p)``
+    (``results["uniform_kld_exact"]``). ``neg_log_q_true = -log q_j`` (the ``eps -> 0`` limit)
+    is reported next to it: the tiny value matters only for models that put almost no mass
+    anywhere but far from the truth.
+
+Speed: the cells' sample poses, and so their ray casts, do not depend on the test scan: they
+are drawn once (common random numbers for every model, scan and beam count), cast once at the
+union of all beam angles (``canonical_angles``: 31 and 61 beams are subsets of 181), and kept in
+``casts.pt`` in the run folder. The beam model scores the cached casts, the GBP factorises each
+cell's predictive covariance once and then needs one triangular solve per scan.
+
+Incremental: ``results.json`` is rewritten after each (model, beam count) unit; rerunning with
+the same ``hydra.run.dir`` and settings skips the units already there (adding beam counts or
+models to the lists computes only the new units).
+
+Command lines (timings on 2 busy CPU cores; expect about half on an idle laptop)::
+
+    # default: office, x in [0, 10], y in [0, 8] (two rooms + corridor), 0.5 m x 0.5 m x 45 deg,
+    # 20 true cells x 5 scans, 31/61/181 beams, uniform/beam/likelihood_field/gbp: ~5-10 min
+    python train_eval.py experiment=kld
+    # the cluttered lab (10 m x 8 m, the whole map)
+    python train_eval.py experiment=kld map=cluttered
+    # resume / extend an interrupted run in the same folder
+    python train_eval.py experiment=kld hydra.run.dir=outputs/kld/office 'experiment.num_beams=[31,61,181]'
+    # a Hydra sweep, one job per model and sensor (beam count from the sensor)
+    python train_eval.py -m experiment=kld experiment.models=null experiment.num_beams=null \
+        model=beam,likelihood_field,gbp sensor=laser_31,laser_61,laser_181
+
+Outputs: ``results.json`` (settings, cells, one unit per model/beam count with the KL-D per true
+cell), ``kld.csv`` (one row per unit) and ``kld.png`` (KL-D vs beams per model, 95 % CI).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import matplotlib.pyplot as plt
+import torch
+
+from gbptorch.experiments.common import (
+    ResultsStore, build_model, build_sensor, canonical_angles, make_generator, mean_ci, model_configs, write_csv,
+)
+from gbptorch.geometry import wrap_angle
+from gbptorch.maps.grid import CellState, OccupancyGrid
+from gbptorch.models.base import scan_beams
+from gbptorch.models.beam import BeamModel, beam_log_density
+from gbptorch.models.uniform import UniformModel
+from gbptorch.plotting import plot_curves, save_figure
+from gbptorch.scans import LaserScan
+
+__all__ = ["run", "CellGrid", "make_cells", "region_scores", "kl_binary", "uniform_kld"]
+
+log = logging.getLogger("gbptorch")
+
+
+# ------------------------------------------------------------------------------ cells
+class CellGrid:
+    """The kept cells: ``centres (C, 3)``, ``extent (3,)`` and ``sample_poses (C, S, 3)``."""
+
+    def __init__(self, centres, extent, sample_poses, free_fraction, shape):
+        self.centres, self.extent, self.sample_poses = centres, extent, sample_poses
+        self.free_fraction, self.shape = free_fraction, shape
+
+    @property
+    def num_cells(self) -> int:
+        return int(self.centres.shape[0])
+
+
+def _free_mask(grid: OccupancyGrid, xy: torch.Tensor, clearance: float) -> torch.Tensor:
+    ok = grid.state_at(xy, off_map=CellState.UNKNOWN) == CellState.FREE
+    if clearance > 0:
+        row, col = grid.world_to_cell(xy)
+        inb = grid.in_bounds(row, col)
+        d = grid.distance_field[row.clamp(0, grid.shape[0] - 1), col.clamp(0, grid.shape[1] - 1)]
+        ok = ok & inb & (d > clearance)
+    return ok
+
+
+def _uniform_in_cells(centres: torch.Tensor, extent: torch.Tensor, n: int, gen) -> torch.Tensor:
+    u = torch.rand(centres.shape[0], n, 3, generator=gen, dtype=torch.float64) - 0.5
+    out = centres.to(torch.float64)[:, None, :] + u * extent.to(torch.float64)
+    return torch.cat([out[..., :2], wrap_angle(out[..., 2:])], -1)
+
+
+def _pick_free(cand: torch.Tensor, free: torch.Tensor, n: int) -> torch.Tensor:
+    """The first ``n`` free candidates of each row (cycling if fewer): ``(C, K, 3) -> (C, n, 3)``."""
+    out = torch.empty(cand.shape[0], n, 3, dtype=cand.dtype)
+    for c in range(cand.shape[0]):
+        idx = torch.nonzero(free[c]).squeeze(1)
+        if idx.numel() == 0:
+            idx = torch.arange(cand.shape[1])
+        out[c] = cand[c, idx[torch.arange(n) % idx.numel()]]
+    return out
+
+
+def make_cells(grid: OccupancyGrid, bounds: Optional[Sequence[float]], cell_size: float, heading_bins: int,
+               samples: int, generator: torch.Generator, oversample: int = 4, min_free_fraction: float = 0.25,
+               clearance: float = 0.0) -> CellGrid:
+    """The state-space cells of ``bounds`` and ``samples`` free poses in each (module docstring)."""
+    xmin, xmax, ymin, ymax = grid.world_bounds() if bounds is None else [float(v) for v in bounds]
+    nx = max(1, int(math.floor((xmax - xmin) / cell_size + 1e-9)))
+    ny = max(1, int(math.floor((ymax - ymin) / cell_size + 1e-9)))
+    dth = 2 * math.pi / heading_bins
+    xs = xmin + (torch.arange(nx, dtype=torch.float64) + 0.5) * cell_size
+    ys = ymin + (torch.arange(ny, dtype=torch.float64) + 0.5) * cell_size
+    ths = -math.pi + (torch.arange(heading_bins, dtype=torch.float64) + 0.5) * dth
+    t, y, x = torch.meshgrid(ths, ys, xs, indexing="ij")
+    centres = torch.stack([x, y, t], -1).reshape(-1, 3)
+    extent = torch.tensor([cell_size, cell_size, dth], dtype=torch.float64)
+    cand = _uniform_in_cells(centres, extent, max(samples * oversample, 8), generator)
+    free = _free_mask(grid, cand[..., :2].reshape(-1, 2).float(), clearance).reshape(cand.shape[:2]).cpu()
+    frac = free.double().mean(1)
+    keep = frac >= min_free_fraction
+    if not bool(keep.any()):
+        raise ValueError(f"kld: no cell of {bounds} has a free fraction >= {min_free_fraction}")
+    poses = _pick_free(cand[keep], free[keep], samples)
+    return CellGrid(centres[keep].float(), extent.float(), poses.float(), frac[keep], (heading_bins, ny, nx))
+
+
+def cast_cells(caster, poses: torch.Tensor, angles: torch.Tensor, range_max: float, chunk: int = 16384) -> torch.Tensor:
+    """Ray casts ``(C, S, B)`` of the cells' poses ``(C, S, 3)``, clamped to ``range_max``."""
+    c, s, _ = poses.shape
+    flat = poses.reshape(-1, 3)
+    out = [caster.cast(flat[i:i + chunk], angles) for i in range(0, flat.shape[0], chunk)]
+    return torch.cat(out).reshape(c, s, -1).clamp(max=range_max)
+
+
+# ------------------------------------------------------------------------------ scoring
+def _is_gbp(model) -> bool:
+    return hasattr(model, "local_posterior") and hasattr(model, "log_likelihood_from_casts")
+
+
+def region_scores(model, scans: LaserScan, cells: CellGrid, casts: Optional[torch.Tensor] = None,
+                  chunk: int = 16) -> torch.Tensor:
+    """``log p(z_t | X_c)`` ``(T, C)`` for the scans ``ranges (T, B)`` and every cell.
+
+    ``casts (C, S, B)``: the cells' ray casts at ``scans.angles`` (used by the beam model and the
+    GBP; other models evaluate their point likelihood at the cells' poses)."""
+    t_n = scans.ranges.shape[0]
+    c, s, _ = cells.sample_poses.shape
+    out = torch.empty(t_n, c, dtype=torch.float64)
+    if isinstance(model, UniformModel):
+        for t in range(t_n):
+            out[t] = model.log_likelihood(scans[t], cells.centres).double()
+        return out
+    if isinstance(model, BeamModel) and casts is not None:
+        z_star = casts.float()
+        for t in range(t_n):
+            ranges, valid, is_max = scan_beams(scans[t], z_star)
+            z_max = scans.range_max if model.max_range is None else model.max_range
+            lp = beam_log_density(ranges.clamp(max=z_max), z_star, is_max | (ranges >= z_max), z_max,
+                                  model.log_weights.float(), model.sigma_hit.float(), model.lambda_short.float(),
+                                  model.max_bin)
+            ll = torch.where(valid, lp, torch.zeros_like(lp)).sum(-1)  # (C, S)
+            out[t] = (torch.logsumexp(ll.double(), 1) - math.log(s))
+        return out
+    if _is_gbp(model) and casts is not None:
+        return _gbp_scores(model, scans, casts, chunk)
+    flat = cells.sample_poses.reshape(-1, 3)
+    for t in range(t_n):
+        ll = model.log_likelihood(scans[t], flat).double().reshape(c, s)
+        out[t] = torch.logsumexp(ll, 1) - math.log(s)
+    return out
+
+
+def _gbp_scores(model, scans: LaserScan, casts: torch.Tensor, chunk: int) -> torch.Tensor:
+    """GBP region scores: one Cholesky per cell for the scans with all beams valid, the model's
+    masked path for the others."""
+    from gbptorch.gp.batched import cholesky_jitter
+
+    ranges = casts.to(model.dtype)
+    c, _, b = ranges.shape
+    t_n = scans.ranges.shape[0]
+    out = torch.empty(t_n, c, dtype=torch.float64)
+    full = scans.valid.all(-1)
+    if bool(full.any()):
+        mu, cov = model.local_posterior(ranges, scans.angles)
+        chol = cholesky_jitter(cov, name=type(model).__name__)
+        logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (C,)
+        obs = scans.clean_ranges.to(model.dtype)
+        idx = torch.nonzero(full).squeeze(1)
+        for i in range(0, idx.numel(), chunk):
+            sel = idx[i:i + chunk]
+            r = obs[sel].T[None] - mu[..., None]  # (C, B, t)
+            y = torch.linalg.solve_triangular(chol, r, upper=False)
+            ll = -0.5 * ((y * y).sum(1) + logdet[:, None] + b * math.log(2 * math.pi))  # (C, t)
+            out[sel] = ll.T.double()
+    for t in torch.nonzero(~full).squeeze(1).tolist():
+        out[t] = model.log_likelihood_from_casts(scans[t], ranges).double()
+    return out
+
+
+def kl_binary(log_lik: torch.Tensor, true_index: int, epsilon: float) -> tuple[float, float]:
+    """``(KL(p || q), -log q_true)`` for the cell log-likelihoods ``(C,)`` (module docstring)."""
+    lq = log_lik.double() - torch.logsumexp(log_lik.double(), 0)
+    c = lq.numel()
+    z = 1.0 + (c - 1) * epsilon
+    p = torch.full((c,), epsilon / z, dtype=torch.float64)
+    p[true_index] = 1.0 / z
+    lp = torch.log(p) if epsilon > 0 else torch.where(p > 0, torch.log(p), torch.zeros_like(p))
+    terms = torch.where(p > 0, p * (lp - lq), torch.zeros_like(p))
+    return float(terms.sum()), float(-lq[true_index])
+
+
+def uniform_kld(num_cells: int, epsilon: float) -> float:
+    """``KL(p || uniform) = log C - H(p)`` in closed form."""
+    c = num_cells
+    z = 1.0 + (c - 1) * epsilon
+    h = math.log(z) - ((c - 1) * epsilon * math.log(epsilon) / z if epsilon > 0 else 0.0)
+    return math.log(c) - h
+
+
+# ------------------------------------------------------------------------------ the experiment
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
+        models: Any = None, model: Optional[Mapping[str, Any]] = None,
+        model_library: Optional[Mapping[str, Any]] = None, num_beams: Any = None,
+        bounds: Optional[Sequence[float]] = None, cell_size: float = 0.5, heading_bins: int = 8,
+        samples: int = 16, oversample: int = 4, min_free_fraction: float = 0.25, clearance: float = 0.0,
+        num_true_cells: Optional[int] = 20, test_scans: int = 5, epsilon: float = 1e-10,
+        cache_dir: Optional[str] = None, cache_casts: bool = True, **_: Any) -> dict:
+    """Run the KL-D study (module docstring); returns the results dict (also on disk)."""
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    grid = grid.to(device)
+    mcfgs = model_configs(models, model, model_library)
+    beams = [int(sensor["num_beams"])] if num_beams is None else (
+        [int(num_beams)] if isinstance(num_beams, (int, float, str)) else [int(b) for b in num_beams])
+    settings = dict(map=grid.name, sensor={k: v for k, v in sensor.items() if k != "num_beams"}, seed=seed,
+                    bounds=None if bounds is None else [float(v) for v in bounds], cell_size=cell_size,
+                    heading_bins=heading_bins, samples=samples, oversample=oversample,
+                    min_free_fraction=min_free_fraction, clearance=clearance, num_true_cells=num_true_cells,
+                    test_scans=test_scans, epsilon=epsilon)
+    t0 = time.perf_counter()
+    cells = make_cells(grid, bounds, cell_size, heading_bins, samples, make_generator(seed, "kld", "cells"),
+                       oversample, min_free_fraction, clearance)
+    c = cells.num_cells
+    g_true = make_generator(seed, "kld", "true")
+    order = torch.randperm(c, generator=g_true)
+    true_idx = order if num_true_cells is None else order[:min(int(num_true_cells), c)]
+    true_idx = true_idx.sort().values
+    cand = _uniform_in_cells(cells.centres[true_idx], cells.extent, 8 * test_scans, g_true)
+    free = _free_mask(grid, cand[..., :2].reshape(-1, 2).float(), clearance).reshape(cand.shape[:2]).cpu()
+    test_poses = _pick_free(cand, free, test_scans).float()  # (J, m, 3)
+    store = ResultsStore(out / "results.json", settings, header=dict(
+        experiment="kld", map=grid.name, num_cells=c, cells_shape=list(cells.shape),
+        uniform_kld_exact=uniform_kld(c, epsilon), log_num_cells=math.log(c),
+        true_cells=true_idx.tolist(), true_cell_centres=cells.centres[true_idx],
+        models=list(mcfgs), num_beams=beams))
+    log.info("kld: %d cells (%s), %d true cells x %d scans", c, cells.shape, true_idx.numel(), test_scans)
+    todo = [(name, b) for b in beams for name in mcfgs if f"{name}/{b}" not in store]
+    if todo:
+        base = build_sensor(grid, sensor, device=device)
+        union_b = sorted({b for _, b in todo})
+        all_angles = torch.unique(torch.cat([canonical_angles(b, float(sensor.get("fov", math.pi)))
+                                             for b in union_b]))
+        casts_all = _load_or_cast(out, cache_casts, base, cells, all_angles, settings)
+        for b in union_b:
+            s = build_sensor(grid, sensor, device=device, caster=base.caster, num_beams=b)
+            cols = torch.searchsorted(all_angles, s.angles)
+            casts = casts_all[..., cols]
+            scans = s.simulator.simulate(test_poses.reshape(-1, 3), s.angles,
+                                         generator=make_generator(seed, "kld", "scans", b))
+            for name, mcfg in mcfgs.items():
+                key = f"{name}/{b}"
+                if key in store:
+                    continue
+                tu = time.perf_counter()
+                m = build_model(mcfg, grid, s, make_generator(seed, "kld", "model", name, b), cache_dir=cache_dir)
+                ll = region_scores(m, scans, cells, casts)  # (J * m, C)
+                per_cell = ll.reshape(true_idx.numel(), test_scans, c).sum(1)
+                kl, nlq, rank = [], [], []
+                for k, j in enumerate(true_idx.tolist()):
+                    a, bq = kl_binary(per_cell[k], j, epsilon)
+                    kl.append(a)
+                    nlq.append(bq)
+                    rank.append(int((per_cell[k] > per_cell[k, j]).sum()))
+                res = dict(model=name, num_beams=b, kld=mean_ci(kl), neg_log_q_true=mean_ci(nlq),
+                           kld_per_true_cell=kl, neg_log_q_true_per_cell=nlq, rank_of_true_cell=rank,
+                           top1=sum(r == 0 for r in rank) / len(rank), seconds=time.perf_counter() - tu)
+                store.put(key, res)
+                log.info("kld %-16s %3d beams: KL-D %.3f (+- %.3f) in %.1f s", name, b, res["kld"]["mean"],
+                         res["kld"]["std"], res["seconds"])
+    store.update(total_seconds=time.perf_counter() - t0)
+    rows = [dict(model=u["model"], num_beams=u["num_beams"], kld_mean=u["kld"]["mean"], kld_std=u["kld"]["std"],
+                 kld_ci_low=u["kld"]["ci_low"], kld_ci_high=u["kld"]["ci_high"], n=u["kld"]["n"],
+                 neg_log_q_true_mean=u["neg_log_q_true"]["mean"], top1=u["top1"], seconds=u["seconds"])
+            for u in store.units.values()]
+    write_csv(rows, out / "kld.csv")
+    _plot(store.data, out / "kld.png")
+    return store.data
+
+
+def _load_or_cast(out: Path, cache: bool, sensor, cells: CellGrid, angles: torch.Tensor, settings) -> torch.Tensor:
+    key = hashlib.sha256(json.dumps({"s": settings, "a": angles.tolist()}, sort_keys=True, default=str)
+                         .encode()).hexdigest()[:12]
+    path = out / f"casts_{key}.pt"
+    if cache and path.exists():
+        return torch.load(path, weights_only=True)
+    t0 = time.perf_counter()
+    casts = cast_cells(sensor.caster, cells.sample_poses.to(sensor.angles.device), angles.to(sensor.angles.device),
+                       sensor.range_max).cpu()
+    log.info("kld: %d rays cast in %.1f s", casts.numel(), time.perf_counter() - t0)
+    if cache:
+        for old in out.glob("casts_*.pt"):
+            old.unlink()
+        tmp = path.with_suffix(".tmp")
+        torch.save(casts, tmp)
+        tmp.replace(path)
+    return casts
+
+
+def _plot(data: Mapping[str, Any], path: Path) -> None:
+    series: dict[str, list] = {}
+    for u in data["units"].values():
+        series.setdefault(u["model"], []).append((u["num_beams"], u["kld"]["mean"], u["kld"]["ci_low"],
+                                                  u["kld"]["ci_high"]))
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    curves = {}
+    for name, pts in series.items():
+        pts.sort()
+        curves[name] = ([p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts], [p[3] for p in pts])
+    plot_curves(ax, curves, xlabel="number of beams", ylabel="KL-D to ground truth [nats]", markers=True)
+    ax.set_title(f"KL-D, {data.get('map', '')}, {data.get('num_cells', '?')} cells")
+    save_figure(fig, path)

@@ -1,0 +1,259 @@
+"""Particle filter: robustness (never NaN), estimates, injection, KLD, tracking and global
+localization on synthetic maps."""
+
+import math
+
+import pytest
+import torch
+
+from gbptorch.filters import ParticleFilter, kld_bound
+from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.maps.synthetic import office, office_waypoints, rectangular_room
+from gbptorch.models import BeamModel, LikelihoodFieldModel, MeasurementModel
+from gbptorch.motion import OdometryMotionModel
+from gbptorch.raycast import CASTERS, make_caster
+from gbptorch.scans import beam_angles
+from gbptorch.sim import ScanSimulator, simulate_run
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+class _ConstModel(MeasurementModel):
+    """Test-only model: returns a fixed value (e.g. -inf or NaN) for every pose."""
+
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+
+    def log_likelihood(self, scan, poses):
+        return torch.full((poses.shape[0],), self.value, dtype=poses.dtype)
+
+
+class _PointModel(MeasurementModel):
+    """Test-only model: an isotropic Gaussian around the position carried by the 'scan'."""
+
+    def __init__(self, sigma=0.2):
+        super().__init__()
+        self.sigma = sigma
+
+    def log_likelihood(self, target, poses):
+        d2 = ((poses[:, :2] - target.to(poses)) ** 2).sum(-1)
+        return -0.5 * d2 / self.sigma ** 2 - 2 * math.log(self.sigma)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return rectangular_room(6.0, 4.0, resolution=0.05)
+
+
+@pytest.fixture(scope="module")
+def furnished_room():
+    """6 m x 4 m room with asymmetric furniture (table, cabinet, column, box)."""
+    base = rectangular_room(6.0, 4.0, resolution=0.05)
+    occ = base.occupied.clone()
+    for x0, y0, x1, y1 in [(0.8, 2.9, 1.8, 3.4), (5.3, 0.1, 5.9, 1.5), (3.4, 2.6, 3.7, 2.9), (2.2, 0.1, 2.6, 0.5)]:
+        occ[round(y0 / 0.05):round(y1 / 0.05), round(x0 / 0.05):round(x1 / 0.05)] = True
+    return OccupancyGrid.from_occupancy(occ, 0.05, name="furnished room")
+
+
+MOTION = OdometryMotionModel(0.01, 0.01, 0.01, 0.01)
+
+
+# ------------------------------------------------------------------------------ robustness
+@pytest.mark.parametrize("value", [-math.inf, float("nan"), math.inf])
+def test_never_nan_reinitialises_globally(room, value):
+    pf = ParticleFilter(_ConstModel(value), MOTION, 200, generator=_gen(), grid=room)
+    pf.initialize_gaussian([3.0, 2.0, 0.0], [0.01, 0.01, 0.01])
+    info = pf.update(None)
+    assert info.reinitialized and pf.num_reinitializations == 1 and info.nonfinite == 200
+    assert torch.isfinite(pf.particles).all() and torch.isfinite(pf.log_weights).all()
+    assert abs(float(torch.logsumexp(pf.log_weights, 0))) < 1e-5
+    # re-initialised uniformly over the free space, not around the old mean
+    assert float(pf.particles[:, 0].std()) > 1.0
+    mean, cov = pf.estimate()
+    assert torch.isfinite(mean).all() and torch.isfinite(cov).all()
+
+
+def test_never_nan_without_grid_keeps_particles():
+    pf = ParticleFilter(_ConstModel(-math.inf), MOTION, 100, generator=_gen())
+    pf.initialize_gaussian([1.0, 2.0, 3.0], [0.01, 0.01, 0.01])
+    before = pf.particles.clone()
+    pf.log_weights = torch.log(torch.linspace(0.01, 1, 100))  # non-uniform, unnormalised
+    info = pf.update(None)
+    assert info.reinitialized and torch.equal(pf.particles, before)
+    assert torch.allclose(pf.weights, torch.full((100,), 0.01))
+
+
+def test_partial_nan_is_dropped_not_propagated():
+    class Half(MeasurementModel):
+        def log_likelihood(self, scan, poses):
+            out = torch.zeros(poses.shape[0])
+            out[::2] = float("nan")
+            return out
+
+    pf = ParticleFilter(Half(), MOTION, 100, generator=_gen(), ess_threshold=0.0)
+    pf.initialize_gaussian([0.0, 0.0, 0.0], [1.0, 1.0, 0.1])
+    info = pf.update(None)
+    assert not info.reinitialized and info.nonfinite == 50
+    assert torch.isneginf(pf.log_weights[::2]).all() and abs(info.ess - 50) < 1e-3
+
+
+# ------------------------------------------------------------------------------ estimates
+def test_circular_mean_across_pi():
+    pf = ParticleFilter(_PointModel(), MOTION, 4, generator=_gen())
+    pf.initialize(torch.tensor([[0.0, 0.0, math.pi - 0.1], [0.0, 0.0, -math.pi + 0.1],
+                                [2.0, 0.0, math.pi - 0.05], [2.0, 0.0, -math.pi + 0.05]]))
+    mean, cov = pf.estimate()
+    assert abs(abs(float(mean[2])) - math.pi) < 1e-5 and abs(float(mean[0]) - 1.0) < 1e-6
+    assert abs(float(cov[2, 2]) - (2 * 0.1 ** 2 + 2 * 0.05 ** 2) / 4) < 1e-6
+    assert abs(float(cov[0, 0]) - 1.0) < 1e-6
+
+
+def test_gaussian_initialisation_estimate():
+    pf = ParticleFilter(_PointModel(), MOTION, 50_000, generator=_gen(1))
+    cov = torch.tensor([[0.04, 0.01, 0.0], [0.01, 0.09, 0.0], [0.0, 0.0, 0.01]])
+    pf.initialize_gaussian([1.0, -2.0, 3.1], cov)
+    mean, c = pf.estimate()
+    assert torch.allclose(mean[:2], torch.tensor([1.0, -2.0]), atol=0.01)
+    assert abs(float(torch.remainder(mean[2] - 3.1 + math.pi, 2 * math.pi) - math.pi)) < 0.01
+    assert torch.allclose(c, cov, atol=0.005)
+
+
+def test_resampling_threshold_and_determinism():
+    def run(seed):
+        pf = ParticleFilter(_PointModel(0.3), MOTION, 500, generator=_gen(seed), ess_threshold=0.5)
+        pf.initialize_gaussian([0.0, 0.0, 0.0], [1.0, 1.0, 0.1])
+        info = pf.update(torch.tensor([0.5, 0.0]))
+        return pf, info
+
+    pf, info = run(3)
+    assert info.resampled and info.ess < 250 and abs(pf.ess() - 500) < 1e-3
+    pf2, _ = run(3)
+    assert torch.equal(pf.particles, pf2.particles)
+    pf3 = ParticleFilter(_PointModel(100.0), MOTION, 500, generator=_gen(3), ess_threshold=0.5)
+    pf3.initialize_gaussian([0.0, 0.0, 0.0], [1.0, 1.0, 0.1])
+    assert not pf3.update(torch.tensor([0.5, 0.0])).resampled  # flat likelihood: ESS stays high
+
+
+def test_predict_moves_particles_with_odometry():
+    pf = ParticleFilter(_PointModel(), OdometryMotionModel(0, 0, 0, 0), 10, generator=_gen())
+    pf.initialize(torch.tensor([[1.0, 1.0, math.pi / 2]]).repeat(10, 1))
+    # odometry frame rotated against the map: only the relative motion counts
+    pf.predict(torch.tensor([5.0, 5.0, -math.pi / 2]), torch.tensor([5.0, 4.5, -math.pi / 2]))
+    assert torch.allclose(pf.particles, torch.tensor([[1.0, 1.5, math.pi / 2]]).expand(10, 3), atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ augmented MCL, KLD
+def test_augmented_mcl_injects_after_kidnapping(room):
+    pf = ParticleFilter(_PointModel(0.2), MOTION, 1000, generator=_gen(4), grid=room, augmented=(0.05, 0.5))
+    pf.initialize_gaussian([1.0, 1.0, 0.0], [0.01, 0.01, 0.01])
+    a, b = torch.tensor([1.0, 1.0]), torch.tensor([5.0, 3.0])
+    for _ in range(10):
+        info = pf.update(a)
+    assert info.injected == 0 and info.inject_probability == 0.0
+    injected = 0
+    for _ in range(30):  # kidnapped to b
+        injected += pf.update(b).injected
+    assert injected > 0
+    mean, _ = pf.estimate()
+    assert float((mean[:2] - b).norm()) < 0.3
+
+
+def test_kld_bound_formula():
+    k = torch.tensor([1, 2, 10, 100])
+    n = kld_bound(k, 0.05, 2.33)
+    km1 = 9.0
+    expected = km1 / 0.1 * (1 - 2 / (9 * km1) + math.sqrt(2 / (9 * km1)) * 2.33) ** 3
+    assert float(n[0]) == 1.0 and abs(float(n[2]) - expected) < 1e-6
+    assert (n[1:] > n[:-1]).all()
+
+
+def test_kld_adapts_particle_count(room):
+    kld = dict(epsilon=0.05, z=2.33, bin_size=(0.5, 0.5, math.radians(10)), min_particles=50, max_particles=20_000)
+    pf = ParticleFilter(_PointModel(1e6), MOTION, 20_000, generator=_gen(5), grid=room, kld=kld)
+    pf.initialize_global()
+    pf.update(torch.tensor([3.0, 2.0]))  # flat likelihood: still spread over the room
+    n_spread = pf.num_particles
+    pf2 = ParticleFilter(_PointModel(0.05), MOTION, 20_000, generator=_gen(5), grid=room, kld=kld)
+    pf2.initialize_gaussian([3.0, 2.0, 0.0], [0.01, 0.01, 0.0001])
+    pf2.update(torch.tensor([3.0, 2.0]))
+    n_peaked = pf2.num_particles
+    assert 50 <= n_peaked < 500 < n_spread <= 20_000
+    # the count equals the bound of the bins its own particles occupy (Fox's stopping rule)
+    p = pf.particles
+    b = torch.floor(p.double() / torch.tensor([0.5, 0.5, math.radians(10)], dtype=torch.float64)).long()
+    k = torch.unique(b, dim=0).shape[0]
+    assert abs(n_spread - float(kld_bound(torch.tensor([k]), 0.05, 2.33))) <= 1.0
+
+
+# ------------------------------------------------------------------------------ localization
+def _track(run, model, num_particles, seed):
+    pf = ParticleFilter(model, OdometryMotionModel(0.01, 0.01, 0.01, 0.01), num_particles, generator=_gen(seed),
+                        grid=run.grid)
+    pf.initialize_gaussian(run.true_poses[0], [0.1 ** 2, 0.1 ** 2, 0.05 ** 2])
+    pf.update(run.scans[0])
+    errs = []
+    for t in range(1, len(run)):
+        pf.step(run.odometry[t - 1], run.odometry[t], run.scans[t])
+        mean, _ = pf.estimate()
+        errs.append(float((mean[:2] - run.true_poses[t, :2]).norm()))
+    return torch.tensor(errs), pf
+
+
+@pytest.fixture(scope="module")
+def office_run61():
+    grid = office(resolution=0.05, seed=0)
+    caster = make_caster("lut" if "lut" in CASTERS else "exact", grid, 10.0)
+    sim = ScanSimulator(caster, sigma_hit=0.02, p_short=0.02, p_max=0.01, p_rand=0.01)
+    return simulate_run(grid, office_waypoints(seed=0), sim, beam_angles(61), step=0.25,
+                        motion_noise=(0.0025, 0.0025, 0.0025, 0.0025), generator=_gen(0), max_steps=60)
+
+
+def test_tracking_likelihood_field_office(office_run61):
+    errs, pf = _track(office_run61, LikelihoodFieldModel(office_run61.grid, sigma_hit=0.1), 1000, seed=0)
+    assert errs.mean() < 0.15 and pf.num_reinitializations == 0
+
+
+@pytest.mark.skipif("lut" not in CASTERS, reason="needs the LUT caster (the exact caster is too slow here)")
+def test_tracking_beam_model_office(office_run61):
+    model = BeamModel(make_caster("lut", office_run61.grid, 10.0), sigma_hit=0.1)
+    errs, pf = _track(office_run61, model, 500, seed=0)
+    assert errs.mean() < 0.15 and pf.num_reinitializations == 0
+
+
+def _global(run, num_particles, seed, steps):
+    pf = ParticleFilter(LikelihoodFieldModel(run.grid, sigma_hit=0.1), OdometryMotionModel(0.01, 0.01, 0.01, 0.01),
+                        num_particles, generator=_gen(seed), grid=run.grid)
+    pf.initialize_global()
+    pf.update(run.scans[0])
+    for t in range(1, steps + 1):
+        pf.step(run.odometry[t - 1], run.odometry[t], run.scans[t])
+    mean, _ = pf.estimate()
+    err = float((mean[:2] - run.true_poses[steps, :2]).norm())
+    return err, pf.fraction_within(run.true_poses[steps], 0.3)
+
+
+@pytest.fixture(scope="module")
+def room_run(furnished_room):
+    sim = ScanSimulator(make_caster("exact", furnished_room, 8.0), sigma_hit=0.02)
+    wp = torch.tensor([[0.7, 0.8], [4.5, 0.9], [4.6, 2.2], [1.5, 2.0], [0.8, 1.0]])
+    return simulate_run(furnished_room, wp, sim, beam_angles(31), step=0.25, motion_noise=(0.0025,) * 4,
+                        generator=_gen(0))
+
+
+def test_global_localization_furnished_room(room_run):
+    """From particles uniform over free space: after 8 integrations > 95 % of the particle mass
+    lies within 0.3 m of the truth (the paper's success criterion) for each seed."""
+    for seed in range(2):
+        err, frac = _global(room_run, 2000, seed, steps=8)
+        assert err < 0.3 and frac > 0.95, (seed, err, frac)
+
+
+@pytest.mark.slow
+def test_global_localization_success_rate(room_run):
+    results = [_global(room_run, 1000, seed, steps=8) for seed in range(20)]
+    success = sum(frac > 0.95 for _, frac in results) / len(results)
+    print("global localization success rate (P=1000, B=31, 8 steps):", success)
+    assert success >= 0.8
