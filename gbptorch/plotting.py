@@ -82,7 +82,8 @@ def plot_curves(ax: plt.Axes, curves: dict, xlabel: str = "", ylabel: str = "", 
             if band and x.size > 1:
                 ax.fill_between(x, lo, hi, color=color, alpha=0.2, lw=0)
             else:
-                ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="none", ecolor=color, capsize=3)
+                yerr = np.clip(np.stack([y - lo, hi - y]), 0.0, None)
+                ax.errorbar(x, y, yerr=yerr, fmt="none", ecolor=color, capsize=3)
     if logx:
         ax.set_xscale("log")
     if logy:

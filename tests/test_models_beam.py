@@ -128,7 +128,8 @@ def test_likelihood_grid_peaks_at_true_pose():
 def test_gradient_wrt_sigma_hit_matches_finite_differences():
     grid = small_test_grid()
     caster = BruteForceCaster(grid, 5.0)
-    model = BeamModel(caster, sigma_hit=0.08, trainable=True, max_bin=0.05).double()
+    model = BeamModel(caster, trainable=True, max_bin=0.05).double()
+    model.sigma_hit = 0.08
     true = torch.tensor([1.1, 1.0, 0.4], dtype=torch.float64)
     scan = simulate_scan(caster, true, beam_angles(31, 1.5 * math.pi, dtype=torch.float64), 0.05,
                          torch.Generator().manual_seed(2), 0.02, 5.0)
@@ -139,7 +140,8 @@ def test_gradient_wrt_sigma_hit_matches_finite_differences():
     eps = 1e-6
     vals = []
     for sgn in (1, -1):
-        m2 = BeamModel(caster, sigma_hit=0.08 + sgn * eps, max_bin=0.05).double()
+        m2 = BeamModel(caster, max_bin=0.05).double()
+        m2.sigma_hit = 0.08 + sgn * eps  # set in float64 (the constructor stores float32)
         vals.append(float(m2.log_likelihood(scan, poses).sum()))
     fd = (vals[0] - vals[1]) / (2 * eps)
     assert abs(float(grad_sigma) - fd) <= 1e-5 * max(1.0, abs(fd)), (float(grad_sigma), fd)

@@ -16,6 +16,16 @@ from gbptorch.scans import beam_angles
 from gbptorch.sim import ScanSimulator, simulate_run
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """These tests run many small ops: on a shared, oversubscribed 2-core machine intra-op
+    threading makes them 10x slower, so this module runs single-threaded (restored after)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _gen(seed=0):
     return torch.Generator().manual_seed(seed)
 
@@ -171,7 +181,7 @@ def test_kld_bound_formula():
 
 
 def test_kld_adapts_particle_count(room):
-    kld = dict(epsilon=0.05, z=2.33, bin_size=(0.5, 0.5, math.radians(10)), min_particles=50, max_particles=20_000)
+    kld = dict(epsilon=0.2, z=2.33, bin_size=(0.5, 0.5, math.radians(10)), min_particles=50, max_particles=20_000)
     pf = ParticleFilter(_PointModel(1e6), MOTION, 20_000, generator=_gen(5), grid=room, kld=kld)
     pf.initialize_global()
     pf.update(torch.tensor([3.0, 2.0]))  # flat likelihood: still spread over the room
@@ -185,7 +195,7 @@ def test_kld_adapts_particle_count(room):
     p = pf.particles
     b = torch.floor(p.double() / torch.tensor([0.5, 0.5, math.radians(10)], dtype=torch.float64)).long()
     k = torch.unique(b, dim=0).shape[0]
-    assert abs(n_spread - float(kld_bound(torch.tensor([k]), 0.05, 2.33))) <= 1.0
+    assert abs(n_spread - float(kld_bound(torch.tensor([k]), 0.2, 2.33))) <= 1.0
 
 
 # ------------------------------------------------------------------------------ localization

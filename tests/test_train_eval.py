@@ -29,13 +29,15 @@ def hydra_conf():
     GlobalHydra.instance().clear()
 
 
-@pytest.mark.parametrize("group", ["map", "sensor", "experiment"])
+@pytest.mark.parametrize("group", ["map", "sensor", "model", "filter", "experiment"])
 def test_every_option_composes(hydra_conf, group):
     for option in group_options(group):
         cfg = compose(config_name="config", overrides=[f"{group}={option}"], return_hydra_config=True)
         assert cfg[group] is not None
         if group == "experiment":
             assert "_target_" in cfg.experiment and cfg.experiment.name
+        if group in ("model", "filter"):
+            assert "_target_" in cfg[group] and cfg[group].name == option
 
 
 def test_unknown_option_is_hydras_error(hydra_conf):

@@ -239,7 +239,7 @@ class ParticleFilter:
             return info
         info.log_marginal = float(total)
         self.log_weights = (lw - total).to(self.dtype)
-        info.ess = self.ess()
+        info.ess = float(torch.exp(-torch.logsumexp(2.0 * self.log_weights, dim=0)))
         if self.augmented is not None:
             a_slow, a_fast = self.augmented
             lwa = float(total)

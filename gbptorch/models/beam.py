@@ -353,27 +353,26 @@ def sample_beam_ranges(
 def _maximise_1d(f, t: Tensor, steps: int = 8) -> Tensor:
     """A few safeguarded Newton steps maximising the scalar function ``f`` of a 0-dim ``t``."""
     t = t.detach().clone()
-    with torch.no_grad():
-        f0 = f(t)
     for _ in range(steps):
         tt = t.clone().requires_grad_(True)
         val = f(tt)
         (g,) = torch.autograd.grad(val, tt, create_graph=True)
         (h,) = torch.autograd.grad(g, tt)
-        g, h = g.detach(), h.detach()
+        f0, g, h = val.detach(), g.detach(), h.detach()
         if not bool(torch.isfinite(g)):
             break
-        step = -g / h if bool(h < 0) else torch.sign(g) * 0.5
-        step = step.clamp(-1.0, 1.0)
+        step = (-g / h if bool(h < 0) else torch.sign(g) * 0.5).clamp(-1.0, 1.0)
+        if float(step.abs()) < 1e-10:
+            break
         accepted = False
         with torch.no_grad():
             for _ in range(20):
                 fc = f(t + step)
                 if bool(torch.isfinite(fc)) and bool(fc >= f0):
-                    t, f0, accepted = t + step, fc, True
+                    t, accepted = t + step, True
                     break
                 step = step / 2
-        if not accepted or float(step.abs()) < 1e-12:
+        if not accepted:
             break
     return t
 
@@ -386,6 +385,7 @@ def fit_beam_model(
     iters: int = 200,
     tol: float = 1e-8,
     exact_m_step: bool = True,
+    newton_steps: int = 3,
 ) -> dict:
     """Learn the beam model's intrinsic parameters by EM (Probabilistic Robotics Table 6.2).
 
@@ -403,6 +403,8 @@ def fit_beam_model(
             [0, z_max] and of p_short to [0, z*]); ``False`` uses Table 6.2's closed forms
             ``sigma^2 = sum e_hit (z - z*)^2 / sum e_hit`` and
             ``lambda = sum e_short / sum e_short z``, which ignore them.
+        newton_steps: safeguarded Newton steps per EM iteration for each of ``sigma_hit`` and
+            ``lambda_short`` (a generalised EM: each step increases the expected log-likelihood).
 
     Unlike Table 6.2 the responsibilities include the current mixture weights (proper EM; the
     table's version omits them). The max-range reading is a point mass (``max_bin = 0``), so
@@ -419,7 +421,7 @@ def fit_beam_model(
                          f"{tuple(expected.shape)}")
     z_max = _check_positive(z_max, "z_max")
     z = measured.detach().to(torch.float64)
-    zs = expected.detach().to(torch.float64, device=z.device).clamp(0.0, z_max)
+    zs = expected.detach().to(dtype=torch.float64, device=z.device).clamp(0.0, z_max)
     keep = ~torch.isnan(z) & (z >= 0) & torch.isfinite(zs)
     z, zs = z[keep], zs[keep]
     if z.numel() == 0:
@@ -456,24 +458,28 @@ def fit_beam_model(
         cont = ~is_max
         if float(e_hit.sum()) > 0:
             if exact_m_step:
-                def f_sigma(t):
+                sel = cont & (e_hit > 1e-12)
+                eh, r2, zh = e_hit[sel], (z[sel] - zs[sel]) ** 2, zs[sel]
+                tail = z_max - zh
+
+                def f_sigma(t):  # sum e_hit log p_hit, p_hit truncated to [0, z_max]
                     s = t.exp()
-                    lh = beam_component_log_densities(z[cont], zs[cont], is_max[cont], z_max, s, t_lambda.exp())[0]
-                    return (e_hit[cont] * lh).sum()
-                t_sigma = _maximise_1d(f_sigma, t_sigma)
+                    s2 = s * math.sqrt(2.0)
+                    lh = -0.5 * r2 / (s * s) - t - torch.log(0.5 * (torch.erf(zh / s2) + torch.erf(tail / s2)))
+                    return (eh * lh).sum()
+                t_sigma = _maximise_1d(f_sigma, t_sigma, steps=newton_steps)
             else:
                 var = (e_hit * (z - zs) ** 2).sum() / e_hit.sum()
                 t_sigma = 0.5 * torch.log(var.clamp(min=1e-12))
         if float(e_short.sum()) > 0:
             if exact_m_step:
-                sel = cont & (e_short > 0)
+                sel = cont & (e_short > 1e-12)
+                es, zsh, top = e_short[sel], z[sel], zs[sel].clamp(min=_SHORT_FLOOR)
 
-                def f_lambda(t):
+                def f_lambda(t):  # sum e_short log p_short, p_short truncated to [0, z*]
                     lam = t.exp()
-                    top = zs[sel].clamp(min=_SHORT_FLOOR)
-                    ls = t - lam * z[sel] - _log1mexp(-lam * top)
-                    return (e_short[sel] * ls).sum()
-                t_lambda = _maximise_1d(f_lambda, t_lambda)
+                    return (es * (t - lam * zsh - _log1mexp(-lam * top))).sum()
+                t_lambda = _maximise_1d(f_lambda, t_lambda, steps=newton_steps)
             else:
                 t_lambda = torch.log(e_short.sum() / (e_short * z).sum().clamp(min=1e-12))
     w = lw.exp().tolist()

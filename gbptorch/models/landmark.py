@@ -83,8 +83,9 @@ class LandmarkObservation:
     @property
     def valid(self) -> Tensor:
         """``(..., K)`` bool: observations a model uses."""
-        return (torch.isfinite(self.ranges) & (self.ranges >= 0) & torch.isfinite(self.bearings)
-                & torch.isfinite(self.signatures) & (self.correspondences >= 0))
+        inf = math.inf  # comparisons are False for NaN
+        return ((self.ranges >= 0) & (self.ranges < inf) & (self.bearings.abs() < inf)
+                & (self.signatures.abs() < inf) & (self.correspondences >= 0))
 
     def select(self, index: Tensor) -> "LandmarkObservation":
         """The observations ``index`` (last dimension)."""

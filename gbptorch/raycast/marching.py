@@ -74,7 +74,7 @@ class MarchingCaster(RayCaster):
     """
 
     def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
-                 chunk_size: int = 1 << 16, compact_every: int = 4) -> None:
+                 chunk_size: int = 1 << 17, compact_every: int = 6) -> None:
         super().__init__(grid, max_range, unknown_is_occupied)
         self.chunk_size = int(chunk_size)
         self.compact_every = max(1, int(compact_every))
