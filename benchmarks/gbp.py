@@ -21,7 +21,6 @@ import json
 import math
 import os
 import platform
-import statistics
 import sys
 import time
 import warnings
@@ -50,8 +49,9 @@ def machine_info() -> dict:
                 cuda=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
 
 
-def timeit(fn, repeat: int = 3, min_time: float = 0.0) -> float:
-    """Median wall time of ``fn()`` over ``repeat`` runs after one warm-up."""
+def timeit(fn, repeat: int = 3) -> float:
+    """Best wall time of ``fn()`` over ``repeat`` runs after one warm-up (the minimum is the
+    least disturbed by other processes on a shared machine)."""
     fn()
     times = []
     for _ in range(repeat):
@@ -60,7 +60,7 @@ def timeit(fn, repeat: int = 3, min_time: float = 0.0) -> float:
         times.append(time.perf_counter() - t0)
         if sum(times) > 20.0:  # keep slow configurations short
             break
-    return statistics.median(times)
+    return min(times)
 
 
 def slope(xs, ys) -> float:

@@ -160,6 +160,7 @@ def build_map(
     carve_max_range: bool = True,
     chunk_rays: int = 1 << 16,
     dtype: torch.dtype = torch.float32,
+    num_threads: Optional[int] = 1,
     name: str = "map",
 ) -> MappingResult:
     """Occupancy grid from scans taken at known sensor poses (module docstring has the model).
@@ -182,6 +183,10 @@ def build_map(
         carve_max_range: max-range readings carve free space (default) or are ignored.
         chunk_rays: rays traversed together (bounds memory; about 13 tensors of this length).
         dtype: traversal dtype (float32; float64 for a tighter reference).
+        num_threads: torch intra-op threads while the rays are traversed on the CPU (restored
+            afterwards); ``None`` keeps the current setting. The traversal is hundreds of small
+            steps, which run fastest on one thread: on 2 shared cores two threads were 10-40x
+            slower (thread hand-offs), one thread maps the Intel log in about 3 s.
         name: the grid's name.
 
     Returns:
@@ -237,11 +242,33 @@ def build_map(
 
     log_odds = torch.zeros(h * w, dtype=torch.float32, device=device)
     observations = torch.zeros(h * w, dtype=torch.int32, device=device)
+    threads = torch.get_num_threads()
+    set_threads = num_threads is not None and device.type == "cpu" and int(num_threads) != threads
+    if set_threads:
+        torch.set_num_threads(max(1, int(num_threads)))
+    try:
+        _integrate(log_odds, observations, gx, gy, th, z, is_hit, t_max, half, (h, w), resolution,
+                   float(l_occ), float(l_free), int(chunk_rays))
+    finally:
+        if set_threads:
+            torch.set_num_threads(threads)
+    log_odds = log_odds.reshape(h, w)
+    observations = observations.reshape(h, w)
+    states = states_from_log_odds(log_odds, observations, occupied_thresh, free_thresh)
+    grid = OccupancyGrid(states, resolution, (ox, oy, 0.0), name=name)
+    return MappingResult(grid, log_odds, observations)
+
+
+def _integrate(log_odds: Tensor, observations: Tensor, gx: Tensor, gy: Tensor, th: Tensor, z: Tensor,
+               is_hit: Tensor, t_max: Tensor, half: float, shape: tuple[int, int], resolution: float,
+               l_occ: float, l_free: float, chunk_rays: int) -> None:
+    """Add every ray's inverse sensor model to the flat ``log_odds`` / ``observations`` (in place)."""
+    w = shape[1]
     n = int(z.numel())
-    for s in range(0, n, max(1, int(chunk_rays))):
-        sl = slice(s, min(n, s + int(chunk_rays)))
+    for s in range(0, n, max(1, chunk_rays)):
+        sl = slice(s, min(n, s + chunk_rays))
         zc, hc = z[sl], is_hit[sl]
-        for ray, row, col, t_in, t_out in traverse_cells(gx[sl], gy[sl], th[sl], t_max[sl], (h, w), resolution):
+        for ray, row, col, t_in, t_out in traverse_cells(gx[sl], gy[sl], th[sl], t_max[sl], shape, resolution):
             zr, hr = zc[ray], hc[ray]
             occ = hr & (t_out > zr - half) & (t_in <= zr + half)
             free = torch.where(hr, t_out <= zr - half, t_in < zr)
@@ -252,8 +279,3 @@ def build_map(
             inc = occ.to(torch.float32).mul_(l_occ - l_free).add_(l_free)  # l_occ or l_free
             log_odds.index_add_(0, flat, inc)
             observations.index_add_(0, flat, torch.ones_like(flat, dtype=torch.int32))
-    log_odds = log_odds.reshape(h, w)
-    observations = observations.reshape(h, w)
-    states = states_from_log_odds(log_odds, observations, occupied_thresh, free_thresh)
-    grid = OccupancyGrid(states, resolution, (ox, oy, 0.0), name=name)
-    return MappingResult(grid, log_odds, observations)

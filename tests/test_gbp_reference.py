@@ -291,3 +291,19 @@ def test_peak_and_smoothness_vs_beam_model(name):
           f"beam(sigma_hit={SIGMA_HIT_EM}) {db.mean(0).tolist()}, beam(default 0.2) {dd.mean(0).tolist()}")
     assert float(dg.mean()) < float(db.mean())
     assert int((dg < db).sum()) >= 6  # of 9 (pose, axis) pairs
+
+
+@pytest.mark.parametrize("num_beams", [31, 181])
+def test_precision_solver_equals_covariance_solver(num_beams):
+    """The default precision-form solver == the covariance form (== GPyTorch, tests above)."""
+    grid = small_test_grid()
+    caster = BruteForceCaster(grid, 5.0)
+    angles = beam_angles(num_beams, 1.5 * math.pi, dtype=DT)
+    poses = torch.tensor([[1.1, 1.0, 0.4], [2.9, 1.6, -2.0], [0.3, 2.2, 1.3], [1.5, 0.2, 3.0]], dtype=DT)
+    scan = LaserScan(caster.cast(poses[:1] + 0.02, angles)[0], angles, 0.02, 5.0)
+    lls = {}
+    for solver in ("precision", "covariance", "auto"):
+        model = GBPModel(caster, samples=8, solver=solver, **HYPER)
+        lls[solver] = model.log_likelihood(scan, poses)
+    assert _rel(lls["precision"], lls["covariance"]) < 1e-9
+    assert _rel(lls["auto"], lls["covariance"]) < 1e-9

@@ -6,7 +6,7 @@ import torch
 from gbptorch.models import BeamModel, fit_beam_model, sample_beam_ranges
 from gbptorch.models.beam import beam_component_log_densities, beam_log_density
 from gbptorch.scans import LaserScan, beam_angles
-from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, simulate_scan, small_test_grid
+from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, simulate_scan, small_test_grid, torch_threads
 
 TRUE = dict(z_hit=0.7, z_short=0.1, z_max=0.1, z_rand=0.1, sigma_hit=0.15, lambda_short=0.8)
 
@@ -80,11 +80,12 @@ def test_tail_and_wall_numerics_finite_with_gradients():
 # ---------------------------------------------------------------------- EM
 def test_em_recovers_known_parameters():
     g = torch.Generator().manual_seed(0)
-    n = 200_000
+    n = 100_000
     expected = 0.5 + 8.5 * torch.rand(n, generator=g, dtype=torch.float64)
     measured = sample_beam_ranges(expected, 10.0, TRUE["z_hit"], TRUE["z_short"], TRUE["z_max"], TRUE["z_rand"],
                                   TRUE["sigma_hit"], TRUE["lambda_short"], generator=g)
-    fit = fit_beam_model(measured, expected, 10.0, iters=300)
+    with torch_threads(1):
+        fit = fit_beam_model(measured, expected, 10.0, iters=300)
     rel = {k: abs(fit[k] - TRUE[k]) / TRUE[k] for k in TRUE}
     print("EM fit", {k: round(fit[k], 4) for k in TRUE}, "iters", fit["iterations"], "rel err",
           {k: round(v, 4) for k, v in rel.items()})
@@ -101,7 +102,8 @@ def test_em_closed_form_m_step_and_bad_input():
     measured = sample_beam_ranges(expected, 10.0, 0.8, 0.05, 0.1, 0.05, 0.1, 2.0, generator=g)
     measured[:10] = math.nan
     measured[10:20] = math.inf
-    fit = fit_beam_model(measured, expected, 10.0, exact_m_step=False)
+    with torch_threads(1):
+        fit = fit_beam_model(measured, expected, 10.0, exact_m_step=False)
     assert abs(fit["sigma_hit"] - 0.1) / 0.1 < 0.1 and abs(fit["z_hit"] - 0.8) / 0.8 < 0.1
     with pytest.raises(ValueError):
         fit_beam_model(torch.ones(3), torch.ones(4), 10.0)

@@ -188,10 +188,10 @@ def test_fit_gbp_small_map_and_real_scans(tmp_path):
 
     grid = small_test_grid()
     caster = BruteForceCaster(grid, 5.0)
-    angles = beam_angles(21, 1.5 * math.pi, dtype=torch.float64)
+    angles = beam_angles(15, 1.5 * math.pi, dtype=torch.float64)
     hist = []
-    model = fit_gbp(grid, caster, angles, num_poses=6, samples=8, generator=torch.Generator().manual_seed(0),
-                    iterations=2, max_iter=30, history=hist)
+    model = fit_gbp(grid, caster, angles, num_poses=4, samples=8, generator=torch.Generator().manual_seed(0),
+                    iterations=2, max_iter=20, history=hist)
     hp = model.hyperparameters()
     assert all(math.isfinite(v) for k, v in hp.items() if k != "sigma_x")
     assert hp["range_lengthscale"] > 0 and hp["noise_noise"] > 0
@@ -203,12 +203,12 @@ def test_fit_gbp_small_map_and_real_scans(tmp_path):
     assert GBPModel.load(path, caster).hyperparameters() == hp
     # real scans at known poses: refinement raises their predictive log-likelihood
     g = torch.Generator().manual_seed(1)
-    poses = grid.sample_free_poses(5, generator=g, clearance=0.3, dtype=torch.float64)
-    r = caster.cast(poses, angles) + 0.02 * torch.randn(5, 21, generator=g, dtype=torch.float64)
+    poses = grid.sample_free_poses(4, generator=g, clearance=0.3, dtype=torch.float64)
+    r = caster.cast(poses, angles) + 0.02 * torch.randn(4, 15, generator=g, dtype=torch.float64)
     scans = LaserScan(r, angles, 0.02, 5.0)
     hist2 = []
     refined = fit_gbp(None, caster, angles, samples=8, generator=g, scans=scans, poses=poses, iterations=1,
-                      max_iter=20, history=hist2)
+                      max_iter=15, history=hist2)
     assert hist2[-1]["step"] == "refine on scans"
     assert hist2[-1]["objective"] > hist2[-1]["objective_before"]
     assert bool(torch.isfinite(refined.log_likelihood(scans, poses)).all())

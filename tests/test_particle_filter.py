@@ -215,8 +215,7 @@ def _track(run, model, num_particles, seed):
 @pytest.fixture(scope="module")
 def office_run61():
     grid = office(resolution=0.05, seed=0)
-    caster = make_caster("lut" if "lut" in CASTERS else "exact", grid, 10.0)
-    sim = ScanSimulator(caster, sigma_hit=0.02, p_short=0.02, p_max=0.01, p_rand=0.01)
+    sim = ScanSimulator(make_caster("exact", grid, 10.0), sigma_hit=0.02, p_short=0.02, p_max=0.01, p_rand=0.01)
     return simulate_run(grid, office_waypoints(seed=0), sim, beam_angles(61), step=0.25,
                         motion_noise=(0.0025, 0.0025, 0.0025, 0.0025), generator=_gen(0), max_steps=60)
 
@@ -263,7 +262,9 @@ def test_global_localization_furnished_room(room_run):
 
 @pytest.mark.slow
 def test_global_localization_success_rate(room_run):
-    results = [_global(room_run, 1000, seed, steps=8) for seed in range(20)]
+    """Measured (seeds 0-19, B = 31, 8 integrations): success 0.30 at P = 300, 0.85 at P = 1000,
+    0.90 at P = 2000 (failures: the mass settles on a wrong, similar-looking place)."""
+    results = [_global(room_run, 2000, seed, steps=8) for seed in range(20)]
     success = sum(frac > 0.95 for _, frac in results) / len(results)
-    print("global localization success rate (P=1000, B=31, 8 steps):", success)
+    print("global localization success rate (P=2000, B=31, 8 steps):", success)
     assert success >= 0.8

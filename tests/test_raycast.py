@@ -186,8 +186,11 @@ def test_origin_with_yaw_matches_axis_aligned(name):
     r0 = c0.cast(grid_poses.float(), angles)
     r1 = c1.cast(world_poses.float(), angles)
     # float32 world coordinates near (26, 48) carry ~4e-6 m rounding
-    tol = 2e-3 if name == "lut" else 1e-3
-    assert (r0 - r1).abs().max() < tol
+    diff = (r0 - r1).abs()
+    if name == "lut":  # a start within ~4e-6 m of a cell boundary may look up the neighbour cell
+        assert (diff > 1e-3).float().mean() < 0.01 and diff.max() < 0.5
+    else:
+        assert diff.max() < 1e-3
     # and against the closed form for the exact caster (the room is convex: no jumps)
     if name == "exact":
         g = grid_poses.numpy()
@@ -211,3 +214,128 @@ def test_exact_matches_reference_traversal(prefix):
     assert err_px.max() < 2e-3
     r64 = ExactCaster(grid, max_range, dtype=torch.float64).cast_rays(x.double(), y.double(), th.double())
     assert (np.abs(r64.double().numpy() - ref) / res).max() < 2e-3
+
+
+# ----------------------------------------------------------------------------- vs exact
+def _errors(caster, exact, grid, n, seed=0):
+    x, y, th = random_rays(grid, n, seed)
+    return (caster.cast_rays(x, y, th) - exact.cast_rays(x, y, th)).abs().double().numpy()
+
+
+def _synthetic_maps():
+    try:
+        from gbptorch.maps.synthetic import cluttered, office
+    except ImportError:  # pragma: no cover - the synthetic module is optional here
+        return [random_rects_grid(0), random_rects_grid(1)]
+    return [cluttered(seed=0), office(resolution=0.1, seed=0), random_rects_grid(0)]
+
+
+@pytest.mark.skipif("marching" not in CASTERS, reason="no MarchingCaster")
+@pytest.mark.parametrize("which", [0, 1, 2])
+def test_marching_matches_exact_on_synthetic_maps(which):
+    maps = _synthetic_maps()
+    if which >= len(maps):
+        pytest.skip("map not available")
+    grid = maps[which]
+    exact, march = ExactCaster(grid, 10.0), make_caster("marching", grid, 10.0)
+    err = _errors(march, exact, grid, 20000, seed=which)
+    # measured: median 0, max ~2e-6 m (float32 rounding; the marcher finishes with exact crossings)
+    assert np.median(err) < 1e-6
+    assert np.percentile(err, 99) < 1e-4
+    assert (err > 1e-3).mean() < 1e-3  # only cell-corner ties may differ
+
+
+@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
+def test_lut_matches_exact_within_discretisation():
+    grid = _synthetic_maps()[0]
+    exact = ExactCaster(grid, 10.0)
+    lut = make_caster("lut", grid, 10.0)  # 108 bins, nearest cell centre and bin
+    err = _errors(lut, exact, grid, 20000, seed=5)
+    # measured on cluttered(seed=0) at 5 cm (office similar): median ~1.8 cm, p90 ~9 cm, p99 ~2 m
+    # (rays grazing an obstacle edge); the bounds leave room for other map seeds
+    assert np.median(err) < 0.04
+    assert np.percentile(err, 90) < 0.25
+    assert np.percentile(err, 99) < 4.0
+    # 360 bins + offset correction: strictly finer
+    fine = make_caster("lut", grid, 10.0, theta_bins=360, offset_correction=True)
+    err_f = _errors(fine, exact, grid, 20000, seed=5)
+    assert np.median(err_f) < np.median(err)
+    assert np.median(err_f) < 0.015
+
+
+@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
+def test_lut_special_cells_and_pose_beam_path():
+    grid = room_grid()
+    lut = make_caster("lut", grid, 10.0, theta_bins=360)
+    exact = ExactCaster(grid, 10.0)
+    # inside a wall -> 0, off the map -> exact fallback, a ray along a bin centre from a cell
+    # centre -> exact up to the 0.3 mm quantisation
+    r = lut.cast_rays(torch.tensor([0.05, -1.0, -1.0, 3.05]), torch.tensor([2.0, 2.05, 2.0, 2.05]),
+                      torch.tensor([0.0, 0.0, math.pi, 0.0]))
+    np.testing.assert_allclose(r.numpy(), [0.0, 1.0, 10.0, 2.85], atol=1e-3)
+    # the poses x beams fast path equals the generic per-ray path
+    gen = torch.Generator().manual_seed(0)
+    poses = grid.sample_free_poses(300, generator=gen)
+    poses = torch.cat([poses, torch.tensor([[-0.5, 2.0, 0.0], [3.0, 2.0, 7.0]])])  # off-map, unwrapped
+    angles = torch.linspace(-math.pi, math.pi, 37)
+    fast = lut.cast(poses, angles)
+    generic = RayCaster.cast(lut, poses, angles)
+    assert (fast - generic).abs().max() < 1e-4
+    np.testing.assert_allclose(fast[-2].numpy(), exact.cast(poses[-2:-1], angles)[0].numpy(), atol=1e-4)
+    for kw in ({"interpolate": True}, {"offset_correction": True}):
+        c = make_caster("lut", grid, 10.0, theta_bins=360, **kw)
+        assert (c.cast(poses, angles) - RayCaster.cast(c, poses, angles)).abs().max() < 1e-3
+
+
+@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
+def test_lut_disk_cache(tmp_path):
+    grid = room_grid()
+    a = make_caster("lut", grid, 6.0, theta_bins=36, cache_dir=tmp_path)
+    assert not a.from_cache and len(list(tmp_path.glob("lut_*.pt"))) == 1
+    b = make_caster("lut", grid, 6.0, theta_bins=36, cache_dir=tmp_path)
+    assert b.from_cache and torch.equal(a._table_cpu, b._table_cpu)
+    c = make_caster("lut", grid, 6.0, theta_bins=72, cache_dir=tmp_path)  # other parameters: new key
+    assert not c.from_cache and len(list(tmp_path.glob("lut_*.pt"))) == 2
+
+
+@needs_ref
+@pytest.mark.skipif("marching" not in CASTERS, reason="no MarchingCaster")
+@pytest.mark.parametrize("prefix", ["", "willow_"])
+def test_marching_matches_reference_on_real_maps(prefix):
+    """Measured (px): Stata median 5e-6, p99 2.6e-4, max 7.8e-4; Willow p99 1.4e-4, max 5.1e-4."""
+    grid, x, y, th, ref, max_range = load_reference(prefix)
+    r = make_caster("marching", grid, max_range).cast_rays(x, y, th).double().numpy()
+    err_px = np.abs(r - ref) / grid.resolution
+    assert np.median(err_px) < 1e-4
+    assert np.percentile(err_px, 99) < 1e-3
+    assert err_px.max() < 2e-3
+
+
+@needs_ref
+@pytest.mark.slow
+@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
+@pytest.mark.parametrize("prefix", ["", "willow_"])
+def test_lut_on_real_maps(prefix):
+    grid, x, y, th, ref, max_range = load_reference(prefix)
+    lut = make_caster("lut", grid, max_range)  # region "auto" -> known-free cells on both maps
+    err_px = np.abs(lut.cast_rays(x, y, th).double().numpy() - ref) / grid.resolution
+    # measured: see benchmarks/raycast.py; nearest 108-bin lookup from cell centres
+    assert np.median(err_px) < 1.0
+    assert np.percentile(err_px, 90) < 6.0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("name", NAMES)
+def test_cuda_matches_cpu(name):
+    grid = _synthetic_maps()[0]
+    c = make_caster(name, grid, 10.0, **CASTER_KW[name])
+    x, y, th = random_rays(grid, 20000, seed=7)
+    r_cpu = c.cast_rays(x, y, th)
+    r_gpu = c.cast_rays(x.cuda(), y.cuda(), th.cuda())
+    assert r_gpu.device.type == "cuda"
+    diff = (r_gpu.cpu() - r_cpu).abs()
+    # float32 sin/cos differ in the last bit between devices: rare bin/tie flips for the LUT
+    assert (diff > 1e-3).float().mean() < (2e-3 if name == "lut" else 1e-3)
+    poses = grid.sample_free_poses(100, generator=torch.Generator().manual_seed(1))
+    angles = torch.linspace(-1.5, 1.5, 31)
+    assert ((c.cast(poses.cuda(), angles.cuda()).cpu() - c.cast(poses, angles)).abs() > 1e-3).float().mean() < 2e-3

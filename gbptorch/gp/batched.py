@@ -49,6 +49,7 @@ __all__ = [
     "reduced_posterior",
     "predict_reduced",
     "masked_gaussian_log_prob",
+    "precision_log_prob",
     "replicate_log_likelihood_correction",
     "NotPositiveDefiniteError",
 ]
@@ -255,6 +256,54 @@ def predict_reduced(
     cov = k_test - x.mT @ x
     cov = cov + torch.diag_embed(v_test)
     return mu, cov
+
+
+def precision_log_prob(
+    k_inv: Tensor,
+    rbar: Tensor,
+    v: Tensor,
+    samples: int,
+    mean: Tensor,
+    x: Tensor,
+    name: str = "GBP",
+) -> Tensor:
+    r"""``log N(x; mu*, Sigma*)`` of the reduced GBP in precision form (no ``B x B`` products).
+
+    Same value as :func:`reduced_posterior` + :func:`masked_gaussian_log_prob` (all beams
+    valid), from the fixed inverse range kernel ``k_inv = K^{-1} (B, B)`` (one per angle set)
+    and two *diagonal updates* of it per particle, with ``D = diag(v / S)``, ``V = diag(v)``:
+
+    * ``G_1 = K^{-1} + D^{-1}``: ``K A^{-1} = G_1^{-1} D^{-1}``, so ``mu* = m + G_1^{-1} D^{-1} (rbar - m)``;
+    * ``Sigma* = V + (K^{-1} + D^{-1})^{-1}``; with ``G_2 = G_1 + V^{-1}`` (Woodbury)
+      ``Sigma*^{-1} = V^{-1} - V^{-1} G_2^{-1} V^{-1}`` and
+      ``log det Sigma* = log det V + log det G_2 - log det G_1``.
+
+    Two ``B x B`` Cholesky factorisations and three triangular solves with one right-hand side
+    per particle: about ``2/3 B^3`` flops against ``~2.7 B^3`` for the covariance form. Needs a
+    well-conditioned ``K`` (the caller checks; :class:`~gbptorch.models.gbp.GBPModel` falls back
+    to the covariance form when ``cond(K) > 1e10``).
+
+    Args:
+        k_inv: ``B x B`` inverse range-kernel matrix.
+        rbar, v: ``... x B`` replicate means and noise variances.
+        samples: ``S``.
+        mean: ``...`` constant prior means.
+        x: ``... x B`` (or ``B``) observed ranges.
+    """
+    d = v / samples
+    g1 = k_inv + torch.diag_embed(1.0 / d)
+    l1 = cholesky_jitter(g1, name=name)
+    mu = mean[..., None] + torch.cholesky_solve(((rbar - mean[..., None]) / d)[..., None], l1)[..., 0]
+    r = x - mu
+    g2 = g1
+    g2.diagonal(dim1=-2, dim2=-1).add_(1.0 / v)  # in place: g1 is not needed any more
+    l2 = cholesky_jitter(g2, name=name)
+    u = r / v
+    w = torch.linalg.solve_triangular(l2, u[..., None], upper=False)[..., 0]
+    quad = (r * u).sum(-1) - w.square().sum(-1)
+    logdet = (torch.log(v).sum(-1) + 2.0 * torch.log(l2.diagonal(dim1=-2, dim2=-1)).sum(-1)
+              - 2.0 * torch.log(l1.diagonal(dim1=-2, dim2=-1)).sum(-1))
+    return -0.5 * (quad + logdet + x.shape[-1] * _LOG_2PI)
 
 
 def masked_gaussian_log_prob(x: Tensor, mu: Tensor, cov: Tensor, mask: Optional[Tensor] = None,

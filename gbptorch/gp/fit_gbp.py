@@ -42,7 +42,7 @@ Example:
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Optional, Sequence
 
 import gpytorch
 import torch
@@ -60,9 +60,13 @@ from gbptorch.gp.batched import (
 )
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
 from gbptorch.maps.grid import OccupancyGrid
-from gbptorch.models.gbp import DEFAULT_SIGMA_X, GBPModel
 from gbptorch.raycast.base import RayCaster
 from gbptorch.scans import LaserScan
+
+if TYPE_CHECKING:  # the model lives a layer up (models/); imported lazily, so gp/ never cycles
+    from gbptorch.models.gbp import GBPModel
+
+DEFAULT_SIGMA_X = (0.05, 0.05, 0.02)  # == gbptorch.models.gbp.DEFAULT_SIGMA_X
 
 __all__ = ["fit_gbp", "simulate_replicates"]
 
@@ -92,6 +96,8 @@ def simulate_replicates(
 ) -> Tensor:
     """``R (N, S, B)``: ``samples`` casts around each pose ``(N, 3)`` with independent Gaussian
     offsets of std ``sigma_x`` (the fit uses fresh, independent draws per pose)."""
+    from gbptorch.models.gbp import GBPModel
+
     model = GBPModel(caster, sigma_x=sigma_x, samples=samples, dtype=dtype, antithetic=False,
                      common_random_numbers=False, sensor_offset=sensor_offset)
     xs = model.sample_poses(poses, generator=generator)
@@ -171,6 +177,8 @@ def fit_gbp(
     Returns:
         The fitted :class:`GBPModel` (in ``eval`` mode, buffers in float64).
     """
+    from gbptorch.models.gbp import GBPModel
+
     if noise_targets not in ("mlhgp", "replicate"):
         raise ValueError(f"noise_targets must be 'mlhgp' or 'replicate', got {noise_targets!r}")
     if scans is not None:

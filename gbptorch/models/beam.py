@@ -350,30 +350,30 @@ def sample_beam_ranges(
     return (out, comp.to(expected.device)) if return_components else out
 
 
-def _maximise_1d(f, t: Tensor, steps: int = 8) -> Tensor:
-    """A few safeguarded Newton steps maximising the scalar function ``f`` of a 0-dim ``t``."""
+def _maximise_1d(f, t: Tensor, steps: int = 3, h: float = 1e-4) -> Tensor:
+    """A few safeguarded Newton steps maximising the scalar function ``f`` of a 0-dim float64
+    ``t`` (derivatives by central differences with step ``h``; backtracking keeps each step an
+    ascent step, so the EM stays monotone)."""
     t = t.detach().clone()
-    for _ in range(steps):
-        tt = t.clone().requires_grad_(True)
-        val = f(tt)
-        (g,) = torch.autograd.grad(val, tt, create_graph=True)
-        (h,) = torch.autograd.grad(g, tt)
-        f0, g, h = val.detach(), g.detach(), h.detach()
-        if not bool(torch.isfinite(g)):
-            break
-        step = (-g / h if bool(h < 0) else torch.sign(g) * 0.5).clamp(-1.0, 1.0)
-        if float(step.abs()) < 1e-10:
-            break
-        accepted = False
-        with torch.no_grad():
-            for _ in range(20):
+    with torch.no_grad():
+        for _ in range(steps):
+            f0, fp, fm = f(t), f(t + h), f(t - h)
+            g = (fp - fm) / (2 * h)
+            hess = (fp - 2 * f0 + fm) / (h * h)
+            if not bool(torch.isfinite(g)):
+                break
+            step = (-g / hess if bool(hess < 0) else torch.sign(g) * 0.5).clamp(-1.0, 1.0)
+            if float(step.abs()) < 1e-10:
+                break
+            accepted = False
+            for _ in range(30):
                 fc = f(t + step)
                 if bool(torch.isfinite(fc)) and bool(fc >= f0):
                     t, accepted = t + step, True
                     break
                 step = step / 2
-        if not accepted:
-            break
+            if not accepted:
+                break
     return t
 
 

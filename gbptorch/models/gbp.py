@@ -65,10 +65,12 @@ from torch import Tensor
 from gbptorch.geometry import wrap_angle
 from gbptorch.gp.batched import (
     angular_distance,
+    cholesky_jitter,
     masked_gaussian_log_prob,
     masked_smooth_log_noise,
     matern52,
     noise_smoother,
+    precision_log_prob,
     predict_reduced,
     reduced_posterior,
     replicate_moments,
@@ -122,6 +124,11 @@ class GBPModel(MeasurementModel):
         common_random_numbers: share the offsets among the poses of a call.
         backend: ``"batched"`` (hand-written Cholesky path, default) or ``"gpytorch"`` (a
             batch GPyTorch ``ExactGP`` on the reduced data; slower, the reference).
+        solver: how the batched backend scores scans whose valid beams all poses share:
+            ``"precision"`` (diagonal updates of the fixed ``K^{-1}``, two Cholesky factorisations
+            and no ``B x B`` products, :func:`~gbptorch.gp.batched.precision_log_prob`),
+            ``"covariance"`` (forms ``Sigma*``), or ``"auto"`` (default: precision unless
+            ``cond(K) > 1e10``). Per-pose beam masks always use the covariance form.
         sensor_offset: the sensor's pose on the robot.
     """
 
@@ -143,6 +150,7 @@ class GBPModel(MeasurementModel):
         antithetic: bool = True,
         common_random_numbers: bool = True,
         backend: str = "batched",
+        solver: str = "auto",
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
@@ -155,6 +163,8 @@ class GBPModel(MeasurementModel):
             raise ValueError(f"distance must be 'chordal' or 'arc', got {distance!r}")
         if backend not in ("batched", "gpytorch"):
             raise ValueError(f"backend must be 'batched' or 'gpytorch', got {backend!r}")
+        if solver not in ("auto", "precision", "covariance"):
+            raise ValueError(f"solver must be 'auto', 'precision' or 'covariance', got {solver!r}")
         if int(samples) < 1:
             raise ValueError(f"samples must be >= 1, got {samples}")
         values = dict(range_lengthscale=range_lengthscale, range_outputscale=range_outputscale,
@@ -178,6 +188,8 @@ class GBPModel(MeasurementModel):
         self.antithetic = bool(antithetic)
         self.common_random_numbers = bool(common_random_numbers)
         self.backend = backend
+        self.solver = solver
+        self._precision_cache: "OrderedDict[Any, Optional[Tensor]]" = OrderedDict()
         self._cache: "OrderedDict[Any, tuple[Tensor, Tensor, Tensor]]" = OrderedDict()
         self._offset_cache: dict[Any, Tensor] = {}
 
@@ -187,7 +199,8 @@ class GBPModel(MeasurementModel):
         """Constructor arguments other than the caster and the hyper-parameter buffers."""
         return dict(samples=self.samples, distance=self.distance, dtype=_dtype_name(self.dtype),
                     seed=self.seed, antithetic=self.antithetic,
-                    common_random_numbers=self.common_random_numbers, backend=self.backend)
+                    common_random_numbers=self.common_random_numbers, backend=self.backend,
+                    solver=self.solver)
 
     def hyperparameters(self) -> dict[str, Any]:
         """The global hyper-parameters as Python numbers (``sigma_x`` as a list)."""
@@ -203,6 +216,7 @@ class GBPModel(MeasurementModel):
             buf = getattr(self, k)
             buf.copy_(torch.as_tensor(val, dtype=buf.dtype, device=buf.device))
         self._cache.clear()
+        self._precision_cache.clear()
 
     def save(self, path: Union[str, Path]) -> None:
         """Save hyper-parameters (``state_dict``) and config; reload with :meth:`load`."""
@@ -269,6 +283,28 @@ class GBPModel(MeasurementModel):
         while len(self._cache) > 8:
             self._cache.popitem(last=False)
         return k, w, kg
+
+    def _k_inverse(self, angles: Tensor) -> Optional[Tensor]:
+        """``K^{-1}`` for the precision solver, or ``None`` when ``K`` is too ill-conditioned
+        (``cond > 1e10``, ``solver="auto"``); cached like :meth:`_matrices`."""
+        key = (angles.detach().cpu().numpy().tobytes(), str(angles.device), self.dtype, self.distance,
+               float(self.range_lengthscale), float(self.range_outputscale), self.solver)
+        if key in self._precision_cache:
+            self._precision_cache.move_to_end(key)
+            return self._precision_cache[key]
+        k, _, _ = self._matrices(angles)
+        eig = torch.linalg.eigvalsh(k.double())
+        cond = float(eig[-1] / eig[0]) if float(eig[0]) > 0 else math.inf
+        limit = 1e10 if self.dtype == torch.float64 else 1e4
+        if self.solver == "auto" and not cond < limit:
+            k_inv = None
+        else:
+            k_inv = torch.cholesky_inverse(cholesky_jitter(k, name=f"{type(self).__name__} range kernel"))
+            k_inv = 0.5 * (k_inv + k_inv.mT)
+        self._precision_cache[key] = k_inv
+        while len(self._precision_cache) > 8:
+            self._precision_cache.popitem(last=False)
+        return k_inv
 
     # ------------------------------------------------------------------ sampling and casting
     def _unit_offsets(self, n: int, kind: str, generator: Optional[torch.Generator], p: int) -> Tensor:
@@ -385,6 +421,14 @@ class GBPModel(MeasurementModel):
             obs, angles = obs[..., index], angles[index]
         if mask is not None:
             mask = mask.to(ranges.device)
+        elif self.backend == "batched" and self.solver != "covariance":
+            k_inv = self._k_inverse(angles)
+            if k_inv is not None:
+                s = ranges.shape[-2]
+                rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
+                _, w, _ = self._matrices(angles)
+                v = torch.exp(smooth_log_noise(z, w, self._hyper("noise_mean", ranges.device)))
+                return precision_log_prob(k_inv, rbar, v, s, rbar.mean(-1), obs, name=type(self).__name__)
         mu, cov = self.local_posterior(ranges, angles, mask)
         return masked_gaussian_log_prob(obs, mu, cov, mask, name=type(self).__name__)
 

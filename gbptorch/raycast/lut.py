@@ -98,7 +98,9 @@ class LookupTableCaster(RayCaster):
         self.offset_correction = bool(offset_correction)
         self.build_chunk = int(build_chunk)
         self.builder = MarchingCaster(grid, max_range, unknown_is_occupied)
-        self.scale = self.max_range / _QMAX
+        # decode scale rounded up in float32, so the stored max range decodes to >= max_range and
+        # the final clamp returns exactly max_range (models test ``r >= max_range``)
+        self.scale = float(np.nextafter(np.float32(self.max_range / _QMAX), np.float32(np.inf)))
         self.build_seconds = 0.0
         self.from_cache = False
         table, cell_row, centres = self._load_or_build(cache_dir)
@@ -225,12 +227,13 @@ class LookupTableCaster(RayCaster):
             k1 = torch.remainder(lo + 1.0, t_bins).to(torch.int64)
             q0 = torch.take(table, base + k0).to(torch.float32)
             q1 = torch.take(table, base + k1).to(torch.float32)
-            r = torch.lerp(q0, q1, frac).mul_(self.scale)
+            r = torch.lerp(q0, q1, frac).mul_(self.scale).clamp_(max=self.max_range)
             k = torch.where(frac < 0.5, k0, k1)
         else:
             k = torch.remainder(torch.floor(bins_f + 0.5), t_bins).to(torch.int64)
             idx = (base + k).reshape(-1)
-            r = torch.index_select(table, 0, idx).reshape(k.shape).to(torch.float32).mul_(self.scale)
+            r = torch.index_select(table, 0, idx).reshape(k.shape).to(torch.float32)
+            r = r.mul_(self.scale).clamp_(max=self.max_range)
         if self.offset_correction:
             c = centres[rows]
             d = dirs[k]

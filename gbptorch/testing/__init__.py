@@ -8,6 +8,7 @@ from gbptorch.testing.measurement_model_test_case import (
     cuda_available,
     simulate_scan,
     small_test_grid,
+    torch_threads,
 )
 
 __all__ = [
@@ -17,4 +18,5 @@ __all__ = [
     "cuda_available",
     "simulate_scan",
     "small_test_grid",
+    "torch_threads",
 ]

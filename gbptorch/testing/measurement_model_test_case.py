@@ -28,6 +28,7 @@ tolerances, per pose value) and ``rtol64``/``atol64``.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from typing import Any, Optional, Sequence
@@ -47,6 +48,7 @@ __all__ = [
     "simulate_scan",
     "DTYPES",
     "cuda_available",
+    "torch_threads",
 ]
 
 DTYPES = (torch.float32, torch.float64)
@@ -54,6 +56,19 @@ DTYPES = (torch.float32, torch.float64)
 
 def cuda_available() -> bool:
     return torch.cuda.is_available()
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Temporarily run torch's CPU kernels on ``n`` threads (restored afterwards). Iterative
+    tests made of many medium-sized ops (EM) run far faster on one thread on a loaded machine,
+    where every parallel op waits for its slowest thread."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def small_test_grid(resolution: float = 0.05) -> OccupancyGrid:
