@@ -9,6 +9,11 @@ evaluations/s of the model alone (P * B / likelihood time) and of the whole upda
 log-log slope of the update time in P (1.0 = linear). The beam model uses the fastest caster
 available (``lut``; ``marching`` then ``exact`` as fallbacks, named in the table).
 
+Wall times on a shared machine overstate the cost: the table adds the process CPU time
+(``M beams/CPU-s``, summed over threads) and the 1-minute load average. On an oversubscribed
+machine run with ``OMP_WAIT_POLICY=PASSIVE`` (or ``--threads 1``): spinning OpenMP workers
+otherwise make multi-threaded torch 10-50x slower.
+
 Targets (2-core machine, P = 100k, B = 181): likelihood field >= 50 M beam evaluations/s, beam
 model (LUT caster) >= 10 M.
 
@@ -91,16 +96,22 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+CPU_TIMES: list[float] = []  # process CPU seconds of the last timeit call (all threads)
+
+
 def timeit(fn, device, repeat: int) -> float:
-    """Median wall time of ``fn()`` over ``repeat`` runs after one warm-up."""
+    """Median wall time of ``fn()`` over ``repeat`` runs after one warm-up (the median process
+    CPU time goes to ``CPU_TIMES[-1]``: on a shared, loaded machine wall time overstates cost)."""
     fn()
     _sync(device)
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         _sync(device)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    CPU_TIMES.append(statistics.median(cpu))
     return statistics.median(times)
 
 
@@ -168,19 +179,26 @@ def main(argv=None) -> int:
 
                 with torch.no_grad():
                     t_ll = timeit(lambda: model.log_likelihood(scan, start), device, repeat)
+                    c_ll = CPU_TIMES[-1]
                     t_pred = timeit(lambda: motion.sample(start, odom0, odom1, gen), device, repeat)
                     t_res = timeit(lambda: pf.resample(), device, repeat)
                     t_full = timeit(full, device, repeat)
+                    c_full = CPU_TIMES[-1]
                 rec = dict(model=mname, caster=cname, P=p, B=b, t_update_s=t_full, t_likelihood_s=t_ll,
                            t_predict_s=t_pred, t_resample_s=t_res, updates_per_s=1.0 / t_full,
-                           beam_evals_per_s_model=p * b / t_ll, beam_evals_per_s_update=p * b / t_full)
+                           beam_evals_per_s_model=p * b / t_ll, beam_evals_per_s_update=p * b / t_full,
+                           cpu_update_s=c_full, cpu_likelihood_s=c_ll,
+                           beam_evals_per_cpu_s_model=p * b / max(c_ll, 1e-9),
+                           load_average=os.getloadavg()[0])
                 results.append(rec)
                 rows.append({"model": mname, "caster": cname, "P": p, "B": b,
                              "update ms": f"{t_full * 1e3:.2f}", "likelihood ms": f"{t_ll * 1e3:.2f}",
                              "predict ms": f"{t_pred * 1e3:.2f}", "resample ms": f"{t_res * 1e3:.2f}",
                              "updates/s": f"{1.0 / t_full:.1f}",
                              "M beams/s (model)": f"{p * b / t_ll / 1e6:.1f}",
-                             "M beams/s (update)": f"{p * b / t_full / 1e6:.1f}"})
+                             "M beams/s (update)": f"{p * b / t_full / 1e6:.1f}",
+                             "M beams/CPU-s (model)": f"{p * b / max(c_ll, 1e-9) / 1e6:.1f}",
+                             "load": f"{os.getloadavg()[0]:.1f}"})
                 print(rows[-1], flush=True)
 
     slopes = []
@@ -193,7 +211,7 @@ def main(argv=None) -> int:
                                    slope_likelihood_in_P=loglog_slope([r["P"] for r in sel],
                                                                       [r["t_likelihood_s"] for r in sel])))
     cols = ["model", "caster", "P", "B", "update ms", "likelihood ms", "predict ms", "resample ms", "updates/s",
-            "M beams/s (model)", "M beams/s (update)"]
+            "M beams/s (model)", "M beams/s (update)", "M beams/CPU-s (model)", "load"]
     info = machine_info()
     print()
     print(f"machine: {info}")

@@ -49,17 +49,24 @@ def machine_info() -> dict:
                 cuda=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
 
 
+CPU_TIMES: list = []  # process CPU seconds of the last timeit's best run
+
+
 def timeit(fn, repeat: int = 3) -> float:
     """Best wall time of ``fn()`` over ``repeat`` runs after one warm-up (the minimum is the
-    least disturbed by other processes on a shared machine)."""
+    least disturbed by other processes on a shared machine). The process CPU time of the
+    same runs goes to ``CPU_TIMES`` (minimum): on a loaded machine it is the steadier number
+    (it counts every thread, so with T threads it is up to T x the wall time)."""
     fn()
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if sum(times) > 20.0:  # keep slow configurations short
             break
+    CPU_TIMES[:] = [min(cpu)]
     return min(times)
 
 
@@ -84,11 +91,15 @@ def bench_config(caster, b: int, s: int, p: int, gen, dtype=torch.float64, backe
     with torch.no_grad():
         xs = model.sample_poses(poses)
         t_cast = timeit(lambda: model.cast_samples(xs, angles, MAX_RANGE), repeat)
+        c_cast = CPU_TIMES[0]
         ranges = model.cast_samples(xs, angles, MAX_RANGE)
         t_gp = timeit(lambda: model.log_likelihood_from_casts(scan, ranges), repeat)
+        c_gp = CPU_TIMES[0]
         t_total = timeit(lambda: model.log_likelihood(scan, poses), repeat)
+        c_total = CPU_TIMES[0]
     return dict(B=b, S=s, P=p, dtype=str(dtype).replace("torch.", ""), backend=backend, cast_s=t_cast, gp_s=t_gp,
-                total_s=t_total, likelihoods_per_s=p / t_total, rays_per_s=p * s * b / t_cast)
+                total_s=t_total, cast_cpu_s=c_cast, gp_cpu_s=c_gp, total_cpu_s=c_total,
+                likelihoods_per_s=p / t_total, rays_per_s=p * s * b / t_cast)
 
 
 class _FullGP(gpytorch.models.ExactGP):
@@ -140,9 +151,11 @@ def paper_per_particle(caster, b: int, s: int, n_particles: int, gen) -> dict:
                 lls.append(pred.log_prob(obs))
 
     t = timeit(run, repeat=1)
+    c = CPU_TIMES[0]
     batched = model.log_likelihood_from_casts(scan, ranges)
     err = float((torch.stack(lls) - batched).abs().max() / batched.abs().max())
-    return dict(B=b, S=s, particles=n_particles, seconds=t, per_particle_s=t / n_particles, max_rel_diff=err)
+    return dict(B=b, S=s, particles=n_particles, seconds=t, per_particle_s=t / n_particles,
+                per_particle_cpu_s=c / n_particles, max_rel_diff=err)
 
 
 def main(argv=None) -> int:
@@ -156,6 +169,7 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(args.seed)
+    load0 = os.getloadavg()
     grid = office()
     caster = make_caster(args.caster, grid, MAX_RANGE)
     if args.quick:
@@ -176,7 +190,8 @@ def main(argv=None) -> int:
                 row = bench_config(caster, b, s, p, gen)
                 rows.append(row)
                 print(f"B={b:4d} S={s:3d} P={p:6d}: cast {row['cast_s']:.4f} s  GP {row['gp_s']:.4f} s  "
-                      f"total {row['total_s']:.4f} s  ({row['likelihoods_per_s']:.0f} likelihoods/s)", flush=True)
+                      f"total {row['total_s']:.4f} s  ({row['likelihoods_per_s']:.0f} likelihoods/s; CPU s: cast "
+                      f"{row['cast_cpu_s']:.4f} GP {row['gp_cpu_s']:.4f} total {row['total_cpu_s']:.4f})", flush=True)
     extra = []
     for dtype, backend, p in ((torch.float32, "batched", 1000), (torch.float64, "gpytorch", 1000)):
         row = bench_config(caster, 61, 16, p, gen, dtype=dtype, backend=backend)
@@ -211,7 +226,8 @@ def main(argv=None) -> int:
         per_particle_batched = target["total_s"] / 1000
         summary = dict(
             target_config="P=1000, B=61, S=16",
-            total_s=target["total_s"], target_total_s=0.25, meets_time_target=target["total_s"] <= 0.25,
+            total_s=target["total_s"], total_cpu_s=target["total_cpu_s"], target_total_s=0.25,
+            meets_time_target=target["total_s"] <= 0.25,
             speedup_vs_paper_gp_only=paper["per_particle_s"] / (target["gp_s"] / 1000),
             speedup_vs_paper_whole_update=paper["per_particle_s"] / per_particle_batched,
             speedup_vs_gpytorch_batched_gp=extra[1]["gp_s"] / target["gp_s"],
@@ -222,14 +238,13 @@ def main(argv=None) -> int:
     print(f"GBP likelihood benchmark, caster={args.caster!r}, map=office(), {torch.get_num_threads()} threads, "
           f"torch {torch.__version__}")
     print()
-    print("| B | S | P | cast (s) | GP (s) | total (s) | likelihoods/s | rays/s |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
-        print(f"| {r['B']} | {r['S']} | {r['P']} | {r['cast_s']:.4f} | {r['gp_s']:.4f} | {r['total_s']:.4f} | "
-              f"{r['likelihoods_per_s']:.0f} | {r['rays_per_s']:.2e} |")
-    for r in extra:
-        print(f"| {r['B']} | {r['S']} | {r['P']} ({r['dtype']}, {r['backend']}) | {r['cast_s']:.4f} | {r['gp_s']:.4f} | "
-              f"{r['total_s']:.4f} | {r['likelihoods_per_s']:.0f} | {r['rays_per_s']:.2e} |")
+    print("| B | S | P | cast (s) | GP (s) | total (s) | likelihoods/s | rays/s | CPU s: cast / GP / total |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows + extra:
+        label = str(r["P"]) if r in rows else f"{r['P']} ({r['dtype']}, {r['backend']})"
+        print(f"| {r['B']} | {r['S']} | {label} | {r['cast_s']:.4f} | {r['gp_s']:.4f} | {r['total_s']:.4f} | "
+              f"{r['likelihoods_per_s']:.0f} | {r['rays_per_s']:.2e} | {r['cast_cpu_s']:.4f} / {r['gp_cpu_s']:.4f} / "
+              f"{r['total_cpu_s']:.4f} |")
     print()
     print(f"paper formulation, one GPyTorch ExactGP per particle on all S x B points (B=61, S=16; measured on "
           f"{paper['particles']} particles, casting excluded): {paper['per_particle_s'] * 1e3:.1f} ms per particle")
@@ -239,7 +254,7 @@ def main(argv=None) -> int:
         print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
     for sk in skipped:
         print(f"skipped B={sk['B']} S={sk['S']} P={sk['P']}: {sk['reason']}")
-    out = dict(benchmark="gbp", machine=machine_info(), caster=args.caster, map="office()", quick=args.quick,
+    out = dict(benchmark="gbp", machine=machine_info(), load_average_start=load0, load_average_end=os.getloadavg(), caster=args.caster, map="office()", quick=args.quick,
                rows=rows, extra=extra, paper_per_particle=paper, slopes=slopes, summary=summary, skipped=skipped)
     path = Path(args.json)
     path.parent.mkdir(parents=True, exist_ok=True)

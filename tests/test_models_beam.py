@@ -187,3 +187,24 @@ def test_with_project_exact_caster():
                          torch.Generator().manual_seed(0), 0.02, 5.0).to(dtype=torch.float32)
     poses = true + torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0.1]])
     torch.testing.assert_close(model.log_likelihood(scan, poses), ref.log_likelihood(scan, poses), rtol=1e-3, atol=0.5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fast_path_matches_log_space_density(dtype):
+    from gbptorch.models.beam import _fast_beam_log_density
+
+    g = torch.Generator().manual_seed(4)
+    zs = torch.cat([torch.tensor([0.0, 1e-5, 10.0, 9.99]), 10 * torch.rand(200, generator=g, dtype=torch.float64)])
+    z = torch.cat([torch.tensor([0.0, 3.0, 10.0, 2.0]), 10 * torch.rand(200, generator=g, dtype=torch.float64)])
+    z[50:60] = zs[50:60] + 1e-3  # near the hit peak
+    z[60:70] = 0.5 * zs[60:70]  # inside the short support
+    is_max = z >= 10.0
+    is_max[100:110] = True
+    lw = torch.log(torch.tensor([0.6, 0.2, 0.1, 0.1], dtype=torch.float64))
+    s, l = torch.tensor(0.05, dtype=torch.float64), torch.tensor(0.7, dtype=torch.float64)
+    ref = beam_log_density(z.clamp(max=10.0), zs, is_max, 10.0, lw, s, l)
+    fast = _fast_beam_log_density(z.to(dtype)[None].expand(3, -1), zs.to(dtype)[None].expand(3, -1).clone(),
+                                  is_max[None], 10.0, lw.to(dtype), s.to(dtype), l.to(dtype))
+    tol = dict(rtol=1e-5, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-10)
+    for row in fast:
+        torch.testing.assert_close(row.double(), ref, **tol)

@@ -5,7 +5,7 @@ import torch
 
 from gbptorch.geometry import wrap_angle
 from gbptorch.models import LandmarkModel, LandmarkObservation
-from gbptorch.testing import BaseMeasurementModelTestCase
+from gbptorch.testing import BaseMeasurementModelTestCase, torch_threads
 
 LANDMARKS = torch.tensor([[0.0, 0.0, 1.0], [3.0, 0.5, 2.0], [1.5, 2.5, 3.0], [-1.0, 2.0, 4.0], [2.5, -1.0, 5.0]])
 
@@ -71,7 +71,8 @@ def test_density_integrates_to_one_over_range_and_bearing():
             phi = -math.pi + (torch.arange(nphi, dtype=torch.float64) + 0.5) * (2 * math.pi / nphi)
             rr, pp = torch.meshgrid(r, phi, indexing="ij")
             obs = LandmarkObservation(rr.reshape(-1), pp.reshape(-1), torch.full((nr * nphi,), j))
-            lp = model.observation_log_density(obs, pose)[0]
+            with torch_threads(1):
+                lp = model.observation_log_density(obs, pose)[0]
             total = float(lp.exp().sum()) * (r_max / nr) * (2 * math.pi / nphi)
             print("landmark", j, "z_det", float(model.z_det), "integral - 1 =", total - 1.0)
             assert abs(total - 1.0) < 1e-4, (j, total)

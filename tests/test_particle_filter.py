@@ -260,7 +260,6 @@ def test_global_localization_furnished_room(room_run):
         assert err < 0.3 and frac > 0.95, (seed, err, frac)
 
 
-@pytest.mark.slow
 def test_global_localization_success_rate(room_run):
     """Measured (seeds 0-19, B = 31, 8 integrations): success 0.30 at P = 300, 0.85 at P = 1000,
     0.90 at P = 2000 (failures: the mass settles on a wrong, similar-looking place)."""

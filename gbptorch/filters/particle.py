@@ -31,7 +31,7 @@ count of first occurrences.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import torch
@@ -217,7 +217,8 @@ class ParticleFilter:
         :attr:`last_update`) an :class:`UpdateInfo`."""
         self.num_updates += 1
         info = UpdateInfo(step=self.num_updates)
-        ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=self.dtype)
+        with torch.no_grad():  # the filter never differentiates through the model
+            ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=self.dtype)
         if ll.shape != (self.num_particles,):
             raise ValueError(f"model.log_likelihood returned shape {tuple(ll.shape)}, expected ({self.num_particles},)")
         bad = ~torch.isfinite(ll)

@@ -159,6 +159,24 @@ def beam_log_density(
     return out
 
 
+def _fast_beam_log_density(z: Tensor, z_star: Tensor, is_max: Tensor, z_max: float, log_weights: Tensor,
+                           sigma_hit: Tensor, lambda_short: Tensor, short_floor: float = _SHORT_FLOOR) -> Tensor:
+    """:func:`beam_log_density` for ``max_bin = 0`` and ``w_rand > 0`` in linear space (about half
+    the passes): the density ``w_hit p_hit + w_short p_short + w_rand / z_max`` is at least
+    ``w_rand / z_max > 0``, so its log cannot underflow."""
+    w = log_weights.exp()
+    zs = z_star.clamp(0.0, z_max)
+    k = 1.0 / (sigma_hit * math.sqrt(2.0))
+    norm = torch.erf(zs * k).add_(torch.erf((z_max - zs) * k))  # 2 / eta
+    res = (z - zs).mul_(k)
+    p = res.square_().neg_().exp_().mul_(2.0 * w[0] / (sigma_hit * math.sqrt(2.0 * math.pi))).div_(norm)
+    top = zs.clamp(min=short_floor)
+    p_short = torch.expm1(-lambda_short * top).neg_().reciprocal_().mul_(torch.exp(-lambda_short * z))
+    p_short.mul_(w[1] * lambda_short)
+    p.add_(p_short.masked_fill_(z > top, 0.0)).add_(w[3] / z_max)
+    return p.log_().masked_fill_(is_max, 0.0).add_(torch.where(is_max, log_weights[2], torch.zeros_like(log_weights[2])))
+
+
 def _check_weights(weights: Sequence[float]) -> Tensor:
     w = torch.as_tensor([float(v) for v in weights], dtype=torch.float64)
     if w.shape != (4,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) <= 0:
@@ -212,7 +230,7 @@ class BeamModel(MeasurementModel):
         max_bin: float = 0.0,
         max_range: Optional[float] = None,
         trainable: bool = False,
-        chunk_beams: int = 1 << 21,
+        chunk_beams: int = 1 << 16,
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
@@ -287,8 +305,13 @@ class BeamModel(MeasurementModel):
         z_star = self.expected_ranges(poses, scan.angles)
         z_max = scan.range_max if self.max_range is None else self.max_range
         lw = self.log_weights.to(poses.dtype)
-        lp = beam_log_density(ranges.clamp(max=z_max), z_star, is_max | (ranges >= z_max), z_max, lw,
-                              self.sigma_hit.to(poses.dtype), self.lambda_short.to(poses.dtype), self.max_bin)
+        sigma, lam = self.sigma_hit.to(poses.dtype), self.lambda_short.to(poses.dtype)
+        is_max = is_max | (ranges >= z_max)
+        needs_grad = torch.is_grad_enabled() and any(q.requires_grad for q in self.parameters())
+        if self.max_bin == 0.0 and not needs_grad and bool(lw[3] > -math.inf):  # in-place fast path
+            lp = _fast_beam_log_density(ranges, z_star, is_max, z_max, lw, sigma, lam)
+        else:
+            lp = beam_log_density(ranges.clamp(max=z_max), z_star, is_max, z_max, lw, sigma, lam, self.max_bin)
         return torch.where(valid, lp, torch.zeros_like(lp))
 
     def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:

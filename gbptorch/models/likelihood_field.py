@@ -183,23 +183,21 @@ class LikelihoodFieldModel(MeasurementModel):
         dtype, device = poses.dtype, poses.device
         p = poses.shape[0]
         z_max = scan.range_max if self.max_range is None else self.max_range
-        ranges, valid, is_max = scan_beams(scan, poses)
-        hit = valid & ~is_max  # (R, B)
         angles = scan.angles.to(device=device, dtype=dtype)
         inv_res = 1.0 / self.grid.resolution
-        shared = ranges.shape[0] == 1
+        shared = scan.ranges.dim() == 1
+        ca, sa = torch.cos(angles) * inv_res, torch.sin(angles) * inv_res  # (B,) in cells per metre
         if shared:
-            idx = torch.nonzero(hit[0]).squeeze(1)
+            ranges, valid, is_max = scan_beams(scan, poses)
+            idx = torch.nonzero((valid & ~is_max)[0]).squeeze(1)
             if idx.numel() == 0:
                 return torch.zeros(p, dtype=dtype, device=device)
-            r = ranges[0, idx] * inv_res
-            a = angles[idx]
-            ex, ey = (r * torch.cos(a))[None], (r * torch.sin(a))[None]  # (1, B') grid cells
-            mask = None
-        else:
-            r = torch.where(hit, ranges, torch.zeros_like(ranges)) * inv_res
-            ex, ey = r * torch.cos(angles), r * torch.sin(angles)  # (P, B)
-            mask = hit
+            r = ranges[0, idx]
+            ex, ey = (r * ca[idx])[None], (r * sa[idx])[None]  # (1, B') end points, sensor frame, cells
+            raw = None
+        else:  # per-pose: the REP-117 hit mask is built chunk by chunk inside the loop
+            raw = scan.ranges.to(device=device, dtype=dtype)
+            ex, ey = ca[None], sa[None]
         g = self.grid.world_to_grid(self.sensor_poses(poses))  # (P, 3) grid frame
         off = _PAD - (0.5 if self.interpolation == "bilinear" else 0.0)
         px = g[:, 0] * inv_res + off
@@ -214,10 +212,16 @@ class LikelihoodFieldModel(MeasurementModel):
         b = ex.shape[1]
         step = max(1, self.chunk_beams // b)
         out = torch.empty(p, dtype=dtype, device=device)
+        rmin, rmax = scan.range_min, scan.range_max
         for s0 in range(0, p, step):
             sl = slice(s0, min(p, s0 + step))
-            exs, eys = (ex, ey) if shared else (ex[sl], ey[sl])
-            ms = None if mask is None else mask[sl]
+            if raw is None:
+                exs, eys, ms = ex, ey, None
+            else:
+                rr = raw[sl]
+                ms = (rr >= rmin) & (rr < rmax)  # hits only: NaN / -Inf / too close / max range fail
+                rr = torch.where(ms, rr, torch.zeros((), dtype=dtype, device=device))
+                exs, eys = rr * ex, rr * ey
             out[sl] = self._chunk(px[sl, None], py[sl, None], c[sl, None], s[sl, None], exs, eys, ms, table, consts)
         return out
 

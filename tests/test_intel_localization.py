@@ -1,0 +1,146 @@
+"""Real data: the Intel Research Lab map built with known poses, and tracking on raw odometry.
+
+Skips cleanly when the shared data sets are absent. The map is built from the same log that the
+filter then runs on, so the tracking numbers are a consistency check, not an independent
+benchmark; the slow even/odd test maps the even scans and localises on the odd ones. The full
+likelihood-field run takes about 5 s (one thread), so it is a default test; the beam model's
+(about 40 s) is marked slow.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from gbptorch.data.carmen import read_carmen, to_laser_scan
+from gbptorch.data.datasets import intel_raw_odometry
+from gbptorch.filters import ParticleFilter
+from gbptorch.geometry import wrap_angle
+from gbptorch.mapping import build_map
+from gbptorch.maps.grid import CellState
+from gbptorch.models import BeamModel, LikelihoodFieldModel
+from gbptorch.motion import OdometryMotionModel
+from gbptorch.raycast import ExactCaster, make_caster
+
+MOTION = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
+INIT_STD = (0.1, 0.1, 0.05)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Many small tensor ops: one thread is much faster than two on shared cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def intel(shared_file):
+    log = read_carmen(shared_file("intel", "intel-corrected.log.gz")).flaser
+    odom = intel_raw_odometry(shared_file("intel", "intel-odometry-raw.csv"))
+    assert torch.equal(odom.flaser_index, torch.arange(len(log)))
+    return to_laser_scan(log), log.laser_poses, odom.poses
+
+
+@pytest.fixture(scope="module")
+def intel_map(intel):
+    scans, poses, _ = intel
+    return build_map(scans, poses, name="intel")
+
+
+def _track(model, grid, scans, odom, gt, idx, particles=500, beams=61, seed=0):
+    sub = scans.subsample(beams)
+    pf = ParticleFilter(model, OdometryMotionModel(**MOTION), particles,
+                        generator=torch.Generator().manual_seed(seed), grid=grid)
+    idx = [int(i) for i in idx]
+    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INIT_STD, dtype=torch.float64) ** 2)
+    est = []
+    for k, i in enumerate(idx):
+        if k:
+            pf.predict(odom[idx[k - 1]].float(), odom[i].float())
+        pf.update(sub[i])
+        est.append(pf.estimate()[0].to(torch.float64))
+    est = torch.stack(est)
+    g = gt[idx]
+    pos = torch.linalg.vector_norm(est[:, :2] - g[:, :2], dim=-1)
+    head = wrap_angle(est[:, 2] - g[:, 2]).abs()
+    assert pf.num_reinitializations == 0
+    return pos, head
+
+
+def _lf(grid):
+    return LikelihoodFieldModel(grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
+
+
+def _summary(pos, head) -> str:
+    q = torch.tensor([0.5, 0.95], dtype=torch.float64)
+    pm, p95 = pos.quantile(q).tolist()
+    hm, h95 = head.quantile(q).tolist()
+    return (f"position mean {float(pos.mean()):.3f} median {pm:.3f} p95 {p95:.3f} max {float(pos.max()):.3f} m; "
+            f"heading mean {math.degrees(float(head.mean())):.2f} median {math.degrees(hm):.2f} "
+            f"p95 {math.degrees(h95):.2f} deg")
+
+
+def test_intel_map_sanity(intel, intel_map):
+    scans, poses, _ = intel
+    grid = intel_map.grid
+    w, h = grid.size_m
+    assert 25.0 < w < 45.0 and 25.0 < h < 45.0, grid.size_m  # the building is ~ 28 m x 28 m
+    assert grid.resolution == 0.05 and grid.origin[2] == 0.0
+    assert int(grid.occupied.sum()) > 5000 and int(grid.free.sum()) > 100_000
+    # every corrected pose lies in a free cell, away from the walls
+    assert bool((grid.state_at(poses[:, :2]) == CellState.FREE).all())
+    row, col = grid.world_to_cell(poses[:, :2])
+    assert float(grid.distance_field[row, col].min()) > 0.2  # measured 0.25 m
+
+
+def test_intel_map_recast_matches_logged_ranges(intel, intel_map):
+    scans, poses, _ = intel
+    caster = ExactCaster(intel_map.grid, max_range=30.0)  # the longest hit is 25.4 m
+    z = caster.cast(poses.to(torch.float32), scans.angles)
+    hit = scans.is_hit
+    err = (z - scans.ranges).abs()[hit]
+    assert float(err.median()) < 0.1, float(err.median())
+    assert float((err < 0.2).float().mean()) > 0.8
+
+
+def test_intel_tracking_first_150_scans(intel, intel_map):
+    scans, gt, odom = intel
+    pos, head = _track(_lf(intel_map.grid), intel_map.grid, scans, odom, gt, torch.arange(150))
+    print("LF, first 150 scans:", _summary(pos, head))
+    assert float(pos.mean()) < 0.15 and float(pos.max()) < 0.6
+    assert float(head.mean()) < math.radians(2.0) and float(head.max()) < math.radians(10.0)
+
+
+def test_intel_tracking_full_log_likelihood_field(intel, intel_map):
+    scans, gt, odom = intel
+    pos, head = _track(_lf(intel_map.grid), intel_map.grid, scans, odom, gt, torch.arange(len(gt)))
+    print("LF, all 910 scans:", _summary(pos, head))
+    assert float(pos.mean()) < 0.15 and float(pos.quantile(0.95)) < 0.35 and float(pos.max()) < 1.0
+    assert float(head.mean()) < math.radians(2.0) and float(head.quantile(0.95)) < math.radians(5.0)
+
+
+@pytest.mark.slow
+def test_intel_tracking_even_map_odd_scans(intel):
+    """Map from the even scans, localise on the odd ones (odometry composed over two records)."""
+    scans, gt, odom = intel
+    even, odd = torch.arange(0, len(gt), 2), torch.arange(1, len(gt), 2)
+    grid = build_map(scans[even], gt[even], name="intel-even").grid
+    pos, head = _track(_lf(grid), grid, scans, odom, gt, odd)
+    print("LF, even map / odd scans:", _summary(pos, head))
+    assert float(pos.mean()) < 0.2 and float(pos.quantile(0.95)) < 0.4
+    assert float(head.mean()) < math.radians(2.5) and float(head.quantile(0.95)) < math.radians(5.0)
+
+
+@pytest.mark.slow
+def test_intel_tracking_full_log_beam_model(intel, intel_map):
+    scans, gt, odom = intel
+    grid = intel_map.grid
+    model = BeamModel(make_caster("marching", grid, 40.0), sigma_hit=0.1)
+    pos, head = _track(model, grid, scans, odom, gt, torch.arange(len(gt)))
+    print("beam, all 910 scans:", _summary(pos, head))
+    assert float(pos.mean()) < 0.15 and float(pos.quantile(0.95)) < 0.35
+    assert float(head.mean()) < math.radians(2.0) and float(head.quantile(0.95)) < math.radians(5.0)
