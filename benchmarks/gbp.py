@@ -1,7 +1,8 @@
 """GBP measurement-model speed: particle likelihoods per second, split into ray casting and GP.
 
 For B beams, S samples per particle and P particles, one "update" is what a particle filter
-does per scan: draw the S poses per particle, ray-cast them (P * S * B rays), reduce the
+does per scan: draw the S poses per particle, ray-cast them (P * S * B rays; particles uniform over the office's free space,
+the scan from a fixed corridor pose), reduce the
 replicates, smooth the noise, and evaluate the local GBP (two batched B x B Cholesky
 factorisations per particle). Reported per configuration: cast time, GP time, total, particle
 likelihoods/s. In the same run: log-log slopes of the GP time in P and B, the batched GPyTorch
@@ -76,17 +77,31 @@ def slope(xs, ys) -> float:
     return sum((a - mx) * (b - my) for a, b in zip(lx, ly)) / sum((a - mx) ** 2 for a in lx)
 
 
-def make_scan(caster, angles, gen) -> tuple[LaserScan, torch.Tensor]:
-    true = caster.grid.sample_free_poses(1, generator=gen, clearance=0.5)
+def make_scan(caster, angles, gen, true=None) -> tuple[LaserScan, torch.Tensor]:
+    if true is None:
+        true = caster.grid.sample_free_poses(1, generator=gen, clearance=0.5)
     z = caster.cast(true, angles)[0]
     z = torch.where(z >= MAX_RANGE, torch.full_like(z, math.inf), z + 0.01 * torch.randn(z.shape, generator=gen))
     return LaserScan(z, angles, 0.05, MAX_RANGE), true
 
 
+TRUE_POSE = torch.tensor([[3.0, 7.0, 0.3]])  # office corridor, looking along it
+PARTICLES: dict = {}
+
+
+def particles(caster, p: int) -> torch.Tensor:
+    """The same particles for every configuration: uniform over the free space (as in global
+    localization), the first ``p`` of a fixed seeded draw of 10000."""
+    if "all" not in PARTICLES:
+        PARTICLES["all"] = caster.grid.sample_free_poses(10000, generator=torch.Generator().manual_seed(123),
+                                                         clearance=0.1)
+    return PARTICLES["all"][:p]
+
+
 def bench_config(caster, b: int, s: int, p: int, gen, dtype=torch.float64, backend="batched", repeat=3) -> dict:
     angles = beam_angles(b, math.pi)
-    scan, true = make_scan(caster, angles, gen)
-    poses = true + torch.randn(p, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.1])
+    scan, _ = make_scan(caster, angles, gen, TRUE_POSE)
+    poses = particles(caster, p)
     model = GBPModel(caster, samples=s, dtype=dtype, backend=backend)
     with torch.no_grad():
         xs = model.sample_poses(poses)
@@ -116,8 +131,8 @@ def paper_per_particle(caster, b: int, s: int, n_particles: int, gen) -> dict:
     from the same smoother, given to it for free), predictive at the B beams with noise v,
     log N(z; mu*, Sigma*). A Python loop over ``n_particles`` particles; casting excluded."""
     angles = beam_angles(b, math.pi)
-    scan, true = make_scan(caster, angles, gen)
-    poses = true + torch.randn(n_particles, 3, generator=gen) * torch.tensor([0.3, 0.3, 0.1])
+    scan, _ = make_scan(caster, angles, gen, TRUE_POSE)
+    poses = particles(caster, n_particles)
     model = GBPModel(caster, samples=s)
     with torch.no_grad():
         ranges = model.cast_samples(model.sample_poses(poses), angles, MAX_RANGE)

@@ -229,3 +229,15 @@ def test_fit_gbp_office_recovers_plausible_values():
     hp = model.hyperparameters()
     assert 0.02 < hp["range_lengthscale"] < 1.0
     assert -8.0 < hp["noise_mean"] < 0.0
+
+
+def test_chunked_equals_unchunked():
+    model, scan, poses = _scan_and_poses(n=7)
+    small = GBPModel(model.caster, samples=8, chunk_size=3)
+    torch.testing.assert_close(small.log_likelihood(scan, poses), model.log_likelihood(scan, poses),
+                               rtol=1e-10, atol=1e-10)
+    r = scan.ranges.expand(7, -1).clone()
+    r[1, 4] = math.nan
+    per_pose = LaserScan(r, scan.angles, scan.range_min, scan.range_max)
+    torch.testing.assert_close(small.log_likelihood(per_pose, poses), model.log_likelihood(per_pose, poses),
+                               rtol=1e-10, atol=1e-10)

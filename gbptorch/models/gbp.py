@@ -129,6 +129,8 @@ class GBPModel(MeasurementModel):
             and no ``B x B`` products, :func:`~gbptorch.gp.batched.precision_log_prob`),
             ``"covariance"`` (forms ``Sigma*``), or ``"auto"`` (default: precision unless
             ``cond(K) > 1e10``). Per-pose beam masks always use the covariance form.
+        chunk_size: poses evaluated together (a loop over chunks, not particles, bounds the
+            ``P x B x B`` work arrays: ~3 x 8 x chunk_size x B^2 bytes).
         sensor_offset: the sensor's pose on the robot.
     """
 
@@ -151,6 +153,7 @@ class GBPModel(MeasurementModel):
         common_random_numbers: bool = True,
         backend: str = "batched",
         solver: str = "auto",
+        chunk_size: int = 4096,
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
@@ -189,6 +192,9 @@ class GBPModel(MeasurementModel):
         self.common_random_numbers = bool(common_random_numbers)
         self.backend = backend
         self.solver = solver
+        self.chunk_size = int(chunk_size)
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self._precision_cache: "OrderedDict[Any, Optional[Tensor]]" = OrderedDict()
         self._cache: "OrderedDict[Any, tuple[Tensor, Tensor, Tensor]]" = OrderedDict()
         self._offset_cache: dict[Any, Tensor] = {}
@@ -200,7 +206,7 @@ class GBPModel(MeasurementModel):
         return dict(samples=self.samples, distance=self.distance, dtype=_dtype_name(self.dtype),
                     seed=self.seed, antithetic=self.antithetic,
                     common_random_numbers=self.common_random_numbers, backend=self.backend,
-                    solver=self.solver)
+                    solver=self.solver, chunk_size=self.chunk_size)
 
     def hyperparameters(self) -> dict[str, Any]:
         """The global hyper-parameters as Python numbers (``sigma_x`` as a list)."""
@@ -433,6 +439,17 @@ class GBPModel(MeasurementModel):
         return masked_gaussian_log_prob(obs, mu, cov, mask, name=type(self).__name__)
 
     def _log_likelihood_at(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
+        p = sample_poses.shape[0]
+        if p <= self.chunk_size:
+            return self._log_likelihood_chunk(scan, sample_poses, out_dtype)
+        out = []
+        for i in range(0, p, self.chunk_size):  # bounds the P x B x B work arrays
+            part = scan if scan.ranges.dim() == 1 else LaserScan(scan.ranges[i:i + self.chunk_size], scan.angles,
+                                                                  scan.range_min, scan.range_max)
+            out.append(self._log_likelihood_chunk(part, sample_poses[i:i + self.chunk_size], out_dtype))
+        return torch.cat(out)
+
+    def _log_likelihood_chunk(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
         index, mask = self._split_scan(scan)
         if index is not None and index.numel() == 0:
             return torch.zeros(sample_poses.shape[0], dtype=out_dtype, device=sample_poses.device)
