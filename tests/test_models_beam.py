@@ -208,3 +208,17 @@ def test_fast_path_matches_log_space_density(dtype):
     tol = dict(rtol=1e-5, atol=1e-4) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-10)
     for row in fast:
         torch.testing.assert_close(row.double(), ref, **tol)
+
+
+def test_chunked_evaluation_matches_single_chunk():
+    grid = small_test_grid()
+    caster = BruteForceCaster(grid, 5.0)
+    true = torch.tensor([1.1, 1.0, 0.4], dtype=torch.float64)
+    angles = beam_angles(31, 1.5 * math.pi, dtype=torch.float64)
+    poses = true + (torch.rand(23, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.5) * 0.4
+    shared = simulate_scan(caster, true, angles, 0.02, torch.Generator().manual_seed(1), 0.02, 5.0)
+    per = simulate_scan(caster, poses, angles, 0.02, torch.Generator().manual_seed(2), 0.02, 5.0)
+    big = BeamModel(caster, sigma_hit=0.05)
+    small = BeamModel(caster, sigma_hit=0.05, chunk_beams=2 * 31, cast_chunk_beams=5 * 31)
+    for scan in (shared, per):
+        torch.testing.assert_close(small.log_likelihood(scan, poses), big.log_likelihood(scan, poses))

@@ -133,3 +133,18 @@ def test_bad_arguments():
     model = LikelihoodFieldModel(grid)
     with pytest.raises(ValueError):
         model.log_likelihood(LaserScan(torch.ones(3, 5), torch.linspace(0, 1, 5)), torch.zeros(2, 3))
+
+
+def test_chunked_evaluation_matches_single_chunk():
+    grid = small_test_grid()
+    caster = BruteForceCaster(grid, 5.0)
+    true = torch.tensor([1.1, 1.0, 0.4], dtype=torch.float64)
+    angles = beam_angles(31, 1.5 * math.pi, dtype=torch.float64)
+    poses = true + (torch.rand(23, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 0.5) * 0.4
+    shared = simulate_scan(caster, true, angles, 0.02, torch.Generator().manual_seed(1), 0.02, 5.0)
+    per = simulate_scan(caster, poses, angles, 0.02, torch.Generator().manual_seed(2), 0.02, 5.0)
+    for interpolation in ("bilinear", "nearest"):
+        big = LikelihoodFieldModel(grid, sigma_hit=0.1, interpolation=interpolation)
+        small = LikelihoodFieldModel(grid, sigma_hit=0.1, interpolation=interpolation, chunk_beams=3 * 31)
+        for scan in (shared, per):
+            torch.testing.assert_close(small.log_likelihood(scan, poses), big.log_likelihood(scan, poses))

@@ -33,7 +33,10 @@ Numerics:
     so no cancellation). For ``z* -> 0`` (a pose inside a wall) ``p_short`` would collapse to a
     point mass at 0: its support is floored at ``short_floor`` (1 mm), which keeps it normalised
     and finite. Far-tail beams give large negative but finite log-densities (``p_rand`` floors
-    them when ``w_rand > 0``).
+    them when ``w_rand > 0``). With ``max_bin = 0``, ``w_rand > 0`` and no parameter gradient
+    requested, :class:`BeamModel` evaluates the mixture in linear space with in-place ops (its
+    log cannot underflow since the density is at least ``w_rand / z_max``); it matches the
+    log-space :func:`beam_log_density` (tested) at about half the cost.
 """
 
 from __future__ import annotations
@@ -206,7 +209,9 @@ class BeamModel(MeasurementModel):
         max_range: ``z_max`` (m); ``None`` uses each scan's ``range_max``.
         trainable: make the raw parameters require gradients (off by default: the filter's
             hot loop then builds no autograd graph).
-        chunk_beams: poses are processed in chunks of about this many beams (bounds memory).
+        chunk_beams: the mixture is evaluated in pose chunks of about this many beams (cache).
+        cast_chunk_beams: expected ranges are cast in pose chunks of about this many beams
+            (bounds memory; large, since casters have a per-call overhead).
         sensor_offset: the sensor's pose on the robot.
 
     Parameters are stored unconstrained: ``raw_log_weights (4,)`` (``log_softmax`` gives the log
@@ -231,6 +236,7 @@ class BeamModel(MeasurementModel):
         max_range: Optional[float] = None,
         trainable: bool = False,
         chunk_beams: int = 1 << 16,
+        cast_chunk_beams: int = 1 << 21,
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
@@ -248,6 +254,7 @@ class BeamModel(MeasurementModel):
         self.max_bin = float(max_bin)
         self.max_range = None if max_range is None else _check_positive(max_range, "max_range")
         self.chunk_beams = int(chunk_beams)
+        self.cast_chunk_beams = int(cast_chunk_beams)
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -298,11 +305,13 @@ class BeamModel(MeasurementModel):
         z = self.caster.cast(sp.to(dev), angles.to(device=dev, dtype=poses.dtype))
         return z.to(dtype=poses.dtype, device=poses.device)
 
-    def beam_log_likelihoods(self, scan: LaserScan, poses: Tensor) -> Tensor:
-        """Per-beam ``log p(z_b | x)`` ``(P, B)`` (0 for invalid beams)."""
+    def beam_log_likelihoods(self, scan: LaserScan, poses: Tensor, z_star: Optional[Tensor] = None) -> Tensor:
+        """Per-beam ``log p(z_b | x)`` ``(P, B)`` (0 for invalid beams); ``z_star (P, B)``: the
+        expected ranges when already cast."""
         self.check_inputs(scan, poses)
         ranges, valid, is_max = scan_beams(scan, poses)
-        z_star = self.expected_ranges(poses, scan.angles)
+        if z_star is None:
+            z_star = self.expected_ranges(poses, scan.angles)
         z_max = scan.range_max if self.max_range is None else self.max_range
         lw = self.log_weights.to(poses.dtype)
         sigma, lam = self.sigma_hit.to(poses.dtype), self.lambda_short.to(poses.dtype)
@@ -325,14 +334,18 @@ class BeamModel(MeasurementModel):
                 return torch.zeros(p, dtype=poses.dtype, device=poses.device)
             if keep.numel() < scan.num_beams:  # cast only the beams that count
                 scan = scan.select(keep.to(scan.angles.device))
-        step = max(1, self.chunk_beams // scan.num_beams)
-        if p <= step:
-            return self.beam_log_likelihoods(scan, poses).sum(-1)
-        out = []
-        for s in range(0, p, step):
-            sub = scan if scan.ranges.dim() == 1 else scan[s:s + step]
-            out.append(self.beam_log_likelihoods(sub, poses[s:s + step]).sum(-1))
-        return torch.cat(out)
+        b = scan.num_beams
+        step = max(1, self.chunk_beams // b)  # arithmetic chunk (cache sized)
+        cast_step = max(step, self.cast_chunk_beams // b)  # casting chunk (casters have per-call overhead)
+        out = torch.empty(p, dtype=poses.dtype, device=poses.device)
+        for c0 in range(0, p, cast_step):
+            c1 = min(p, c0 + cast_step)
+            z_star = self.expected_ranges(poses[c0:c1], scan.angles)
+            for s0 in range(c0, c1, step):
+                s1 = min(c1, s0 + step)
+                sub = scan if scan.ranges.dim() == 1 else scan[s0:s1]
+                out[s0:s1] = self.beam_log_likelihoods(sub, poses[s0:s1], z_star[s0 - c0:s1 - c0]).sum(-1)
+        return out
 
 
 # ---------------------------------------------------------------------- simulation and fitting

@@ -18,17 +18,20 @@ with the range kernel ``K`` (Matérn 5/2 of the angular distance, lengthscale ``
 and the noise GP (SE kernel, mean ``m_g``, observation noise ``s_g^2``) as a fixed ``B x B``
 smoother ``W`` shared by all particles. The ``S x B`` replicate data are reduced exactly to
 ``B`` means with noise ``v / S`` (see :mod:`gbptorch.gp.batched`), so each particle costs two
-``B x B`` Cholesky factorisations, batched over particles.
+``B x B`` Cholesky factorisations, batched over particles (by default in precision form:
+diagonal updates of the fixed ``K^{-1}``, no ``B x B`` products; see ``solver``).
 
 Convention:
     * hyper-parameters are global (one set per map and sensor), learned once by
       :func:`gbptorch.gp.fit_gbp.fit_gbp`; angles in radians, ranges in metres, variances m^2.
-    * REP 117: NaN, -Inf and too-close beams drop out (the exact marginal over the valid
-      beams: the local GP is still built on *all* beam angles of the scan, because its training
-      data are ray casts, not the readings); max-range readings (+Inf or >= ``range_max``) are
-      scored as the value ``range_max``, consistent with the casts, which are clamped to
-      ``min(range_max, caster.max_range)`` (use a caster with ``max_range == scan.range_max``).
-      A pose whose scan has no valid beam gets log-likelihood 0 (the empty product).
+    * REP 117: NaN, -Inf and too-close beams drop out — the result is exactly the model of
+      the scan with those beams removed (the local GBP is built from casts at the valid angles
+      only; when the poses' scans differ in their valid beams, masked rows/columns are
+      replaced by the identity in every ``B x B`` system, batched). Max-range readings (+Inf
+      or >= ``range_max``) are scored as the value ``range_max``, consistent with the casts,
+      which are clamped to ``min(range_max, caster.max_range)`` (use a caster with
+      ``max_range == scan.range_max``). A pose whose scan has no valid beam gets
+      log-likelihood 0 (the empty product).
     * sampling: by default the ``S`` standard offsets are *common random numbers* — one draw
       shared by every pose of a call — and *antithetic* (``+e`` and ``-e``), drawn from a
       generator seeded with ``seed`` when none is passed. The likelihood is then a
@@ -42,7 +45,7 @@ Example:
     >>> from gbptorch.maps.synthetic import office
     >>> from gbptorch.raycast import make_caster
     >>> caster = make_caster("exact", office(), max_range=10.0)
-    >>> model = GBPModel(caster, range_lengthscale=0.05, range_outputscale=4.0)
+    >>> model = GBPModel(caster, samples=16)  # or fit_gbp(grid, caster, angles, ...)
     >>> angles = torch.linspace(-math.pi / 2, math.pi / 2, 31)
     >>> pose = torch.tensor([[2.5, 7.0, 0.3]])
     >>> scan = LaserScan(caster.cast(pose, angles)[0], angles, 0.05, 10.0)
