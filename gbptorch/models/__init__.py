@@ -2,9 +2,11 @@
 
 from gbptorch.models.base import MeasurementModel, sample_region_poses, scan_beams
 from gbptorch.models.beam import BeamModel, fit_beam_model, sample_beam_ranges
+from gbptorch.models.gbp import GBPModel
 from gbptorch.models.landmark import LandmarkModel, LandmarkObservation
 from gbptorch.models.likelihood_field import LikelihoodFieldModel
 from gbptorch.models.uniform import UniformModel
+from gbptorch.gp.fit_gbp import fit_gbp  # noqa: E402  (after GBPModel: fit_gbp imports it lazily)
 
 __all__ = [
     "MeasurementModel",
@@ -17,4 +19,6 @@ __all__ = [
     "LikelihoodFieldModel",
     "LandmarkModel",
     "LandmarkObservation",
+    "GBPModel",
+    "fit_gbp",
 ]

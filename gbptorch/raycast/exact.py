@@ -63,7 +63,7 @@ class ExactCaster(RayCaster):
         dtype: computation dtype (``torch.float32``; ``torch.float64`` for a tighter reference).
 
     Accuracy: matches an independent float64 traversal to ~1e-4 cells in float32 (ties at cell
-    corners aside). Speed: roughly 1 M rays/s on 2 CPU threads for 10 m rays at 5 cm; use
+    corners aside). Speed: ~0.4 M random rays/s on the office map (10 m, 5 cm, one CPU thread); use
     :class:`~gbptorch.raycast.marching.MarchingCaster` or the lookup table for throughput.
 
     Example:

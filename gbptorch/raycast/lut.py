@@ -16,18 +16,30 @@ zeros. A per-cell ``int32`` index maps each cell to its row. Memory = ``rows * t
 H * W * 4`` bytes: the 20 m x 14 m office at 5 cm with 108 bins is 93 k rows -> 20 MB + 0.45 MB.
 
 Build: ``rows * theta_bins`` rays from the cell centres with the marching caster (exact), in
-chunks of ``build_chunk`` rays; ~10 M rays for the office map, a few seconds on 2 threads (the
-benchmark reports it). Optionally cached on disk (``cache_dir``), keyed on a hash of the map's
-cells, resolution, ``max_range`` and every table parameter.
+chunks of ``build_chunk`` rays: 10 M rays for the office map (20 m x 14 m, 5 cm, 108 bins),
+measured 2.7 s on one CPU thread (the benchmark reports it per map; on an oversubscribed machine
+two threads can be far slower than one). Optionally cached on disk (``cache_dir``), keyed on a
+hash of the map's cells, resolution, ``max_range`` and every table parameter.
 
-Discretisation error (vs the exact caster, random free-space rays, office map, 10 m, 108 bins;
-see ``benchmarks/raycast.py`` for the measured numbers on each map): the start is moved by up to
-half a cell diagonal (1.8 cm at 5 cm) and the heading by up to half a bin (1.67 deg), so typical
-errors are a few cm, growing with range and obliquity, and rays that graze an obstacle's edge can
-be off by metres (the p99). ``interpolate=True`` blends the two nearest bins linearly (smaller
-median error on walls, intermediate values at edges); ``offset_correction=True`` subtracts the
-projection of the start's offset from the cell centre onto the bin direction (exact for a ray
-that moves along itself; measured: smaller median error, at a few extra operations).
+Discretisation error vs the exact caster (random free-space rays, office map at 5 cm, 10 m,
+108 bins, measured): median 1.9 cm, p90 9 cm, p99 2.2 m. The start moves by up to half a cell
+diagonal (1.8 cm) and the heading by up to half a bin (1.67 deg), so typical errors are a few cm,
+growing with range and obliquity, and rays that graze an obstacle's edge from the cell centre but
+not from the true start (or vice versa) are off by metres: that is the p99, heavier on maps with
+many one-cell posts (cluttered(): p90 ~2 m). Options, measured on the same rays:
+
+==========================  ==========  ======  =====  =========================
+variant                     median (m)  p90     p99    speed (1 thread, random)
+==========================  ==========  ======  =====  =========================
+nearest (default)           0.019       0.090   2.23   ~42 M rays/s
+interpolate=True            0.018       0.174   1.75   ~15 M rays/s
+offset_correction=True      0.010       0.087   2.23   ~19 M rays/s
+both                        0.0065      0.174   1.75   ~12 M rays/s
+==========================  ==========  ======  =====  =========================
+
+``interpolate`` blends the two nearest bins linearly (intermediate values at edges: a worse p90);
+``offset_correction`` subtracts the projection of the start's offset from the cell centre onto
+the bin direction (exact for a ray that slides along itself), halving the median error.
 """
 
 from __future__ import annotations

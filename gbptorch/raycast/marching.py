@@ -18,8 +18,15 @@ therefore advance by ``G`` from wherever it is in the cell without skipping an o
 Cells next to an obstacle (``G = 0``) are left by one exact Amanatides–Woo boundary crossing
 instead, so the ray enters the obstacle cell through its boundary and the range is *exact* (up to
 float32 rounding, ~1e-4 cells; ties at cell corners may differ from the reference traversal).
-All rays march together; finished rays are compacted out every iteration, and the work is split
-into cache-sized chunks (``chunk_size`` rays).
+A pool of up to ``chunk_size`` rays marches together; every ``compact_every`` steps finished rays
+write their ranges and leave, and fresh rays refill the pool (so the working set stays
+cache-sized and the long tail of rays grazing walls is paid for once per call, not per chunk).
+The step is branch-free float arithmetic: ``torch.where`` and bool ops are 10-30x slower than
+float ops on CPU in this torch build, so they appear only at compaction.
+
+Speed (random free-space rays, office map, 10 m, 5 cm): ~3.5-4 M rays/s on one CPU thread;
+``benchmarks/raycast.py`` measures it on each map (rays that run parallel to a wall next to it
+need one exact crossing per cell, so maps dense in walls are slower).
 """
 
 from __future__ import annotations
@@ -61,10 +68,13 @@ class MarchingCaster(RayCaster):
         grid: the occupancy grid.
         max_range: maximum range (m).
         unknown_is_occupied: unknown cells stop rays (default: free).
-        chunk_size: rays marched together (cache-sized chunks are faster than one big batch).
+        chunk_size: rays marched together (the pool size; cache-sized is fastest on one thread,
+            larger pools amortise thread synchronisation when several threads share the work).
+        compact_every: march steps between compactions of the pool.
 
     Accuracy: the same ranges as :class:`~gbptorch.raycast.exact.ExactCaster` up to float32
-    rounding (measured on the Stata / Willow maps: median 0, p99 < 1e-3 cells).
+    rounding (measured vs the npz reference traversal on the Stata / Willow maps: median ~5e-6
+    px, p99 2.6e-4 px, max 7.8e-4 px; vs ExactCaster on the office map: max 1e-6 m).
 
     Example:
         >>> occ = torch.zeros(20, 20, dtype=torch.bool); occ[:, 15] = True
