@@ -324,12 +324,20 @@ def test_marching_matches_reference_on_real_maps(prefix):
 @pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
 @pytest.mark.parametrize("prefix", ["", "willow_"])
 def test_lut_on_real_maps(prefix):
+    """108-bin LUT vs the reference traversal, and vs range_libc's 108-bin giant lookup table on
+    the same rays (the npz's ``ranges_glt108``). Measured (px): Stata median 0.43, p75 1.1, p90 3.4
+    (range_libc GLT108: 0.71, -, 3.5); Willow median 0.47, p75 2.0, p90 36 (GLT108: 0.94, -, 55).
+    The npz occupancy has no unknown cells, so every non-obstacle cell gets a row (Stata: 490 MB,
+    ~50 s build on one thread)."""
     grid, x, y, th, ref, max_range = load_reference(prefix)
-    lut = make_caster("lut", grid, max_range)  # region "auto" -> known-free cells on both maps
+    lut = make_caster("lut", grid, max_range)
     err_px = np.abs(lut.cast_rays(x, y, th).double().numpy() - ref) / grid.resolution
-    # measured: see benchmarks/raycast.py; nearest 108-bin lookup from cell centres
+    glt = np.load(REF)[prefix + "ranges_glt108"].astype(np.float64)
+    err_glt = np.abs(np.minimum(glt, max_range / grid.resolution) - ref / grid.resolution)
     assert np.median(err_px) < 1.0
-    assert np.percentile(err_px, 90) < 6.0
+    assert np.percentile(err_px, 75) < 3.0
+    assert np.median(err_px) < np.median(err_glt)
+    assert np.percentile(err_px, 90) <= 1.05 * np.percentile(err_glt, 90)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

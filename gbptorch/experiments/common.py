@@ -33,6 +33,7 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast import RayCaster, make_caster
@@ -42,7 +43,7 @@ from gbptorch.sim import ScanSimulator
 __all__ = [
     "Sensor", "build_sensor", "write_json", "to_jsonable", "build_model", "build_filter", "build_motion",
     "make_generator", "derive_seed", "grid_key", "ResultsStore", "write_csv", "mean_ci", "wilson_interval",
-    "model_configs", "filter_fraction_within", "filter_estimate",
+    "model_configs", "filter_fraction_within", "filter_estimate", "progress",
 ]
 
 log = logging.getLogger("gbptorch")
@@ -386,3 +387,8 @@ class ResultsStore:
 
     def save(self) -> None:
         write_json(self.data, self.path)
+
+
+def progress(iterable: Iterable, desc: str, total: Optional[int] = None) -> Iterable:
+    """``tqdm`` progress bar for experiment loops (silent when stderr is not a terminal)."""
+    return tqdm(iterable, desc=desc, total=total, disable=None, leave=False)

@@ -36,7 +36,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from gbptorch.experiments.common import (
-    ResultsStore, build_filter, build_model, build_sensor, filter_fraction_within, make_generator, model_configs,
+    progress, ResultsStore, build_filter, build_model, build_sensor, filter_fraction_within, make_generator, model_configs,
     wilson_interval, write_csv,
 )
 from gbptorch.experiments.tracking import _DEFAULT_FILTER, resolve_waypoints
@@ -115,7 +115,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                          motion_noise, seed)
     for name, mcfg in mcfgs.items():
         m = None
-        for n in counts:
+        for n in progress(counts, f"global localization, {name}"):
             key = f"{name}/{n}"
             if key in store:
                 continue

@@ -40,7 +40,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from gbptorch.experiments.common import (
-    ResultsStore, build_filter, build_model, build_sensor, filter_estimate, make_generator, mean_ci, model_configs,
+    progress, ResultsStore, build_filter, build_model, build_sensor, filter_estimate, make_generator, mean_ci, model_configs,
     wilson_interval, write_csv,
 )
 from gbptorch.geometry import wrap_angle
@@ -118,7 +118,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     for b in beams:
         s = build_sensor(grid, sensor, device=device, caster=base.caster, num_beams=b)
         built: dict = {}
-        for r in range(num_runs):
+        for r in progress(range(num_runs), f"tracking, {b} beams"):
             keys = {name: f"{name}/{b}/{r}" for name in mcfgs}
             if all(k in store for k in keys.values()):
                 continue

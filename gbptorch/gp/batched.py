@@ -50,6 +50,8 @@ __all__ = [
     "predict_reduced",
     "masked_gaussian_log_prob",
     "precision_log_prob",
+    "outlier_robust_log_prob",
+    "OUTLIER_TESTS",
     "replicate_log_likelihood_correction",
     "NotPositiveDefiniteError",
 ]
@@ -329,6 +331,111 @@ def masked_gaussian_log_prob(x: Tensor, mu: Tensor, cov: Tensor, mask: Optional[
     w = torch.linalg.solve_triangular(lower, resid[..., None], upper=False)[..., 0]
     logdet = 2.0 * torch.log(lower.diagonal(dim1=-2, dim2=-1)).sum(-1)
     return -0.5 * (w.square().sum(-1) + logdet + n * _LOG_2PI)
+
+
+OUTLIER_TESTS = ("marginal", "loo")
+
+
+def outlier_robust_log_prob(
+    x: Tensor,
+    mu: Tensor,
+    cov: Tensor,
+    mask: Optional[Tensor] = None,
+    outlier_probability: float = 0.05,
+    log_outlier_density: Tensor | float = -math.log(10.0),
+    test: str = "marginal",
+    lower: Optional[Tensor] = None,
+    name: str = "GBP",
+    return_outliers: bool = False,
+):
+    r"""Outlier-robust ``log p(x)``: each valid entry is an inlier of ``N(mu, cov)`` or an outlier.
+
+    The model (per batch element, ``V`` its valid entries, ``eps`` the outlier probability and
+    ``u`` the outlier density, e.g. ``1 / range_max``): draw ``y ~ N(mu, cov)`` and independent
+    labels ``c_i ~ Bernoulli(eps)``; ``x_i = y_i`` for an inlier (``c_i = 0``), ``x_i ~ u`` for
+    an outlier. Marginalising ``y`` over the outliers ``O``, with inliers ``I = V \ O``,
+
+    .. math::
+
+        p(x) = \sum_{O \subseteq V} (1 - \epsilon)^{|I|} (\epsilon u)^{|O|}
+               \mathcal N(x_I; \mu_I, \Sigma_{II}),
+
+    a sum of ``2^{|V|}`` terms. This function returns the log of *one* term, that of the labels
+    of a single hard classification step (hard EM / classification EM): beam ``i`` is an
+    outlier when its responsibility
+
+    .. math::
+
+        r_i = \frac{\epsilon u}{\epsilon u + (1 - \epsilon) \mathcal N(x_i; m_i, s_i^2)} > \tfrac12,
+
+    with a per-entry predictive ``N(m_i, s_i^2)``:
+
+    * ``test="marginal"``: the marginal ``m_i = mu_i``, ``s_i^2 = Sigma_ii``;
+    * ``test="loo"``: the leave-one-out conditional given all other valid entries, from the
+      precision ``Q = Sigma_VV^{-1}``: ``m_i = x_i - (Q r)_i / Q_ii``, ``s_i^2 = 1 / Q_ii``
+      (``r = x - mu``).
+
+    The result is ``log N(x_I; mu_I, Sigma_II) + |I| log(1 - eps) + |O| log(eps u)`` (the
+    Gaussian part is the exact marginal over the inliers, :func:`masked_gaussian_log_prob`).
+    Being one term of the sum, it is a lower bound of the mixture's log-likelihood; it is exact
+    when the responsibilities are 0 or 1 (one labelling dominates the sum), and for a diagonal
+    ``Sigma`` the marginal test picks the largest term, within ``|V| log 2`` of the sum. With
+    ``eps = 0`` nothing is an outlier and the value is :func:`masked_gaussian_log_prob`.
+
+    Args:
+        x: A ``... x B`` tensor of observations (broadcast against ``mu``).
+        mu: A ``... x B`` tensor of means.
+        cov: A ``... x B x B`` tensor of covariances (broadcast against the batch of ``x``/``mu``).
+        mask: optional ``... x B`` bool of valid entries (others drop out, as
+            :func:`masked_gaussian_log_prob`; they are neither inliers nor outliers).
+        outlier_probability: ``eps`` in ``[0, 1)``.
+        log_outlier_density: ``log u`` (scalar or broadcastable to the batch).
+        test: ``"marginal"`` or ``"loo"`` (above).
+        lower: optional Cholesky factor of ``cov`` (all entries valid; reused by the ``"loo"`` test).
+        return_outliers: also return the ``... x B`` bool outlier labels.
+
+    Returns:
+        ``log p (...)`` (and the outlier labels when ``return_outliers``).
+    """
+    if test not in OUTLIER_TESTS:
+        raise ValueError(f"outlier test must be one of {OUTLIER_TESTS}, got {test!r}")
+    eps = float(outlier_probability)
+    if not 0.0 <= eps < 1.0:
+        raise ValueError(f"outlier_probability must be in [0, 1), got {outlier_probability}")
+    resid = x - mu
+    batch = torch.broadcast_shapes(resid.shape[:-1], cov.shape[:-2])
+    b = resid.shape[-1]
+    resid = resid.expand(*batch, b)
+    valid = torch.ones_like(resid, dtype=torch.bool) if mask is None else mask.expand(*batch, b)
+    if eps == 0.0:
+        ll = masked_gaussian_log_prob(x.expand(*batch, b), mu.expand(*batch, b), cov, mask, name=name)
+        out = torch.zeros_like(valid)
+        return (ll, out) if return_outliers else ll
+    r0 = torch.where(valid, resid, torch.zeros_like(resid))
+    if test == "marginal":
+        var = cov.diagonal(dim1=-2, dim2=-1).expand(*batch, b)
+        log_n = -0.5 * (r0.square() / var + torch.log(var) + _LOG_2PI)
+    else:
+        if lower is None or mask is not None:
+            eye = torch.eye(b, dtype=cov.dtype, device=cov.device)
+            c = cov if mask is None else torch.where(valid[..., :, None] & valid[..., None, :], cov, eye)
+            lower = cholesky_jitter(c, name=name)
+        qr = torch.cholesky_solve(r0[..., None], lower.expand(*batch, b, b) if lower.shape[:-2] != batch
+                                  else lower)[..., 0]
+        eye = torch.eye(b, dtype=lower.dtype, device=lower.device)
+        l_inv = torch.linalg.solve_triangular(lower, eye.expand_as(lower), upper=False)
+        q_diag = l_inv.square().sum(-2).expand(*batch, b)  # diag(Q) = column norms of L^{-1}
+        log_n = -0.5 * (qr.square() / q_diag - torch.log(q_diag) + _LOG_2PI)
+    log_out = math.log(eps) + torch.as_tensor(log_outlier_density, dtype=resid.dtype, device=resid.device)
+    log_in = math.log1p(-eps)
+    if log_out.dim() > 0:
+        log_out = log_out[..., None]
+    outliers = valid & (log_out > log_in + log_n)
+    inliers = valid & ~outliers
+    ll = masked_gaussian_log_prob(x.expand(*batch, b), mu.expand(*batch, b), cov, inliers, name=name)
+    n_out = outliers.sum(-1).to(ll.dtype)
+    ll = ll + inliers.sum(-1).to(ll.dtype) * log_in + n_out * (log_out[..., 0] if log_out.dim() > 0 else log_out)
+    return (ll, outliers) if return_outliers else ll
 
 
 def replicate_log_likelihood_correction(ranges: Tensor, v: Tensor) -> Tensor:

@@ -21,6 +21,29 @@ smoother ``W`` shared by all particles. The ``S x B`` replicate data are reduced
 ``B x B`` Cholesky factorisations, batched over particles (by default in precision form:
 diagonal updates of the fixed ``K^{-1}``, no ``B x B`` products; see ``solver``).
 
+Outliers (``outlier_probability = eps > 0``; off by default, the paper's model): the joint
+Gaussian has no outlier component, so one short or random reading on a beam with a small
+predictive variance costs hundreds of nats (docs/gbp_outliers.md). With ``eps > 0`` each valid
+beam is an inlier of the joint Gaussian or, with probability ``eps``, an outlier of density ``u``
+(``outlier_density``, default ``1 / range_max``); the exact likelihood is a sum over the
+``2^B`` labellings. The model scores the one labelling of a hard classification step (hard /
+classification EM): beam ``i`` is an outlier when its responsibility
+``eps u / (eps u + (1 - eps) N(z_i; m_i, s_i^2)) > 1/2``, with the beam's marginal predictive
+``(mu*_i, Sigma*_ii)`` (``outlier_test="marginal"``) or its leave-one-out conditional given the
+other valid beams (``"loo"``: ``m_i = z_i - (Q r)_i / Q_ii``, ``s_i^2 = 1 / Q_ii``, ``Q =
+Sigma*^{-1}``, ``r = z - mu*``), and
+
+.. math::
+
+    \log p(z \mid x) \approx \log \mathcal N(z_I; \mu^*_I, \Sigma^*_{II})
+        + |I| \log(1 - \epsilon) + |O| \log(\epsilon u)
+
+with inliers ``I`` and outliers ``O`` among the valid beams: the exact marginal of the local
+GBP over the inliers (the masking of :func:`~gbptorch.gp.batched.masked_gaussian_log_prob`;
+the GBP itself is still built on all valid beams' casts: an outlier is a corrupted reading,
+not a missing angle). It is one term of the mixture's sum, so a lower bound, exact when the
+responsibilities are 0/1; batched with per-pose labels.
+
 Convention:
     * hyper-parameters are global (one set per map and sensor), learned once by
       :func:`gbptorch.gp.fit_gbp.fit_gbp`; angles in radians, ranges in metres, variances m^2.
@@ -72,6 +95,8 @@ from gbptorch.gp.batched import (
     masked_gaussian_log_prob,
     masked_smooth_log_noise,
     matern52,
+    OUTLIER_TESTS,
+    outlier_robust_log_prob,
     noise_smoother,
     precision_log_prob,
     predict_reduced,
@@ -135,6 +160,16 @@ class GBPModel(MeasurementModel):
         chunk_size: poses evaluated together (a loop over chunks, not particles, bounds the
             ``P x B x B`` work arrays: ~3 x 8 x chunk_size x B^2 bytes).
         sensor_offset: the sensor's pose on the robot.
+        outlier_probability: ``eps``, the probability that a valid beam is an outlier (a short,
+            random or failed reading the joint Gaussian does not describe). ``0`` (default) is the
+            paper's model, scored exactly as before. ``eps > 0`` scores each valid beam as an
+            inlier of the joint Gaussian or an outlier with density ``outlier_density``, by one
+            hard classification step (see "Outliers" in the module docstring and
+            :func:`~gbptorch.gp.batched.outlier_robust_log_prob`); always the covariance form.
+        outlier_density: ``u``, the outliers' density (1/m); ``None``: uniform on
+            ``[0, scan.range_max]``, ``1 / range_max``.
+        outlier_test: the per-beam predictive the classification uses: ``"marginal"`` (default,
+            ``N(mu_i, Sigma_ii)``) or ``"loo"`` (conditional on the other valid beams).
     """
 
     def __init__(
@@ -158,8 +193,21 @@ class GBPModel(MeasurementModel):
         solver: str = "auto",
         chunk_size: int = 4096,
         sensor_offset: Optional[Sequence[float]] = None,
+        outlier_probability: float = 0.0,
+        outlier_density: Optional[float] = None,
+        outlier_test: str = "marginal",
     ) -> None:
         super().__init__(sensor_offset)
+        eps = float(outlier_probability)
+        if not (math.isfinite(eps) and 0.0 <= eps < 1.0):
+            raise ValueError(f"outlier_probability must be in [0, 1), got {outlier_probability}")
+        if outlier_density is not None and not (math.isfinite(float(outlier_density)) and float(outlier_density) > 0):
+            raise ValueError(f"outlier_density must be positive (or None), got {outlier_density}")
+        if outlier_test not in OUTLIER_TESTS:
+            raise ValueError(f"outlier_test must be one of {OUTLIER_TESTS}, got {outlier_test!r}")
+        self.outlier_probability = eps
+        self.outlier_density = None if outlier_density is None else float(outlier_density)
+        self.outlier_test = str(outlier_test)
         if isinstance(dtype, str):
             if dtype not in _DTYPES:
                 raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
@@ -209,7 +257,9 @@ class GBPModel(MeasurementModel):
         return dict(samples=self.samples, distance=self.distance, dtype=_dtype_name(self.dtype),
                     seed=self.seed, antithetic=self.antithetic,
                     common_random_numbers=self.common_random_numbers, backend=self.backend,
-                    solver=self.solver, chunk_size=self.chunk_size)
+                    solver=self.solver, chunk_size=self.chunk_size,
+                    outlier_probability=self.outlier_probability, outlier_density=self.outlier_density,
+                    outlier_test=self.outlier_test)
 
     def hyperparameters(self) -> dict[str, Any]:
         """The global hyper-parameters as Python numbers (``sigma_x`` as a list)."""
@@ -430,7 +480,7 @@ class GBPModel(MeasurementModel):
             obs, angles = obs[..., index], angles[index]
         if mask is not None:
             mask = mask.to(ranges.device)
-        elif self.backend == "batched" and self.solver != "covariance":
+        elif self.backend == "batched" and self.solver != "covariance" and self.outlier_probability == 0.0:
             k_inv = self._k_inverse(angles)
             if k_inv is not None:
                 s = ranges.shape[-2]
@@ -439,7 +489,23 @@ class GBPModel(MeasurementModel):
                 v = torch.exp(smooth_log_noise(z, w, self._hyper("noise_mean", ranges.device)))
                 return precision_log_prob(k_inv, rbar, v, s, rbar.mean(-1), obs, name=type(self).__name__)
         mu, cov = self.local_posterior(ranges, angles, mask)
+        if self.outlier_probability > 0.0:
+            return self.robust_log_prob(obs, mu, cov, mask, scan.range_max)
         return masked_gaussian_log_prob(obs, mu, cov, mask, name=type(self).__name__)
+
+    def log_outlier_density(self, range_max: float) -> float:
+        """``log u``: ``log outlier_density``, or ``-log range_max`` (uniform) when it is ``None``."""
+        return math.log(self.outlier_density) if self.outlier_density is not None else -math.log(float(range_max))
+
+    def robust_log_prob(self, obs: Tensor, mu: Tensor, cov: Tensor, mask: Optional[Tensor], range_max: float,
+                        lower: Optional[Tensor] = None, return_outliers: bool = False):
+        """The outlier-robust score of observations ``obs (..., B)`` under the predictive
+        ``mu (..., B)``, ``cov (..., B, B)`` (REP-117 ``mask (..., B)`` or ``None``) with this
+        model's ``outlier_probability``, density and test
+        (:func:`~gbptorch.gp.batched.outlier_robust_log_prob`)."""
+        return outlier_robust_log_prob(obs, mu, cov, mask, self.outlier_probability,
+                                       self.log_outlier_density(range_max), self.outlier_test, lower=lower,
+                                       name=type(self).__name__, return_outliers=return_outliers)
 
     def _log_likelihood_at(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
         p = sample_poses.shape[0]
