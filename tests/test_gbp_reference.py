@@ -307,3 +307,61 @@ def test_precision_solver_equals_covariance_solver(num_beams):
         lls[solver] = model.log_likelihood(scan, poses)
     assert _rel(lls["precision"], lls["covariance"]) < 1e-9
     assert _rel(lls["auto"], lls["covariance"]) < 1e-9
+
+
+# ---------------------------------------------------------------------------- outlier-robust score
+@pytest.mark.parametrize("test", ["marginal", "loo"])
+def test_outlier_robust_score_is_one_term_of_the_mixture(test):
+    """outlier_robust_log_prob == the enumerated mixture term of its labelling (<= the full sum,
+    over all 2^B labellings, by brute force); the LOO predictive == the explicit conditional."""
+    import itertools
+
+    from gbptorch.gp.batched import outlier_robust_log_prob
+
+    g = torch.Generator().manual_seed(0)
+    b, eps, log_u = 5, 0.1, -math.log(5.0)
+    a = torch.randn(3, b, b, generator=g, dtype=DT)
+    cov = a @ a.mT / b + 0.05 * torch.eye(b, dtype=DT)
+    mu = torch.randn(3, b, generator=g, dtype=DT)
+    x = mu + 0.2 * torch.randn(3, b, generator=g, dtype=DT)
+    x[0, 1] += 8.0
+    x[2, [0, 3]] -= 8.0
+    ll, out = outlier_robust_log_prob(x, mu, cov, None, eps, log_u, test=test, return_outliers=True)
+
+    def term(p, outl):
+        inl = [i for i in range(b) if i not in outl]
+        lp = len(outl) * (math.log(eps) + log_u) + len(inl) * math.log1p(-eps)
+        if inl:
+            idx = torch.tensor(inl)
+            lp += float(torch.distributions.MultivariateNormal(mu[p, idx], cov[p][idx][:, idx]).log_prob(x[p, idx]))
+        return lp
+
+    for p in range(3):
+        labels = out[p].nonzero().squeeze(1).tolist()
+        assert float(ll[p]) == pytest.approx(term(p, labels), rel=1e-10, abs=1e-10)
+        total = torch.logsumexp(torch.tensor([term(p, list(o)) for k in range(b + 1)
+                                              for o in itertools.combinations(range(b), k)]), 0)
+        assert float(ll[p]) <= float(total) + 1e-12
+        # the labels follow the responsibility > 1/2 rule with the chosen per-entry predictive
+        for i in range(b):
+            if test == "marginal":
+                m_i, s2 = mu[p, i], cov[p, i, i]
+            else:
+                rest = torch.tensor([j for j in range(b) if j != i])
+                k_ir = cov[p, i, rest]
+                sol = torch.linalg.solve(cov[p][rest][:, rest], torch.stack([x[p, rest] - mu[p, rest], k_ir], -1))
+                m_i, s2 = mu[p, i] + k_ir @ sol[:, 0], cov[p, i, i] - k_ir @ sol[:, 1]
+            log_n = float(torch.distributions.Normal(m_i, s2.sqrt()).log_prob(x[p, i]))
+            assert bool(out[p, i]) == (math.log(eps) + log_u > math.log1p(-eps) + log_n)
+    assert out[0, 1]
+    if test == "marginal":  # LOO can miss two correlated outliers: each one "explains" the other
+        assert out[2, 0] and out[2, 3]
+    # diagonal covariance: the marginal labelling is the largest term of the sum
+    dcov = torch.diag_embed(cov.diagonal(dim1=-2, dim2=-1))
+    lld = outlier_robust_log_prob(x, mu, dcov, None, eps, log_u, test=test)
+    for p in range(3):
+        best = max(term_d for term_d in [
+            sum((math.log(eps) + log_u) if i in o else
+                (math.log1p(-eps) + float(torch.distributions.Normal(mu[p, i], dcov[p, i, i].sqrt()).log_prob(x[p, i])))
+                for i in range(b)) for k in range(b + 1) for o in itertools.combinations(range(b), k)])
+        assert float(lld[p]) == pytest.approx(best, rel=1e-10)

@@ -165,15 +165,6 @@ N_GRID = 720
 GRID = torch.linspace(-math.pi, math.pi, N_GRID + 1, dtype=DT)[:-1].unsqueeze(-1)  # 0.5 deg
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Dense eigen-decompositions on a shared 2-core box: one thread avoids oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def circle_eigenvalues(kind, distance, ls):
     """Exact eigenvalues of the kernel matrix on the uniform grid.
 

@@ -39,15 +39,6 @@ def homo_nlpd(gp: MostLikelyHeteroscedasticGP, x, y) -> float:
     return nlpd(p.mean, p.variance, y)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Small (n = 200) problems: one thread avoids oversubscription on a shared 2-core box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def hetero_fit():
     g = torch.Generator().manual_seed(0)

@@ -28,15 +28,6 @@ MOTION = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
 INIT_STD = (0.1, 0.1, 0.05)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Many small tensor ops: one thread is much faster than two on shared cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def intel(shared_file):
     log = read_carmen(shared_file("intel", "intel-corrected.log.gz")).flaser

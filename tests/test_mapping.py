@@ -19,15 +19,6 @@ from gbptorch.sim import ScanSimulator
 RES = 0.05
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The casts and traversals here are many small steps: one thread is much faster on shared cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _room() -> OccupancyGrid:
     """8 m x 6 m room, 3-cell walls, a solid 1.2 m box and a partition wall."""
     occ = np.zeros((120, 160), dtype=bool)

@@ -241,3 +241,123 @@ def test_chunked_equals_unchunked():
     per_pose = LaserScan(r, scan.angles, scan.range_min, scan.range_max)
     torch.testing.assert_close(small.log_likelihood(per_pose, poses), model.log_likelihood(per_pose, poses),
                                rtol=1e-10, atol=1e-10)
+
+
+# ---------------------------------------------------------------------------- outlier-robust option
+EPS = 0.05
+
+
+def _corrupt(scan, beams, value=0.3):
+    r = scan.ranges.clone()
+    r[..., beams] = value
+    return LaserScan(r, scan.angles, scan.range_min, scan.range_max)
+
+
+def test_outlier_option_off_is_the_paper_model():
+    from gbptorch.gp.batched import masked_gaussian_log_prob, outlier_robust_log_prob
+
+    model, scan, poses = _scan_and_poses()
+    off = GBPModel(model.caster, samples=8, outlier_probability=0.0, outlier_test="loo")
+    bad = _corrupt(scan, [7])
+    for s in (scan, bad):
+        assert torch.equal(off.log_likelihood(s, poses), model.log_likelihood(s, poses))
+    ranges = model.cast_samples(model.sample_poses(poses), scan.angles)
+    mu, cov = model.local_posterior(ranges, scan.angles)
+    torch.testing.assert_close(outlier_robust_log_prob(scan.clean_ranges, mu, cov, None, 0.0),
+                               masked_gaussian_log_prob(scan.clean_ranges, mu, cov), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("test", ("marginal", "loo"))
+def test_one_corrupted_beam_costs_only_the_outlier_term(test):
+    model, scan, poses = _scan_and_poses()
+    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS, outlier_test=test)
+    bad = _corrupt(scan, [7])  # a short reading far from the predicted range
+    b = scan.num_beams
+    log_in, log_out = math.log1p(-EPS), math.log(EPS / scan.range_max)
+    true = poses[:1]
+    clean_plain, bad_plain = model.log_likelihood(scan, true), model.log_likelihood(bad, true)
+    clean_rob, bad_rob = robust.log_likelihood(scan, true), robust.log_likelihood(bad, true)
+    # nothing is flagged on the clean scan at the true pose: the plain score plus B log(1 - eps)
+    torch.testing.assert_close(clean_rob, clean_plain + b * log_in, rtol=1e-12, atol=1e-9)
+    # the corrupted beam is flagged, and only it: exactly the marginal over the other beams
+    ranges = robust.cast_samples(robust.sample_poses(true), scan.angles)
+    mu, cov = robust.local_posterior(ranges, scan.angles)
+    ll, out = robust.robust_log_prob(bad.clean_ranges[None], mu, cov, None, scan.range_max, return_outliers=True)
+    assert out[0].nonzero().squeeze(1).tolist() == [7]
+    keep = torch.ones(b, dtype=torch.bool)
+    keep[7] = False
+    from gbptorch.gp.batched import masked_gaussian_log_prob
+
+    expected = masked_gaussian_log_prob(bad.clean_ranges[None], mu, cov, keep[None]) + (b - 1) * log_in + log_out
+    torch.testing.assert_close(bad_rob, expected, rtol=1e-12, atol=1e-9)
+    torch.testing.assert_close(ll, bad_rob)
+    # close to the clean score minus the outlier cost (the clean beam's own term, a few nats),
+    # and far better than the paper's model does
+    assert abs(float(bad_rob - (clean_rob + log_out - log_in))) < 10.0
+    assert float(bad_rob - bad_plain) > 50.0 and float(clean_plain - bad_plain) > 50.0
+
+
+def test_outlier_scores_finite_batched_equals_looped_and_masking():
+    model, scan, poses = _scan_and_poses()
+    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS)
+    p = poses.shape[0]
+    r = scan.ranges.expand(p, -1).clone()
+    r[1, [3, 4]] = 0.1          # two short readings
+    r[2, :] = 4.9               # every beam corrupted
+    r[3, 10] = math.inf         # a max-range failure
+    r[3, 0] = math.nan          # and an invalid beam (per-pose masks)
+    r[4, 20] = -math.inf
+    per_pose = LaserScan(r, scan.angles, scan.range_min, scan.range_max)
+    batched = robust.log_likelihood(per_pose, poses)
+    assert bool(torch.isfinite(batched).all())
+    looped = torch.cat([robust.log_likelihood(LaserScan(r[i], scan.angles, scan.range_min, scan.range_max),
+                                              poses[i:i + 1]) for i in range(p)])
+    torch.testing.assert_close(batched, looped, rtol=1e-10, atol=1e-8)
+    # chunked == unchunked
+    small = GBPModel(model.caster, samples=8, outlier_probability=EPS, chunk_size=2)
+    torch.testing.assert_close(small.log_likelihood(per_pose, poses), batched, rtol=1e-10, atol=1e-8)
+    # REP 117 semantics unchanged: a NaN beam is the scan without it (the GBP built without it)
+    nan_scan = _corrupt(scan, [5, 6], math.nan)
+    keep = torch.tensor([j for j in range(scan.num_beams) if j not in (5, 6)])
+    torch.testing.assert_close(robust.log_likelihood(nan_scan, poses), robust.log_likelihood(scan.select(keep), poses),
+                               rtol=1e-10, atol=1e-8)
+    # region likelihood: finite, and robust to the corrupted beam
+    ext = torch.tensor([0.1, 0.1, 0.05])
+    bad = _corrupt(scan, [7])
+    rr = robust.region_log_likelihood(bad, poses, ext, samples=8)
+    rp = model.region_log_likelihood(bad, poses, ext, samples=8)
+    assert bool(torch.isfinite(rr).all()) and float(rr[0] - rp[0]) > 100.0
+
+
+def test_outlier_options_config_and_bad_arguments(tmp_path):
+    model, scan, poses = _scan_and_poses()
+    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS, outlier_density=0.5, outlier_test="loo")
+    path = tmp_path / "robust.pt"
+    robust.save(path)
+    loaded = GBPModel.load(path, model.caster)
+    assert (loaded.outlier_probability, loaded.outlier_density, loaded.outlier_test) == (EPS, 0.5, "loo")
+    torch.testing.assert_close(loaded.log_likelihood(scan, poses), robust.log_likelihood(scan, poses))
+    with pytest.raises(ValueError, match="outlier_probability"):
+        GBPModel(model.caster, outlier_probability=1.0)
+    with pytest.raises(ValueError, match="outlier_density"):
+        GBPModel(model.caster, outlier_probability=EPS, outlier_density=0.0)
+    with pytest.raises(ValueError, match="outlier_test"):
+        GBPModel(model.caster, outlier_probability=EPS, outlier_test="median")
+
+
+def test_kld_fast_scores_with_outliers_equal_the_model():
+    from gbptorch.experiments import kld
+
+    model, scan, poses = _scan_and_poses(num_beams=15, n=6)
+    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS)
+    xs = robust.sample_poses(poses)
+    casts = robust.cast_samples(xs, scan.angles)
+    cells = kld.CellGrid(poses.float(), torch.tensor([0.1, 0.1, 0.05]), xs.float(), torch.ones(6), (1, 1, 6))
+    r = scan.ranges.expand(3, -1).clone()
+    r[1, 2] = 0.1
+    r[2, 0] = math.nan  # the model's masked path
+    scans = LaserScan(r, scan.angles, scan.range_min, scan.range_max)
+    got = kld.region_scores(robust, scans, cells, casts, chunk=2)
+    for t in range(3):
+        torch.testing.assert_close(got[t], robust.log_likelihood_from_casts(scans[t], casts).double(),
+                                   rtol=1e-10, atol=1e-8)

@@ -11,16 +11,6 @@ from gbptorch.motion import OdometryMotionModel, compose_increment, decompose_od
 D = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Many small ops: on a shared, oversubscribed 2-core machine intra-op threading makes them
-    10x slower, so this module runs single-threaded (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _gen(seed=0):
     return torch.Generator().manual_seed(seed)
 

@@ -16,16 +16,6 @@ from gbptorch.scans import beam_angles
 from gbptorch.sim import ScanSimulator, simulate_run
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These tests run many small ops: on a shared, oversubscribed 2-core machine intra-op
-    threading makes them 10x slower, so this module runs single-threaded (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _gen(seed=0):
     return torch.Generator().manual_seed(seed)
 

@@ -11,16 +11,6 @@ from gbptorch.filters.resampling import (SCHEMES, effective_sample_size, normali
 METHODS = ["systematic", "stratified", "multinomial"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Many small ops: on a shared, oversubscribed 2-core machine intra-op threading makes them
-    10x slower, so this module runs single-threaded (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _weights(p=50, seed=0):
     g = torch.Generator().manual_seed(seed)
     w = torch.rand(p, generator=g, dtype=torch.float64) ** 3

@@ -15,16 +15,6 @@ from gbptorch.sim import People, ScanSimulator, Trajectory, ray_circle_ranges, s
 MAX = 8.0
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These tests run many small ops: on a shared, oversubscribed 2-core machine intra-op
-    threading makes them 10x slower, so this module runs single-threaded (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def room():
     return rectangular_room(6.0, 4.0, resolution=0.05)

@@ -9,6 +9,13 @@ sigma_x: [0.05, 0.05, 0.02]  # pose-sample std (m, m, rad): the model's smoothne
 distance: chordal
 dtype: float64
 seed: 0
+# Outlier-robust scoring (docs/gbp_outliers.md): each valid beam is an inlier of the joint
+# Gaussian or, with probability outlier_probability, an outlier of density outlier_density
+# (null: 1 / range_max). 0 is the paper's model. Set it (e.g. 0.05) for sensors with short /
+# random / max-range readings (conf/sensor/laser_*.yaml simulate 4 % of them).
+outlier_probability: 0.0
+outlier_density: null
+outlier_test: marginal       # marginal | loo (per-beam predictive of the classification)
 cache_dir: outputs/cache
 fit:
   enabled: true

@@ -193,7 +193,8 @@ def region_scores(model, scans: LaserScan, cells: CellGrid, casts: Optional[torc
 
 def _gbp_scores(model, scans: LaserScan, casts: torch.Tensor, chunk: int) -> torch.Tensor:
     """GBP region scores: one Cholesky per cell for the scans with all beams valid, the model's
-    masked path for the others."""
+    masked path for the others. With the outlier-robust option (``outlier_probability > 0``)
+    each (cell, scan) pair gets its own inlier set (:meth:`GBPModel.robust_log_prob`)."""
     from gbptorch.gp.batched import cholesky_jitter
 
     ranges = casts.to(model.dtype)
@@ -207,6 +208,18 @@ def _gbp_scores(model, scans: LaserScan, casts: torch.Tensor, chunk: int) -> tor
         logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (C,)
         obs = scans.clean_ranges.to(model.dtype)
         idx = torch.nonzero(full).squeeze(1)
+        if float(getattr(model, "outlier_probability", 0.0)) > 0.0:
+            # outlier-robust GBP: per (cell, scan) outlier labels, so the Gaussian part needs one
+            # masked factorisation per pair; chunks of cells x scans bound the work arrays
+            cell_chunk = max(1, (1 << 22) // max(1, chunk * b * b))
+            for i in range(0, idx.numel(), chunk):
+                sel = idx[i:i + chunk]
+                for k0 in range(0, c, cell_chunk):
+                    cs = slice(k0, k0 + cell_chunk)
+                    ll = model.robust_log_prob(obs[sel][None], mu[cs, None], cov[cs, None], None, scans.range_max,
+                                               lower=chol[cs, None])  # (cells, t)
+                    out[sel, cs] = ll.T.double()
+            idx = idx[:0]
         for i in range(0, idx.numel(), chunk):
             sel = idx[i:i + chunk]
             r = obs[sel].T[None] - mu[..., None]  # (C, B, t)
