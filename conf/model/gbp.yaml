@@ -11,9 +11,11 @@ dtype: float64
 seed: 0
 # Outlier-robust scoring (docs/gbp_outliers.md): each valid beam is an inlier of the joint
 # Gaussian or, with probability outlier_probability, an outlier of density outlier_density
-# (null: 1 / range_max). 0 is the paper's model. Set it (e.g. 0.05) for sensors with short /
-# random / max-range readings (conf/sensor/laser_*.yaml simulate 4 % of them).
-outlier_probability: 0.0
+# (null: 1 / range_max). 0 is the paper's model (the class default); with the outlier processes
+# of conf/sensor/laser_*.yaml (4 % short / max / random readings) it loses to the uniform model
+# in the KL-D study by 2-3 orders of magnitude, so the config default is 0.05 (the sensors' rate,
+# rounded up; not tuned). It uses the covariance form (slower than eps = 0's precision form).
+outlier_probability: 0.05  # our simulated sensors have outliers; 0.0 = the paper
 outlier_density: null
 outlier_test: marginal       # marginal | loo (per-beam predictive of the classification)
 cache_dir: outputs/cache
