@@ -1,4 +1,17 @@
 """gbptorch: probabilistic range-finder measurement models (Gaussian beam processes and the
-classic models) with batched filters, in PyTorch and GPyTorch."""
+classic models) with batched filters, in PyTorch and GPyTorch.
+
+Example:
+    >>> import gbptorch
+    >>> grid = gbptorch.maps.office()
+    >>> caster = gbptorch.raycast.make_caster("exact", grid, max_range=10.0)
+    >>> model = gbptorch.models.LikelihoodFieldModel(grid)
+"""
+
+from gbptorch import data, filters, geometry, gp, mapping, maps, models, motion, raycast, scans, sim
+from gbptorch.scans import LaserScan, beam_angles
 
 __version__ = "0.1.0"
+
+__all__ = ["data", "filters", "geometry", "gp", "mapping", "maps", "models", "motion", "raycast", "scans",
+           "sim", "LaserScan", "beam_angles", "__version__"]
