@@ -9,9 +9,9 @@ import torch
 from gbptorch.filters import ParticleFilter, kld_bound
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.maps.synthetic import office, office_waypoints, rectangular_room
-from gbptorch.models import BeamModel, LikelihoodFieldModel, MeasurementModel
+from gbptorch.models import BeamModel, GBPModel, LikelihoodFieldModel, MeasurementModel
 from gbptorch.motion import OdometryMotionModel
-from gbptorch.raycast import CASTERS, make_caster
+from gbptorch.raycast import make_caster
 from gbptorch.scans import beam_angles
 from gbptorch.sim import ScanSimulator, simulate_run
 
@@ -215,10 +215,17 @@ def test_tracking_likelihood_field_office(office_run61):
     assert errs.mean() < 0.15 and pf.num_reinitializations == 0
 
 
-@pytest.mark.skipif("lut" not in CASTERS, reason="needs the LUT caster (the exact caster is too slow here)")
 def test_tracking_beam_model_office(office_run61):
     model = BeamModel(make_caster("lut", office_run61.grid, 10.0), sigma_hit=0.1)
     errs, pf = _track(office_run61, model, 500, seed=0)
+    assert errs.mean() < 0.15 and pf.num_reinitializations == 0
+
+
+def test_tracking_gbp_model_office(office_run61):
+    """The GBP plugs into the filter like any other model (scans with outlier processes, so its
+    outlier-robust likelihood is on)."""
+    model = GBPModel(make_caster("lut", office_run61.grid, 10.0), samples=8, outlier_probability=0.05)
+    errs, pf = _track(office_run61, model, 300, seed=0)
     assert errs.mean() < 0.15 and pf.num_reinitializations == 0
 
 

@@ -232,12 +232,23 @@ class MostLikelyHeteroscedasticGP:
         max_cholesky_size: Cholesky instead of GPyTorch's iterative solvers up to this size.
 
     Example:
+        Noise std 0.05 for negative angles and 0.55 for positive ones:
+
+        >>> import math, torch
+        >>> from gbptorch.gp.heteroscedastic import MostLikelyHeteroscedasticGP
         >>> g = torch.Generator().manual_seed(0)
-        >>> x = torch.rand(200, 1, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi
-        >>> y = torch.sin(x[:, 0]) + (0.05 + 0.5 * (x[:, 0] > 0)) * torch.randn(200, generator=g, dtype=torch.float64)
-        >>> gp = MostLikelyHeteroscedasticGP().fit(x, y)
-        >>> mean, var_f, var_noise = gp.predict(x)  # total predictive variance: var_f + var_noise
-        >>> gp.hyperparameters()["range_lengthscale"]
+        >>> x = torch.rand(150, 1, generator=g, dtype=torch.float64) * 2 * math.pi - math.pi
+        >>> std = 0.05 + 0.5 * (x[:, 0] > 0)
+        >>> y = torch.sin(x[:, 0]) + std * torch.randn(150, generator=g, dtype=torch.float64)
+        >>> gp = MostLikelyHeteroscedasticGP(max_iter=8).fit(x, y)
+        >>> test = torch.tensor([[-1.5], [1.5]], dtype=torch.float64)
+        >>> mean, var_f, var_noise = gp.predict(test)  # total predictive variance: var_f + var_noise
+        >>> mean.round(decimals=1)
+        tensor([-1.,  1.], dtype=torch.float64)
+        >>> bool(var_noise[1] > 10 * var_noise[0])  # the noisy side is recognised
+        True
+        >>> sorted(gp.hyperparameters())[:3]
+        ['homoscedastic_noise', 'log_marginal_likelihood', 'n_iter']
     """
 
     def __init__(

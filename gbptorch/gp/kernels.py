@@ -153,9 +153,17 @@ class AngularMaternKernel(AngularKernel):
         **kwargs: passed to :class:`gpytorch.kernels.Kernel`.
 
     Example:
+        >>> import math, torch, gpytorch
+        >>> from gbptorch.gp.kernels import AngularMaternKernel
         >>> angles = torch.linspace(-math.pi / 2, math.pi / 2, 31).unsqueeze(-1)  # 31 x 1
         >>> k = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5))
-        >>> K = k(angles).to_dense()  # 31 x 31
+        >>> k.base_kernel.lengthscale = 0.1
+        >>> with torch.no_grad():
+        ...     K = k(angles).to_dense()  # 31 x 31
+        >>> K.shape
+        torch.Size([31, 31])
+        >>> bool(torch.linalg.eigvalsh(K.double()).min() > 0)  # positive definite
+        True
     """
 
     def __init__(self, nu: float = 2.5, distance: str = "chordal", **kwargs):
@@ -190,8 +198,15 @@ class AngularRBFKernel(AngularKernel):
         **kwargs: passed to :class:`gpytorch.kernels.Kernel`.
 
     Example:
-        >>> angles = torch.linspace(-math.pi, math.pi, 360).unsqueeze(-1)
-        >>> K = gpytorch.kernels.ScaleKernel(AngularRBFKernel())(angles).to_dense()
+        >>> import math, torch, gpytorch
+        >>> from gbptorch.gp.kernels import AngularRBFKernel
+        >>> angles = torch.linspace(-math.pi, math.pi, 360).unsqueeze(-1)  # 360 x 1
+        >>> with torch.no_grad():
+        ...     K = gpytorch.kernels.ScaleKernel(AngularRBFKernel())(angles).to_dense()
+        >>> K.shape
+        torch.Size([360, 360])
+        >>> bool(torch.isclose(K[0, -1], K[0, 0]))  # -pi and pi are the same direction
+        True
     """
 
     def _from_sq_dist(self, sq_dist: Tensor) -> Tensor:
