@@ -1,13 +1,14 @@
 """Ray-casting throughput and accuracy: exact traversal vs marching vs the lookup table.
 
-For each map (the Stata basement and Willow occupancy from the reference npz when present, and
-the synthetic office), max range 10 m, two query patterns:
+For each map (the Stata basement and Willow Garage ROS maps when ../shared/datasets is present,
+and the synthetic office), max range 10 m, two query patterns:
 
 * ``random``: N rays from uniform free-space positions with uniform headings (``cast_rays``);
 * ``poses x beams``: 1000 poses x 61 beams over 180 degrees (``cast``: the filter's pattern).
 
 Reports rays/s (median of repeats, wall clock, ``torch.set_num_threads(2)`` by default), the
-speed-up over the exact caster measured in the same run, the LUT build time and memory, and the
+speed-up over the exact caster measured in the same run (the exact caster's random-ray rate
+on the first 100k of the rays), the LUT build time and memory, and the
 error vs the exact caster (median / p90 / p99, metres). Writes ``benchmarks/results/raycast.json``.
 
     .venv/bin/python benchmarks/raycast.py            # full run (1 M random rays)
@@ -31,18 +32,22 @@ from benchmarks.common import markdown_table, set_threads, time_it, write_result
 from gbptorch.maps.grid import OccupancyGrid  # noqa: E402
 from gbptorch.raycast import ExactCaster, make_caster  # noqa: E402
 
-REF = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "maps" / "raycast_reference_queries.npz"
 MAX_RANGE = 10.0
 
 
-def npz_maps() -> list[OccupancyGrid]:
-    if not REF.exists():
+def real_maps() -> list[OccupancyGrid]:
+    """The Stata basement and Willow Garage maps loaded from their ROS map_server files (yaml
+    thresholds; unknown cells outside the buildings stay unknown, so random rays start in known
+    free space inside them), when ../shared/datasets is present."""
+    from gbptorch.data.datasets import shared_datasets_dir, stata_map, willow_map
+
+    if shared_datasets_dir() is None:
         return []
-    d = np.load(REF)
     out = []
-    for prefix, name in (("", "stata_basement"), ("willow_", "willow")):
-        occ = d[prefix + "occupied"][::-1].copy()  # image row 0 at the top -> grid row 0 at the bottom
-        out.append(OccupancyGrid.from_occupancy(torch.from_numpy(occ), float(d[prefix + "resolution_m"]), name=name))
+    for load, name in ((stata_map, "stata_basement"), (willow_map, "willow")):
+        grid = load()
+        grid.name = name
+        out.append(grid)
     return out
 
 
@@ -55,8 +60,7 @@ def synthetic_maps() -> list[OccupancyGrid]:
 
 
 def free_rays(grid: OccupancyGrid, n: int, seed: int):
-    """Grid-frame rays from known-free cells (the Stata/Willow npz maps mark unknown as free,
-    so sample from cells with clearance from obstacles as the queries of the npz do)."""
+    """Grid-frame rays from uniform positions in known-free cells with uniform headings."""
     gen = torch.Generator().manual_seed(seed)
     g = grid.world_to_grid(grid.sample_free_poses(n, generator=gen))
     return g[:, 0].contiguous(), g[:, 1].contiguous(), g[:, 2].contiguous()
@@ -76,7 +80,7 @@ def main() -> None:
     device = torch.device(args.device)
     n_rays = args.rays or (100_000 if args.quick else 1_000_000)
     repeats = args.repeats or (3 if args.quick else 5)
-    maps = synthetic_maps() if args.quick else npz_maps() + synthetic_maps()
+    maps = synthetic_maps() if args.quick else real_maps() + synthetic_maps()
     if args.maps:
         maps = [m for m in maps if m.name.split("(")[0] in args.maps or m.name in args.maps]
     angles = torch.linspace(-math.pi / 2, math.pi / 2, 61, device=device)
@@ -109,9 +113,14 @@ def main() -> None:
                 else:
                     fn = lambda c=c: c.cast(poses, angles)  # noqa: E731
                     n, ref = poses.shape[0] * angles.shape[0], ref_pb
-                reps = repeats if (name != "exact" or pattern != "random") else max(1, repeats // 2)
-                sec = time_it(fn, repeats=reps if pattern == "random" else 5 * repeats, device=device)
-                err = (fn() - ref).abs().double().cpu().numpy()
+                if name == "exact" and pattern == "random":
+                    # the reference is slow: time it on the first 100k rays (its output is ref_random)
+                    k = min(n, 100_000)
+                    sec = time_it(lambda: exact.cast_rays(x[:k], y[:k], th[:k]), repeats=1, device=device) * n / k
+                    err = np.zeros(1)
+                else:
+                    sec = time_it(fn, repeats=repeats if pattern == "random" else 5 * repeats, device=device)
+                    err = (fn() - ref).abs().double().cpu().numpy()
                 rate = n / sec
                 base.setdefault(pattern, rate)
                 rows.append(dict(map=grid.name, caster=name, pattern=pattern, rays=n, seconds=sec,

@@ -35,9 +35,26 @@ it). Poses are *sensor* poses in the world; for a robot pose use
 :func:`gbptorch.geometry.sensor_to_world` first.
 
 Example:
-    >>> result = build_map(scans, laser_poses, resolution=0.05)   # doctest: +SKIP
-    >>> grid, log_odds = result.grid, result.log_odds             # doctest: +SKIP
-    >>> save_map(grid, "intel.yaml")                              # doctest: +SKIP
+    Map the synthetic office from a few simulated scans (with a real log:
+    :func:`gbptorch.data.carmen.read_carmen` and the laser poses of a corrected log):
+
+    >>> import os, tempfile, torch
+    >>> from gbptorch.mapping import build_map
+    >>> from gbptorch.maps import office, save_map
+    >>> from gbptorch.raycast import make_caster
+    >>> from gbptorch.scans import beam_angles
+    >>> from gbptorch.sim import ScanSimulator
+    >>> gen = torch.Generator().manual_seed(0)
+    >>> world = office()
+    >>> laser_poses = world.sample_free_poses(8, generator=gen, clearance=0.3)  # (T, 3)
+    >>> scans = ScanSimulator(make_caster("exact", world, 10.0)).simulate(laser_poses, beam_angles(91), gen)
+    >>> result = build_map(scans, laser_poses, resolution=0.05)
+    >>> grid, log_odds = result.grid, result.log_odds
+    >>> log_odds.shape == grid.shape, grid.resolution
+    (True, 0.05)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     save_map(grid, os.path.join(folder, "office.yaml")).name
+    'office.yaml'
 """
 
 from __future__ import annotations

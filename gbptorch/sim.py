@@ -135,8 +135,17 @@ class ScanSimulator:
         max_as_inf: emit max-range readings as ``+inf`` (REP 117, default) or as ``range_max``.
 
     Example:
-        >>> sim = ScanSimulator(caster, sigma_hit=0.02, p_max=0.01)  # doctest: +SKIP
-        >>> scan = sim.simulate(poses, beam_angles(61), torch.Generator().manual_seed(0))  # doctest: +SKIP
+        >>> import torch
+        >>> from gbptorch.maps import office
+        >>> from gbptorch.raycast import make_caster
+        >>> from gbptorch.scans import beam_angles
+        >>> from gbptorch.sim import ScanSimulator
+        >>> caster = make_caster("exact", office(), max_range=10.0)
+        >>> sim = ScanSimulator(caster, sigma_hit=0.02, p_max=0.01)
+        >>> poses = torch.tensor([[2.5, 7.0, 0.3], [10.0, 7.0, 0.0]])  # (P, 3)
+        >>> scan = sim.simulate(poses, beam_angles(61), torch.Generator().manual_seed(0))
+        >>> scan.ranges.shape, scan.range_max  # ranges (P, B); failures and misses are +inf
+        (torch.Size([2, 61]), 10.0)
     """
 
     def __init__(self, caster, range_min: float = 0.0, sigma_hit: float = 0.02, p_short: float = 0.0,

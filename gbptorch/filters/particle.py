@@ -98,10 +98,29 @@ class ParticleFilter:
         clearance: free-space samples keep this distance (m) from obstacles.
 
     Example:
-        >>> pf = ParticleFilter(model, OdometryMotionModel(), 1000, grid=grid)  # doctest: +SKIP
-        >>> pf.initialize_global()                                             # doctest: +SKIP
-        >>> pf.predict(odom[t - 1], odom[t]); pf.update(scans[t])                # doctest: +SKIP
-        >>> mean, cov = pf.estimate()                                           # doctest: +SKIP
+        One predict / update cycle, tracking from a known start pose:
+
+        >>> import math, torch
+        >>> from gbptorch.filters import ParticleFilter
+        >>> from gbptorch.maps import office
+        >>> from gbptorch.models import LikelihoodFieldModel
+        >>> from gbptorch.motion import OdometryMotionModel
+        >>> from gbptorch.raycast import make_caster
+        >>> from gbptorch.scans import beam_angles
+        >>> from gbptorch.sim import ScanSimulator
+        >>> grid = office()
+        >>> pf = ParticleFilter(LikelihoodFieldModel(grid), OdometryMotionModel(), 1000, grid=grid,
+        ...                     generator=torch.Generator().manual_seed(0))
+        >>> start = torch.tensor([2.5, 7.0, 0.3])
+        >>> pf.initialize_gaussian(start, torch.diag(torch.tensor([0.2, 0.2, 0.1]) ** 2))
+        >>> odom = torch.tensor([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]])  # 0.2 m straight ahead
+        >>> pf.predict(odom[0], odom[1])
+        >>> truth = start + torch.tensor([0.2 * math.cos(0.3), 0.2 * math.sin(0.3), 0.0])
+        >>> sim = ScanSimulator(make_caster("exact", grid, 10.0))
+        >>> info = pf.update(sim.simulate(truth[None], beam_angles(61), torch.Generator().manual_seed(1))[0])
+        >>> mean, cov = pf.estimate()  # (3,), (3, 3)
+        >>> bool((mean[:2] - truth[:2]).norm() < 0.3), cov.shape
+        (True, torch.Size([3, 3]))
     """
 
     def __init__(self, model, motion: OdometryMotionModel, num_particles: int, resampling: str = "systematic",

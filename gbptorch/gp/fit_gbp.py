@@ -32,12 +32,24 @@ maximising the model's own predictive log-likelihood of the real scans,
 the batched path.
 
 Example:
+    >>> import os, tempfile, torch
+    >>> from gbptorch.gp.fit_gbp import fit_gbp
+    >>> from gbptorch.maps import office
+    >>> from gbptorch.models import GBPModel
+    >>> from gbptorch.raycast import make_caster
+    >>> from gbptorch.scans import beam_angles
     >>> grid = office()
     >>> caster = make_caster("marching", grid, 10.0)
     >>> angles = beam_angles(31)
     >>> model = fit_gbp(grid, caster, angles, num_poses=10, samples=16,
     ...                 generator=torch.Generator().manual_seed(0))
-    >>> model.save("office_gbp.pt")
+    >>> 0 < model.range_lengthscale.item() < 1  # radians
+    True
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     model.save(os.path.join(folder, "office_gbp.pt"))
+    ...     reloaded = GBPModel.load(os.path.join(folder, "office_gbp.pt"), caster)
+    >>> torch.equal(reloaded.range_lengthscale, model.range_lengthscale)
+    True
 """
 
 from __future__ import annotations
@@ -204,7 +216,7 @@ def fit_gbp(
 
     ranges = simulate_replicates(caster, poses, angles, s, sigma_x, generator, range_max, sensor_offset, dtype)
     n, _, b = ranges.shape
-    floor = torch.tensor(float(variance_floor), dtype=dtype)
+    floor = torch.tensor(float(variance_floor), dtype=dtype, device=ranges.device)
     a = angles.to(dtype)
     x = a[None, :, None].expand(n, b, 1)
     rbar, z_rep = replicate_moments(ranges, floor)

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from gbptorch.geometry import sensor_to_world, wrap_angle
 from gbptorch.scans import LaserScan
 
-__all__ = ["MeasurementModel", "sample_region_poses", "scan_beams"]
+__all__ = ["MeasurementModel", "check_finite_poses", "sample_region_poses", "scan_beams"]
 
 Extent = Union[float, Sequence[float], Tensor]
 
@@ -58,6 +58,15 @@ def sample_region_poses(
     return torch.cat([out[..., :2], wrap_angle(out[..., 2:])], dim=-1)
 
 
+def check_finite_poses(poses: Tensor) -> None:
+    """Raise ``ValueError`` naming the first pose ``(P, 3)`` with a NaN / infinite entry (such a
+    pose has no map cell: casters and distance lookups would fail with an index error)."""
+    finite = torch.isfinite(poses).all(dim=-1)
+    if not bool(finite.all()):
+        i = int((~finite).nonzero()[0, 0])
+        raise ValueError(f"poses must be finite: pose {i} is {poses[i].tolist()}")
+
+
 class MeasurementModel(nn.Module, ABC):
     """Base class of all range-finder / feature measurement models.
 
@@ -83,6 +92,7 @@ class MeasurementModel(nn.Module, ABC):
             raise TypeError(f"scan must be a LaserScan, got {type(scan).__name__}")
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
+        check_finite_poses(poses)
         if scan.ranges.dim() == 2 and scan.ranges.shape[0] != poses.shape[0]:
             raise ValueError(
                 f"scan.ranges (P, B) must have one scan per pose: ranges {tuple(scan.ranges.shape)}, "

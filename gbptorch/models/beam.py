@@ -219,8 +219,21 @@ class BeamModel(MeasurementModel):
     ``raw_lambda_short = log lambda_short``.
 
     Example:
-        >>> model = BeamModel(make_caster("exact", grid, 10.0), sigma_hit=0.1)
-        >>> model.log_likelihood(scan, particles)  # particles (P, 3) -> (P,)
+        >>> import torch
+        >>> from gbptorch.maps import office
+        >>> from gbptorch.models import BeamModel
+        >>> from gbptorch.raycast import make_caster
+        >>> from gbptorch.scans import beam_angles
+        >>> from gbptorch.sim import ScanSimulator
+        >>> caster = make_caster("exact", office(), 10.0)
+        >>> pose = torch.tensor([[2.5, 7.0, 0.3]])
+        >>> scan = ScanSimulator(caster, sigma_hit=0.05).simulate(
+        ...     pose, beam_angles(61), torch.Generator().manual_seed(0))[0]  # ranges (61,)
+        >>> particles = pose + torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.0, 0.2]])
+        >>> model = BeamModel(caster, sigma_hit=0.1)
+        >>> ll = model.log_likelihood(scan, particles)  # particles (P, 3) -> (P,)
+        >>> ll.shape, ll.argmax().item()  # the true pose scores highest
+        (torch.Size([3]), 0)
     """
 
     def __init__(

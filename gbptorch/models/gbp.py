@@ -404,7 +404,7 @@ class GBPModel(MeasurementModel):
         model dtype, clamped to ``min(range_max, caster.max_range)``."""
         p, s, _ = sample_poses.shape
         sensor = self.sensor_poses(sample_poses.reshape(p * s, 3))
-        r = self.caster.cast(sensor, angles.to(sensor.dtype)).reshape(p, s, -1).to(self.dtype)
+        r = self.caster.cast(sensor, angles.to(sensor.dtype)).reshape(p, s, angles.shape[-1]).to(self.dtype)
         top = self.caster.max_range if range_max is None else min(float(range_max), self.caster.max_range)
         return r.clamp(max=top)
 

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
-from gbptorch.models.base import MeasurementModel
+from gbptorch.models.base import MeasurementModel, check_finite_poses
 
 __all__ = ["LandmarkObservation", "LandmarkModel"]
 
@@ -114,9 +114,15 @@ class LandmarkModel(MeasurementModel):
         sensor_offset: the sensor's pose on the robot.
 
     Example:
+        One landmark at (2, 1), seen at range sqrt(5) and bearing atan(1/2) from the origin:
+
+        >>> import torch
+        >>> from gbptorch.models.landmark import LandmarkModel, LandmarkObservation
         >>> model = LandmarkModel(torch.tensor([[2.0, 1.0, 0.0]]), sigma_r=0.1, sigma_phi=0.05)
         >>> obs = LandmarkObservation(torch.tensor([2.236]), torch.tensor([0.4636]), torch.tensor([0]))
-        >>> model.log_likelihood(obs, torch.zeros(1, 3))  # (1,)
+        >>> poses = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
+        >>> model.log_likelihood(obs, poses).round(decimals=2)  # (P,)
+        tensor([ 4.8400, -7.6400])
     """
 
     def __init__(
@@ -135,7 +141,7 @@ class LandmarkModel(MeasurementModel):
         if lm.dim() != 2 or lm.shape[1] not in (2, 3) or lm.shape[0] == 0:
             raise ValueError(f"landmarks must be (L, 3) (x, y, signature) or (L, 2), got {tuple(lm.shape)}")
         if lm.shape[1] == 2:
-            lm = torch.cat([lm, torch.zeros(lm.shape[0], 1)], dim=1)
+            lm = torch.cat([lm, torch.zeros(lm.shape[0], 1, dtype=lm.dtype, device=lm.device)], dim=1)
         if not bool(torch.isfinite(lm).all()):
             raise ValueError("landmarks must be finite")
         for name, v in (("sigma_r", sigma_r), ("sigma_phi", sigma_phi)) + ((("sigma_s", sigma_s),) if sigma_s is not None else ()):
@@ -169,6 +175,7 @@ class LandmarkModel(MeasurementModel):
             raise TypeError(f"obs must be a LandmarkObservation, got {type(obs).__name__}")
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
+        check_finite_poses(poses)
         if obs.ranges.dim() == 2 and obs.ranges.shape[0] != poses.shape[0]:
             raise ValueError(f"per-pose observations (P, K) need one row per pose: ranges "
                              f"{tuple(obs.ranges.shape)}, poses {tuple(poses.shape)}")

@@ -72,8 +72,21 @@ class LikelihoodFieldModel(MeasurementModel):
     distance table is a non-persistent buffer that moves with ``.to(device)``.
 
     Example:
+        >>> import torch
+        >>> from gbptorch.maps import office
+        >>> from gbptorch.models import LikelihoodFieldModel
+        >>> from gbptorch.raycast import make_caster
+        >>> from gbptorch.scans import beam_angles
+        >>> from gbptorch.sim import ScanSimulator
+        >>> grid = office()
+        >>> pose = torch.tensor([[2.5, 7.0, 0.3]])
+        >>> scan = ScanSimulator(make_caster("exact", grid, 10.0), sigma_hit=0.05).simulate(
+        ...     pose, beam_angles(61), torch.Generator().manual_seed(0))[0]  # ranges (61,)
+        >>> particles = pose + torch.tensor([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.0, 0.2]])
         >>> model = LikelihoodFieldModel(grid, sigma_hit=0.1)
-        >>> model.log_likelihood(scan, particles)  # particles (P, 3) -> (P,)
+        >>> ll = model.log_likelihood(scan, particles)  # particles (P, 3) -> (P,)
+        >>> ll.shape, ll.argmax().item()  # the true pose scores highest
+        (torch.Size([3]), 0)
     """
 
     def __init__(
