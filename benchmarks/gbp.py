@@ -39,8 +39,8 @@ from gbptorch.raycast import CASTERS, make_caster  # noqa: E402
 from gbptorch.scans import LaserScan, beam_angles  # noqa: E402
 
 MAX_RANGE = 10.0
-MAX_RAYS = 3e7          # skip a configuration that casts more rays than this per update
-MAX_GP_BYTES = 2.5e9    # ... or whose P x B x B float64 work arrays (x4) exceed this
+MAX_RAYS = 1.2e8        # skip a configuration that casts more rays than this per update (the
+                        # GP work arrays are chunked by the model: GBPModel.max_work_bytes)
 
 
 def machine_info() -> dict:
@@ -195,12 +195,9 @@ def main(argv=None) -> int:
     for b in bs:
         for s in ss:
             for p in ps:
-                rays, mem = p * s * b, 4 * 8 * p * b * b
-                if rays > MAX_RAYS or mem > MAX_GP_BYTES:
-                    skipped.append(dict(B=b, S=s, P=p, rays=rays, gp_bytes=mem,
-                                        reason=f"{'rays %.1e > %.0e' % (rays, MAX_RAYS) if rays > MAX_RAYS else ''}"
-                                               f"{' ' if rays > MAX_RAYS and mem > MAX_GP_BYTES else ''}"
-                                               f"{'GP memory %.1f GB > %.1f GB' % (mem / 1e9, MAX_GP_BYTES / 1e9) if mem > MAX_GP_BYTES else ''}"))
+                rays = p * s * b
+                if rays > MAX_RAYS:
+                    skipped.append(dict(B=b, S=s, P=p, rays=rays, reason=f"rays {rays:.1e} > {MAX_RAYS:.0e}"))
                     continue
                 row = bench_config(caster, b, s, p, gen)
                 rows.append(row)

@@ -243,6 +243,22 @@ def test_chunked_equals_unchunked():
                                rtol=1e-10, atol=1e-10)
 
 
+def test_memory_budget_chunks_and_agrees():
+    """``max_work_bytes`` shrinks the chunk (4 x 8 x chunk x B^2 bytes) without changing results,
+    for log_likelihood and for log_likelihood_from_casts."""
+    model, scan, poses = _scan_and_poses(n=7)
+    b = scan.num_beams
+    tight = GBPModel(model.caster, samples=8, max_work_bytes=2 * 32 * b * b)
+    assert tight._chunk(b) == 2 and model._chunk(b) == model.chunk_size
+    torch.testing.assert_close(tight.log_likelihood(scan, poses), model.log_likelihood(scan, poses),
+                               rtol=1e-10, atol=1e-10)
+    ranges = model.cast_samples(model.sample_poses(poses), scan.angles, scan.range_max)
+    torch.testing.assert_close(tight.log_likelihood_from_casts(scan, ranges),
+                               model.log_likelihood_from_casts(scan, ranges), rtol=1e-10, atol=1e-10)
+    with pytest.raises(ValueError):
+        GBPModel(model.caster, max_work_bytes=0)
+
+
 # ---------------------------------------------------------------------------- outlier-robust option
 EPS = 0.05
 

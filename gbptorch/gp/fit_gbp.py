@@ -305,7 +305,7 @@ def fit_gbp(
     model = GBPModel(caster, variance_floor=variance_floor, sigma_x=sigma_x, samples=s, distance=distance,
                      dtype=dtype, sensor_offset=sensor_offset, **best[1], **model_kwargs)
     if scans is not None and refine:
-        _refine_on_scans(model, scans, poses, generator, history, max_iter)
+        _refine_on_scans(model, scans, poses, history, max_iter)
     return model.eval()
 
 
@@ -314,8 +314,9 @@ def _range_k(a: Tensor, kernel, distance: str) -> Tensor:
                     kernel.outputscale.reshape(()))
 
 
-def _refine_on_scans(model: GBPModel, scans: LaserScan, poses: Tensor, generator, history, max_iter: int) -> None:
-    """Maximise ``sum_n log p(z_n | x_n)`` over the log hyper-parameters (casts fixed)."""
+def _refine_on_scans(model: GBPModel, scans: LaserScan, poses: Tensor, history, max_iter: int) -> None:
+    """Maximise ``sum_n log p(z_n | x_n)`` over the log hyper-parameters (casts fixed). The casts
+    use the model's own (seeded, common) pose offsets: the ones it scores with at run time."""
     names = ["range_lengthscale", "range_outputscale", "noise_lengthscale", "noise_outputscale", "noise_noise"]
     dtype = model.dtype
     with torch.no_grad():

@@ -157,8 +157,10 @@ class GBPModel(MeasurementModel):
             and no ``B x B`` products, :func:`~gbptorch.gp.batched.precision_log_prob`),
             ``"covariance"`` (forms ``Sigma*``), or ``"auto"`` (default: precision unless
             ``cond(K) > 1e10``). Per-pose beam masks always use the covariance form.
-        chunk_size: poses evaluated together (a loop over chunks, not particles, bounds the
-            ``P x B x B`` work arrays: ~3 x 8 x chunk_size x B^2 bytes).
+        chunk_size: at most this many poses are evaluated together (a loop over chunks, not
+            particles, bounds the ``P x B x B`` work arrays, ~4 x 8 x chunk x B^2 bytes) ...
+        max_work_bytes: ... and fewer when those arrays would exceed this many bytes (default
+            512 MiB), so large beam counts (B = 361: ~500 poses a chunk) stay within memory.
         sensor_offset: the sensor's pose on the robot.
         outlier_probability: ``eps``, the probability that a valid beam is an outlier (a short,
             random or failed reading the joint Gaussian does not describe). ``0`` (default) is the
@@ -192,6 +194,7 @@ class GBPModel(MeasurementModel):
         backend: str = "batched",
         solver: str = "auto",
         chunk_size: int = 4096,
+        max_work_bytes: int = 1 << 29,
         sensor_offset: Optional[Sequence[float]] = None,
         outlier_probability: float = 0.0,
         outlier_density: Optional[float] = None,
@@ -246,6 +249,9 @@ class GBPModel(MeasurementModel):
         self.chunk_size = int(chunk_size)
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        self.max_work_bytes = int(max_work_bytes)
+        if self.max_work_bytes < 1:
+            raise ValueError(f"max_work_bytes must be >= 1, got {max_work_bytes}")
         self._precision_cache: "OrderedDict[Any, Optional[Tensor]]" = OrderedDict()
         self._cache: "OrderedDict[Any, tuple[Tensor, Tensor, Tensor]]" = OrderedDict()
         self._offset_cache: dict[Any, Tensor] = {}
@@ -257,7 +263,7 @@ class GBPModel(MeasurementModel):
         return dict(samples=self.samples, distance=self.distance, dtype=_dtype_name(self.dtype),
                     seed=self.seed, antithetic=self.antithetic,
                     common_random_numbers=self.common_random_numbers, backend=self.backend,
-                    solver=self.solver, chunk_size=self.chunk_size,
+                    solver=self.solver, chunk_size=self.chunk_size, max_work_bytes=self.max_work_bytes,
                     outlier_probability=self.outlier_probability, outlier_density=self.outlier_density,
                     outlier_test=self.outlier_test)
 
@@ -466,10 +472,25 @@ class GBPModel(MeasurementModel):
     def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor) -> Tensor:
         """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` at ``scan.angles``
         -> ``(P,)`` in the model dtype (REP 117 as in the module docstring)."""
+        chunk = self._chunk(scan.num_beams)
+        if ranges.shape[0] > chunk:
+            return torch.cat([self.log_likelihood_from_casts(self._scan_rows(scan, i, chunk), ranges[i:i + chunk])
+                              for i in range(0, ranges.shape[0], chunk)])
         index, mask = self._split_scan(scan)
         if index is not None:
             ranges = ranges[..., index]
         return self._score(scan, ranges, index, mask)
+
+    def _chunk(self, num_beams: int) -> int:
+        """Poses per chunk: ``chunk_size``, fewer when ``4 x 8 x chunk x B^2 > max_work_bytes``."""
+        return max(1, min(self.chunk_size, self.max_work_bytes // (32 * num_beams * num_beams)))
+
+    @staticmethod
+    def _scan_rows(scan: LaserScan, start: int, size: int) -> LaserScan:
+        """The scan for poses ``start : start + size`` (a shared scan ``(B,)`` is shared)."""
+        if scan.ranges.dim() == 1:
+            return scan
+        return LaserScan(scan.ranges[start:start + size], scan.angles, scan.range_min, scan.range_max)
 
     def _score(self, scan: LaserScan, ranges: Tensor, index: Optional[Tensor], mask: Optional[Tensor]) -> Tensor:
         obs = scan.clean_ranges.to(device=ranges.device, dtype=self.dtype)
@@ -508,15 +529,12 @@ class GBPModel(MeasurementModel):
                                        name=type(self).__name__, return_outliers=return_outliers)
 
     def _log_likelihood_at(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
-        p = sample_poses.shape[0]
-        if p <= self.chunk_size:
+        p, chunk = sample_poses.shape[0], self._chunk(scan.num_beams)
+        if p <= chunk:
             return self._log_likelihood_chunk(scan, sample_poses, out_dtype)
-        out = []
-        for i in range(0, p, self.chunk_size):  # bounds the P x B x B work arrays
-            part = scan if scan.ranges.dim() == 1 else LaserScan(scan.ranges[i:i + self.chunk_size], scan.angles,
-                                                                  scan.range_min, scan.range_max)
-            out.append(self._log_likelihood_chunk(part, sample_poses[i:i + self.chunk_size], out_dtype))
-        return torch.cat(out)
+        return torch.cat([self._log_likelihood_chunk(self._scan_rows(scan, i, chunk), sample_poses[i:i + chunk],
+                                                     out_dtype)  # bounds the P x B x B work arrays
+                          for i in range(0, p, chunk)])
 
     def _log_likelihood_chunk(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
         index, mask = self._split_scan(scan)
