@@ -368,8 +368,6 @@ def office_run(resolution: float = 0.05, seed: int = 0, num_beams: int = 61, fov
     from gbptorch.scans import beam_angles
 
     grid = synthetic.office(resolution=resolution, seed=seed)
-    if not hasattr(synthetic, "office_waypoints"):
-        raise NotImplementedError("gbptorch.maps.synthetic has no office_waypoints()")
     waypoints = synthetic.office_waypoints(seed=seed)
     sim = ScanSimulator(make_caster(caster, grid, range_max), **noise)
     angles = beam_angles(num_beams, fov)

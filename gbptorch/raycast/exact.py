@@ -53,6 +53,27 @@ def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: floa
     return t_enter, t_exit
 
 
+def _dda_setup(px: Tensor, py: Tensor, theta: Tensor, w: int, h: int):
+    """Amanatides–Woo initialisation for rays ``(N,)`` in cell units: the map entry and exit
+    distances ``t_enter, t_exit`` (:func:`clip_rays_to_box`), the entry cell ``ix, iy``, the
+    distances from the entry point to the first x / y cell boundary ``tmx0, tmy0``, the
+    distances between boundaries ``tdx, tdy`` and the step signs ``stx, sty`` (all float)."""
+    dx, dy = torch.cos(theta), torch.sin(theta)
+    t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
+    sx0, sy0 = px + t_enter * dx, py + t_enter * dy
+    ix = torch.clamp(torch.floor(sx0), 0, w - 1)
+    iy = torch.clamp(torch.floor(sy0), 0, h - 1)
+    fx = torch.clamp(sx0 - ix, 0.0, 1.0)
+    fy = torch.clamp(sy0 - iy, 0.0, 1.0)
+    adx, ady = dx.abs(), dy.abs()
+    nzx, nzy = adx > 0, ady > 0
+    tdx = torch.where(nzx, 1.0 / torch.where(nzx, adx, torch.ones_like(adx)), torch.zeros_like(adx))
+    tdy = torch.where(nzy, 1.0 / torch.where(nzy, ady, torch.ones_like(ady)), torch.zeros_like(ady))
+    tmx0 = torch.where(nzx, torch.where(dx > 0, 1.0 - fx, fx) * tdx, torch.full_like(fx, math.inf))
+    tmy0 = torch.where(nzy, torch.where(dy > 0, 1.0 - fy, fy) * tdy, torch.full_like(fy, math.inf))
+    return t_enter, t_exit, ix, iy, tmx0, tmy0, tdx, tdy, torch.sign(dx), torch.sign(dy)
+
+
 class ExactCaster(RayCaster):
     """Exact batched grid traversal (Amanatides–Woo), the reference for the other casters.
 
@@ -104,24 +125,8 @@ class ExactCaster(RayCaster):
         codes = self._codes_on(device)
         wp = w + 2
 
-        px, py = x / res, y / res
-        dx, dy = torch.cos(theta), torch.sin(theta)
-        t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
+        t_enter, t_exit, ix, iy, tmx0, tmy0, tdx, tdy, stx, sty = _dda_setup(x / res, y / res, theta, w, h)
         t_lim = torch.clamp(t_exit, max=max_cells)
-        sx0, sy0 = px + t_enter * dx, py + t_enter * dy
-        ix = torch.clamp(torch.floor(sx0), 0, w - 1)
-        iy = torch.clamp(torch.floor(sy0), 0, h - 1)
-        fx = torch.clamp(sx0 - ix, 0.0, 1.0)
-        fy = torch.clamp(sy0 - iy, 0.0, 1.0)
-        adx, ady = dx.abs(), dy.abs()
-        nzx, nzy = adx > 0, ady > 0
-        tdx = torch.where(nzx, 1.0 / torch.where(nzx, adx, torch.ones_like(adx)), torch.zeros_like(adx))
-        tdy = torch.where(nzy, 1.0 / torch.where(nzy, ady, torch.ones_like(ady)), torch.zeros_like(ady))
-        # distance (cells along the ray) from the start to the first x / y boundary
-        tmx0 = torch.where(nzx, torch.where(dx > 0, 1.0 - fx, fx) * tdx, torch.full_like(fx, math.inf))
-        tmy0 = torch.where(nzy, torch.where(dy > 0, 1.0 - fy, fy) * tdy, torch.full_like(fy, math.inf))
-        stx = torch.sign(dx)
-        sty = torch.sign(dy)
 
         # rays that miss the map or enter it beyond max range keep max_range
         start_code = codes[((iy + 1) * wp + ix + 1).long()]
@@ -183,22 +188,8 @@ def traverse_cells(x: Tensor, y: Tensor, theta: Tensor, t_max: Tensor, shape: tu
     h, w = int(shape[0]), int(shape[1])
     px, py = x.reshape(-1) / resolution, y.reshape(-1) / resolution
     theta = theta.reshape(-1).to(dt)
-    dx, dy = torch.cos(theta), torch.sin(theta)
-    t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
+    t_enter, t_exit, ix, iy, tmx0, tmy0, tdx, tdy, stx, sty = _dda_setup(px, py, theta, w, h)
     t_lim = torch.minimum(t_exit, t_max.reshape(-1).to(dt) / resolution)
-    sx0, sy0 = px + t_enter * dx, py + t_enter * dy
-    ix = torch.clamp(torch.floor(sx0), 0, w - 1)
-    iy = torch.clamp(torch.floor(sy0), 0, h - 1)
-    fx = torch.clamp(sx0 - ix, 0.0, 1.0)
-    fy = torch.clamp(sy0 - iy, 0.0, 1.0)
-    adx, ady = dx.abs(), dy.abs()
-    nzx, nzy = adx > 0, ady > 0
-    tdx = torch.where(nzx, 1.0 / torch.where(nzx, adx, torch.ones_like(adx)), torch.zeros_like(adx))
-    tdy = torch.where(nzy, 1.0 / torch.where(nzy, ady, torch.ones_like(ady)), torch.zeros_like(ady))
-    # distance (cells, from the map entry point) to the first x / y boundary
-    tmx0 = torch.where(nzx, torch.where(dx > 0, 1.0 - fx, fx) * tdx, torch.full_like(fx, math.inf))
-    tmy0 = torch.where(nzy, torch.where(dy > 0, 1.0 - fy, fy) * tdy, torch.full_like(fy, math.inf))
-    stx, sty = torch.sign(dx), torch.sign(dy)
     idx = torch.nonzero(t_enter <= t_lim).squeeze(1)
     # state rows: ix, iy, kx, ky, tmx0, tmy0, tdx, tdy, stx, sty, t_enter, t_lim, t_in (from t_enter)
     st = torch.stack([ix, iy, torch.zeros_like(ix), torch.zeros_like(iy), tmx0, tmy0, tdx, tdy,

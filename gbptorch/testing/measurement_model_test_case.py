@@ -166,7 +166,7 @@ class BaseMeasurementModelTestCase:
     # ------------------------------------------------------------------ hooks
     def create_model(self, grid: OccupancyGrid, dtype: torch.dtype, device: torch.device):
         """The model under test on ``device`` (parameters may stay float32; inputs carry ``dtype``)."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement create_model(grid, dtype, device)")
 
     def create_grid(self) -> OccupancyGrid:
         return small_test_grid()
