@@ -4,7 +4,7 @@ num_beams: 31
 fov: 3.141592653589793
 range_min: 0.05
 range_max: 10.0
-caster: exact        # exact | marching | lut
+caster: marching     # exact (reference) | marching (exact to float rounding, ~14x faster) | lut (fastest, discretised)
 noise:
   sigma_hit: 0.03    # Gaussian range noise (m)
   p_short: 0.02      # unexpected obstacles (exponential short readings)
