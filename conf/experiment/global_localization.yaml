@@ -4,7 +4,7 @@ name: global_localization
 _target_: gbptorch.experiments.global_localization.run
 models: [beam, likelihood_field, gbp]
 num_beams: 31
-num_particles: [500, 1000, 2000]
+num_particles: [1000, 5000, 20000]   # success needs >= 5k particles on office (0-1 of 10 at <= 2k)
 num_trials: 10
 integrations: 8             # K scans integrated before the success test
 success_radius: 0.3         # m
