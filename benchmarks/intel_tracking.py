@@ -33,7 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gbptorch.data.carmen import to_laser_scan  # noqa: E402
-from gbptorch.data.datasets import intel_raw_odometry, read_intel  # noqa: E402
+from gbptorch.data.datasets import INTEL_INIT_STD, INTEL_MOTION_NOISE, intel_raw_odometry, read_intel  # noqa: E402
 from gbptorch.filters import ParticleFilter  # noqa: E402
 from gbptorch.geometry import wrap_angle  # noqa: E402
 from gbptorch.mapping import build_map  # noqa: E402
@@ -43,8 +43,6 @@ from gbptorch.raycast import make_caster  # noqa: E402
 
 #: motion noise for the Intel robot: per-step raw-vs-corrected increments differ by a median
 #: 5 cm / 0.045 rad (p99 17 cm / 0.17 rad) for median steps of 0.67 m and 0.42 rad of turning.
-MOTION = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
-INIT_STD = (0.1, 0.1, 0.05)
 
 
 def load(split: str):
@@ -73,18 +71,13 @@ def make_model(name: str, grid, max_range: float = 40.0):
 def track(model, grid, scans, odom, gt, idx, particles: int = 500, beams: int = 61, seed: int = 0):
     """Run the filter over the scans ``idx`` -> (estimates (T, 3) float64, seconds, filter)."""
     sub = scans.subsample(beams)
-    pf = ParticleFilter(model, OdometryMotionModel(**MOTION), particles,
+    pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), particles,
                         generator=torch.Generator().manual_seed(seed), grid=grid)
     idx = [int(i) for i in idx]
-    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INIT_STD, dtype=torch.float64) ** 2)
+    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
     t0 = time.perf_counter()
-    est = []
-    for k, i in enumerate(idx):
-        if k:
-            pf.predict(odom[idx[k - 1]].float(), odom[i].float())
-        pf.update(sub[i])
-        est.append(pf.estimate()[0].to(torch.float64))
-    return torch.stack(est), time.perf_counter() - t0, pf
+    est = pf.run(odom, sub, idx)
+    return est, time.perf_counter() - t0, pf
 
 
 def dead_reckoning(odom, gt, idx):

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from gbptorch.data.carmen import read_carmen, to_laser_scan
-from gbptorch.data.datasets import intel_raw_odometry
+from gbptorch.data.datasets import INTEL_INIT_STD, INTEL_MOTION_NOISE, intel_raw_odometry
 from gbptorch.filters import ParticleFilter
 from gbptorch.geometry import wrap_angle
 from gbptorch.mapping import build_map
@@ -24,8 +24,6 @@ from gbptorch.models import BeamModel, LikelihoodFieldModel
 from gbptorch.motion import OdometryMotionModel
 from gbptorch.raycast import ExactCaster, make_caster
 
-MOTION = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
-INIT_STD = (0.1, 0.1, 0.05)
 
 
 @pytest.fixture(scope="module")
@@ -44,17 +42,11 @@ def intel_map(intel):
 
 def _track(model, grid, scans, odom, gt, idx, particles=500, beams=61, seed=0):
     sub = scans.subsample(beams)
-    pf = ParticleFilter(model, OdometryMotionModel(**MOTION), particles,
+    pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), particles,
                         generator=torch.Generator().manual_seed(seed), grid=grid)
     idx = [int(i) for i in idx]
-    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INIT_STD, dtype=torch.float64) ** 2)
-    est = []
-    for k, i in enumerate(idx):
-        if k:
-            pf.predict(odom[idx[k - 1]].float(), odom[i].float())
-        pf.update(sub[i])
-        est.append(pf.estimate()[0].to(torch.float64))
-    est = torch.stack(est)
+    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
+    est = pf.run(odom, sub, idx)
     g = gt[idx]
     pos = torch.linalg.vector_norm(est[:, :2] - g[:, :2], dim=-1)
     head = wrap_angle(est[:, 2] - g[:, 2]).abs()

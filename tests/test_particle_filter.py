@@ -264,3 +264,26 @@ def test_global_localization_success_rate(room_run):
     success = sum(frac > 0.95 for _, frac in results) / len(results)
     print("global localization success rate (P=2000, B=31, 8 steps):", success)
     assert success >= 0.8
+
+
+def test_run_equals_manual_loop(office_run61):
+    """``ParticleFilter.run`` over a log is the predict/update/estimate loop, on an index subset."""
+    run = office_run61
+    idx = [0, 2, 3, 7]
+
+    def make():
+        pf = ParticleFilter(LikelihoodFieldModel(run.grid, sigma_hit=0.1), OdometryMotionModel(0.01, 0.01, 0.01, 0.01),
+                            200, generator=_gen(5), grid=run.grid)
+        pf.initialize_gaussian(run.true_poses[0], [0.1 ** 2, 0.1 ** 2, 0.05 ** 2])
+        return pf
+
+    pf = make()
+    manual = []
+    for k, i in enumerate(idx):
+        if k:
+            pf.predict(run.odometry[idx[k - 1]], run.odometry[i])
+        pf.update(run.scans[i])
+        manual.append(pf.estimate()[0].double())
+    got = make().run(run.odometry, run.scans, idx)
+    assert got.shape == (4, 3) and got.dtype == torch.float64
+    torch.testing.assert_close(got, torch.stack(manual))

@@ -29,6 +29,8 @@ from gbptorch.geometry import wrap_angle
 
 __all__ = [
     "ENV_VAR",
+    "INTEL_MOTION_NOISE",
+    "INTEL_INIT_STD",
     "shared_datasets_dir",
     "dataset_path",
     "intel_log",
@@ -98,6 +100,13 @@ class RawOdometry:
 
     def __len__(self) -> int:
         return int(self.poses.shape[0])
+
+
+#: Odometry motion-model noise for the Intel log's raw odometry (``OdometryMotionModel(**...)``),
+#: set from the measured per-step gap between raw and corrected odometry (median 5 cm / 0.045 rad).
+INTEL_MOTION_NOISE = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
+#: Initial particle spread (m, m, rad) around the first corrected pose for tracking on the log.
+INTEL_INIT_STD = (0.1, 0.1, 0.05)
 
 
 def intel_raw_odometry(path: Optional[os.PathLike] = None) -> RawOdometry:

@@ -284,6 +284,27 @@ class ParticleFilter:
         self.predict(odom_prev, odom_now)
         return self.update(scan)
 
+    def run(self, odometry: Tensor, scans, index=None) -> Tensor:
+        """Filter along a log from the current state: update with scan ``index[0]``, then for each
+        next index predict with the odometry between the two indices and update.
+
+        Args:
+            odometry: ``(T, 3)`` odometry poses (any frame), one per scan.
+            scans: ``T`` scans, indexable (a ``LaserScan`` with ranges ``(T, B)``).
+            index: the time steps to use, increasing (default: all ``T``).
+
+        Returns:
+            ``(len(index), 3)`` float64 pose estimates after each update.
+        """
+        steps = range(len(odometry)) if index is None else [int(i) for i in index]
+        est = []
+        for k, i in enumerate(steps):
+            if k:
+                self.predict(odometry[steps[k - 1]].to(self.dtype), odometry[i].to(self.dtype))
+            self.update(scans[i])
+            est.append(self.estimate()[0].to(torch.float64))
+        return torch.stack(est)
+
     def inject_probability(self) -> float:
         """Augmented MCL's ``max(0, 1 - w_fast / w_slow)`` (0 when disabled)."""
         if self.augmented is None or self.log_w_slow is None:

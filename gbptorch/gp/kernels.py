@@ -120,7 +120,7 @@ class AngularKernel(Kernel):
         self.distance = distance
 
     def _from_sq_dist(self, sq_dist: Tensor) -> Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must map the scaled squared distance to k")
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, last_dim_is_batch: bool = False, **params):
         sq = angular_sq_dist(
