@@ -71,7 +71,9 @@ def angular_distance(a: Tensor, b: Tensor, distance: str = "chordal") -> Tensor:
         return (2.0 * torch.sin(0.5 * delta)).abs()
     if distance == "arc":
         return (torch.remainder(delta + math.pi, 2.0 * math.pi) - math.pi).abs()
-    raise ValueError(f"distance must be 'chordal' or 'arc', got {distance!r}")
+    if distance == "unwrapped":
+        return delta.abs()
+    raise ValueError(f"distance must be 'chordal', 'arc' or 'unwrapped', got {distance!r}")
 
 
 def matern52(dist: Tensor, lengthscale: Tensor | float, outputscale: Tensor | float) -> Tensor:

@@ -18,6 +18,12 @@ Convention:
       5/2 and the squared exponential with long length scales give indefinite matrices on the
       full circle (tests/test_gp_kernels.py shows one). For fields of view <= 180 degrees and
       length scales of a few degrees the two distances agree in practice.
+    * ``distance="unwrapped"``: ``dist_k = |delta_k|``, the arc length along the scan without
+      wrapping (the kernel of a process over the open interval the scanner sweeps). Positive
+      definite for every Matérn and the squared exponential (it is the Euclidean distance on a
+      line) and, for ``nu`` = 3/2 and 5/2, exactly a Gauss-Markov chain over the beams
+      (:mod:`gbptorch.gp.state_space`). Equal to ``"arc"`` for fields of view up to 180
+      degrees; for a 360 degree scan it cuts the circle between the last and the first beam.
 
     Combined scaled distance ``D = sqrt(sum_k (dist_k / l_k)^2)`` with ``l_k`` the lengthscale
     (one shared, or one per angle dimension with ``ard_num_dims=d``).
@@ -35,7 +41,7 @@ from torch import Tensor
 
 __all__ = ["AngularKernel", "AngularMaternKernel", "AngularRBFKernel", "angular_sq_dist"]
 
-_DISTANCES = ("chordal", "arc")
+_DISTANCES = ("chordal", "arc", "unwrapped")
 _TWO_PI = 2.0 * math.pi
 # D^2 is clamped from below before the square root so that gradients at D = 0 (the diagonal)
 # stay finite; every Matérn is smooth in D^2 near 0 or has zero derivative there.
@@ -47,6 +53,8 @@ def _per_dim_sq_dist(delta: Tensor, distance: str) -> Tensor:
     if distance == "chordal":
         # (2 sin(delta / 2))^2: no abs, smooth everywhere, periodic by construction.
         return torch.sin(0.5 * delta).mul(2.0).square()
+    if distance == "unwrapped":
+        return delta.square()
     # wrapped arc length: remainder maps into [-pi, pi); its square is continuous across +-pi.
     return torch.remainder(delta + math.pi, _TWO_PI).sub(math.pi).square()
 
@@ -67,7 +75,7 @@ def angular_sq_dist(
         x1: A ``batch_shape x n x d`` tensor of angles (radians).
         x2: A ``batch_shape x m x d`` tensor of angles (radians); ``m == n`` if ``diag``.
         lengthscale: A ``batch_shape x 1 x d`` (ARD) or ``batch_shape x 1 x 1`` tensor.
-        distance: ``"chordal"`` or ``"arc"``.
+        distance: ``"chordal"``, ``"arc"`` or ``"unwrapped"``.
         diag: Return only the diagonal ``D^2(x1_i, x2_i)``.
         last_dim_is_batch: Keep the per-dimension terms separate as a batch dimension
             (deprecated in GPyTorch, supported for its additive-structure kernels).
@@ -106,7 +114,8 @@ class AngularKernel(Kernel):
     Subclasses implement :meth:`_from_sq_dist` mapping ``D^2`` to the covariance.
 
     Args:
-        distance: ``"chordal"`` (default, positive definite on the circle) or ``"arc"``.
+        distance: ``"chordal"`` (default, positive definite on the circle), ``"arc"`` or
+            ``"unwrapped"`` (module docstring).
         **kwargs: passed to :class:`gpytorch.kernels.Kernel` (``ard_num_dims``, ``batch_shape``,
             ``active_dims``, ``lengthscale_prior``, ``lengthscale_constraint``, ``eps``).
     """
@@ -149,7 +158,7 @@ class AngularMaternKernel(AngularKernel):
 
     Args:
         nu: smoothness, 0.5, 1.5 or 2.5 (default; the Gaussian beam process' range kernel).
-        distance: ``"chordal"`` or ``"arc"``.
+        distance: ``"chordal"``, ``"arc"`` or ``"unwrapped"``.
         **kwargs: passed to :class:`gpytorch.kernels.Kernel`.
 
     Example:
@@ -194,7 +203,7 @@ class AngularRBFKernel(AngularKernel):
     ``exp(cos(a - b) / l^2)`` for d = 1.
 
     Args:
-        distance: ``"chordal"`` (default) or ``"arc"``.
+        distance: ``"chordal"`` (default), ``"arc"`` or ``"unwrapped"``.
         **kwargs: passed to :class:`gpytorch.kernels.Kernel`.
 
     Example:

@@ -1,0 +1,68 @@
+"""Optional Numba acceleration of the CPU hot loops (one place for the policy).
+
+The fused per-particle kernels (the GBP's state-space Kalman recursions, the lookup-table and
+moment-table casts) have a plain-PyTorch implementation — the reference, used on CUDA, when
+gradients are needed, and when Numba is not installed — and a Numba kernel for CPU tensors that
+fuses the per-beam algebra into one compiled loop (benchmarks/gbp.py and benchmarks/raycast.py
+measure both side by side). Kernels are compiled on first use and cached on disk next to the
+module (``cache=True``).
+
+Convention:
+    :func:`use_numba` decides per call: Numba is used for CPU tensors that do not require
+    gradients, when it is importable and not disabled with ``GBPTORCH_NUMBA=0``.
+    :func:`sync_threads` makes Numba use as many threads as torch (``torch.get_num_threads()``),
+    so the two never oversubscribe the cores together.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import torch
+
+__all__ = ["HAVE_NUMBA", "njit", "prange", "use_numba", "sync_threads", "FASTMATH"]
+
+try:  # pragma: no cover - depends on the environment
+    import numba as _numba
+    from numba import njit, prange
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    _numba = None
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        """Stand-in when Numba is absent: returns the function unchanged (never called on the
+        fast path, since :func:`use_numba` is then ``False``)."""
+        if args and callable(args[0]):
+            return args[0]
+
+        def wrap(fn: Callable) -> Callable:
+            return fn
+
+        return wrap
+
+    prange = range  # type: ignore[assignment]
+
+#: LLVM fast-math flags for the kernels: FMA contraction and reciprocal approximations only — no
+#: ``nnan`` / ``ninf``, so NaN and infinity keep their IEEE meaning (the kernels test for them).
+FASTMATH = {"contract", "arcp"}
+
+
+def use_numba(*tensors: torch.Tensor) -> bool:
+    """``True`` when the Numba kernels should run for these tensors: Numba is importable, not
+    disabled (``GBPTORCH_NUMBA=0``), every tensor is on the CPU and none requires gradients."""
+    if not HAVE_NUMBA or os.environ.get("GBPTORCH_NUMBA", "1") == "0":
+        return False
+    return all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
+
+
+def sync_threads() -> int:
+    """Set Numba's thread count to torch's (capped by Numba's pool size); returns it."""
+    if not HAVE_NUMBA:
+        return 1
+    n = max(1, min(torch.get_num_threads(), _numba.config.NUMBA_NUM_THREADS))
+    if _numba.get_num_threads() != n:
+        _numba.set_num_threads(n)
+    return n

@@ -1,0 +1,416 @@
+"""Numba kernels of the GBP's state-space recursions (the CPU fast path).
+
+Each kernel fuses the per-beam ``3 x 3`` algebra of :mod:`gbptorch.gp.state_space` into one
+compiled loop: particles in blocks (a block's state lives in ``(block,)`` arrays and the inner
+loop over the particles of a block is SIMD-vectorised: row slices, no branches, Numba's
+``error_model="numpy"`` so divisions carry no zero checks), blocks in parallel (``prange``),
+beams in order within a block. The plain PyTorch functions of :mod:`gbptorch.gp.state_space` are
+the reference these are tested against (``tests/test_state_space.py``); the wrappers here take
+and return torch tensors (float64, CPU, sorted angle order:
+:func:`gbptorch.gp.state_space.gbp_log_likelihood` does the sorting).
+
+Logarithms are the costly scalar operation (no vectorised ``log`` without SVML): the
+innovation variances are multiplied up over ``_LOG_EVERY`` beams and their logarithm taken once
+(each factor lies between the smallest noise level and the prior variance, so the product of a
+few stays far inside the float64 range).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gbptorch._jit import FASTMATH, njit, prange
+
+__all__ = ["uw_log_likelihood", "robust_log_likelihood"]
+
+_BLOCK = 128
+_LOG_EVERY = 8
+_LOG_2PI = math.log(2.0 * math.pi)
+_JIT = dict(cache=True, fastmath=FASTMATH, error_model="numpy")
+
+
+@njit(**_JIT)
+def _kf_block(y, r, o, A, Q, P0):  # pragma: no cover - compiled
+    """Kalman-filter log-likelihood of one block: ``y, r, o (B, m)`` -> ``(m,)``; ``o`` is 1.0
+    where the beam is observed, 0.0 where it is skipped (``A_0 = I``, ``Q_0 = 0``, so the first
+    predict step is the identity and the loop needs no branch)."""
+    b, m = y.shape
+    x0 = np.zeros(m)
+    x1 = np.zeros(m)
+    x2 = np.zeros(m)
+    p00 = np.full(m, P0[0, 0])
+    p01 = np.full(m, P0[0, 1])
+    p02 = np.full(m, P0[0, 2])
+    p11 = np.full(m, P0[1, 1])
+    p12 = np.full(m, P0[1, 2])
+    p22 = np.full(m, P0[2, 2])
+    quad = np.zeros(m)
+    logdet = np.zeros(m)
+    prod = np.ones(m)
+    count = np.zeros(m)
+    for i in range(b):
+        a00 = A[i, 0, 0]; a01 = A[i, 0, 1]; a02 = A[i, 0, 2]  # noqa: E702
+        a10 = A[i, 1, 0]; a11 = A[i, 1, 1]; a12 = A[i, 1, 2]  # noqa: E702
+        a20 = A[i, 2, 0]; a21 = A[i, 2, 1]; a22 = A[i, 2, 2]  # noqa: E702
+        q00 = Q[i, 0, 0]; q01 = Q[i, 0, 1]; q02 = Q[i, 0, 2]  # noqa: E702
+        q11 = Q[i, 1, 1]; q12 = Q[i, 1, 2]; q22 = Q[i, 2, 2]  # noqa: E702
+        yi = y[i]
+        ri = r[i]
+        oi = o[i]
+        for j in range(m):
+            X0 = x0[j]; X1 = x1[j]; X2 = x2[j]  # noqa: E702
+            P00 = p00[j]; P01 = p01[j]; P02 = p02[j]  # noqa: E702
+            P11 = p11[j]; P12 = p12[j]; P22 = p22[j]  # noqa: E702
+            n0 = a00 * X0 + a01 * X1 + a02 * X2
+            n1 = a10 * X0 + a11 * X1 + a12 * X2
+            n2 = a20 * X0 + a21 * X1 + a22 * X2
+            t00 = a00 * P00 + a01 * P01 + a02 * P02
+            t01 = a00 * P01 + a01 * P11 + a02 * P12
+            t02 = a00 * P02 + a01 * P12 + a02 * P22
+            t10 = a10 * P00 + a11 * P01 + a12 * P02
+            t11 = a10 * P01 + a11 * P11 + a12 * P12
+            t12 = a10 * P02 + a11 * P12 + a12 * P22
+            t20 = a20 * P00 + a21 * P01 + a22 * P02
+            t21 = a20 * P01 + a21 * P11 + a22 * P12
+            t22 = a20 * P02 + a21 * P12 + a22 * P22
+            P00 = t00 * a00 + t01 * a01 + t02 * a02 + q00
+            P01 = t00 * a10 + t01 * a11 + t02 * a12 + q01
+            P02 = t00 * a20 + t01 * a21 + t02 * a22 + q02
+            P11 = t10 * a10 + t11 * a11 + t12 * a12 + q11
+            P12 = t10 * a20 + t11 * a21 + t12 * a22 + q12
+            P22 = t20 * a20 + t21 * a21 + t22 * a22 + q22
+            ob = oi[j]
+            s = P00 + ri[j]
+            inv = ob / s
+            e = yi[j] - n0
+            k0 = P00 * inv; k1 = P01 * inv; k2 = P02 * inv  # noqa: E702
+            x0[j] = n0 + k0 * e
+            x1[j] = n1 + k1 * e
+            x2[j] = n2 + k2 * e
+            p00[j] = P00 - k0 * P00
+            p01[j] = P01 - k1 * P00
+            p02[j] = P02 - k2 * P00
+            p11[j] = P11 - k1 * P01
+            p12[j] = P12 - k1 * P02
+            p22[j] = P22 - k2 * P02
+            quad[j] += e * e * inv
+            prod[j] *= ob * s + (1.0 - ob)
+            count[j] += ob
+        if (i + 1) % _LOG_EVERY == 0 or i == b - 1:
+            for j in range(m):
+                logdet[j] += math.log(prod[j])
+                prod[j] = 1.0
+    out = np.empty(m)
+    for j in range(m):
+        out[j] = -0.5 * (quad[j] + logdet[j] + count[j] * _LOG_2PI)
+    return out
+
+
+@njit(parallel=True, **_JIT)
+def _uw_kernel(rbar, v, z, valid, mean, s, A, Q, P0, out):  # pragma: no cover - compiled
+    n, b = rbar.shape
+    shared = z.shape[0] == 1
+    nblk = (n + _BLOCK - 1) // _BLOCK
+    for blk in prange(nblk):
+        lo = blk * _BLOCK
+        hi = min(n, lo + _BLOCK)
+        m = hi - lo
+        yr = np.empty((b, m))
+        nr = np.empty((b, m))
+        yw = np.empty((b, m))
+        nw = np.empty((b, m))
+        ob = np.empty((b, m))
+        indep = np.zeros(m)
+        for j in range(m):
+            jj = lo + j
+            mu = mean[jj]
+            zr = 0 if shared else jj
+            quad = 0.0
+            logc = 0.0
+            prod = 1.0
+            count = 0
+            for i in range(b):
+                rb = rbar[jj, i]
+                vi = v[jj, i]
+                yr[i, j] = rb - mu
+                nr[i, j] = vi / s
+                nw[i, j] = vi / (s + 1.0)
+                if valid[zr, i]:
+                    ob[i, j] = 1.0
+                    zi = z[zr, i]
+                    yw[i, j] = (s * rb + zi) / (s + 1.0) - mu
+                    c = vi * (1.0 + 1.0 / s)
+                    u = zi - rb
+                    quad += u * u / c
+                    prod *= c
+                    count += 1
+                    if count % _LOG_EVERY == 0:
+                        logc += math.log(prod)
+                        prod = 1.0
+                else:
+                    ob[i, j] = 0.0
+                    yw[i, j] = 0.0
+                    yr[i, j] = 0.0
+            logc += math.log(prod)
+            indep[j] = -0.5 * (quad + logc + count * _LOG_2PI)
+        llw = _kf_block(yw, nw, ob, A, Q, P0)
+        llr = _kf_block(yr, nr, ob, A, Q, P0)
+        for j in range(m):
+            out[lo + j] = indep[j] + llw[j] - llr[j]
+
+
+@njit(**_JIT)
+def _filter_store(y, r, o, A, Q, P0, xf, pf):  # pragma: no cover - compiled
+    """Forward filter of one block (``y, r, o (B, m)``, ``o`` as in :func:`_kf_block`) keeping the filtered moments:
+    ``xf (B, 3, m)`` means, ``pf (B, 6, m)`` covariances (00, 01, 02, 11, 12, 22)."""
+    b, m = y.shape
+    x0 = np.zeros(m)
+    x1 = np.zeros(m)
+    x2 = np.zeros(m)
+    p00 = np.full(m, P0[0, 0])
+    p01 = np.full(m, P0[0, 1])
+    p02 = np.full(m, P0[0, 2])
+    p11 = np.full(m, P0[1, 1])
+    p12 = np.full(m, P0[1, 2])
+    p22 = np.full(m, P0[2, 2])
+    for i in range(b):
+        a00 = A[i, 0, 0]; a01 = A[i, 0, 1]; a02 = A[i, 0, 2]  # noqa: E702
+        a10 = A[i, 1, 0]; a11 = A[i, 1, 1]; a12 = A[i, 1, 2]  # noqa: E702
+        a20 = A[i, 2, 0]; a21 = A[i, 2, 1]; a22 = A[i, 2, 2]  # noqa: E702
+        q00 = Q[i, 0, 0]; q01 = Q[i, 0, 1]; q02 = Q[i, 0, 2]  # noqa: E702
+        q11 = Q[i, 1, 1]; q12 = Q[i, 1, 2]; q22 = Q[i, 2, 2]  # noqa: E702
+        yi = y[i]
+        ri = r[i]
+        oi = o[i]
+        xm0 = xf[i, 0]; xm1 = xf[i, 1]; xm2 = xf[i, 2]  # noqa: E702
+        pm00 = pf[i, 0]; pm01 = pf[i, 1]; pm02 = pf[i, 2]  # noqa: E702
+        pm11 = pf[i, 3]; pm12 = pf[i, 4]; pm22 = pf[i, 5]  # noqa: E702
+        for j in range(m):
+            X0 = x0[j]; X1 = x1[j]; X2 = x2[j]  # noqa: E702
+            P00 = p00[j]; P01 = p01[j]; P02 = p02[j]  # noqa: E702
+            P11 = p11[j]; P12 = p12[j]; P22 = p22[j]  # noqa: E702
+            n0 = a00 * X0 + a01 * X1 + a02 * X2
+            n1 = a10 * X0 + a11 * X1 + a12 * X2
+            n2 = a20 * X0 + a21 * X1 + a22 * X2
+            t00 = a00 * P00 + a01 * P01 + a02 * P02
+            t01 = a00 * P01 + a01 * P11 + a02 * P12
+            t02 = a00 * P02 + a01 * P12 + a02 * P22
+            t10 = a10 * P00 + a11 * P01 + a12 * P02
+            t11 = a10 * P01 + a11 * P11 + a12 * P12
+            t12 = a10 * P02 + a11 * P12 + a12 * P22
+            t20 = a20 * P00 + a21 * P01 + a22 * P02
+            t21 = a20 * P01 + a21 * P11 + a22 * P12
+            t22 = a20 * P02 + a21 * P12 + a22 * P22
+            P00 = t00 * a00 + t01 * a01 + t02 * a02 + q00
+            P01 = t00 * a10 + t01 * a11 + t02 * a12 + q01
+            P02 = t00 * a20 + t01 * a21 + t02 * a22 + q02
+            P11 = t10 * a10 + t11 * a11 + t12 * a12 + q11
+            P12 = t10 * a20 + t11 * a21 + t12 * a22 + q12
+            P22 = t20 * a20 + t21 * a21 + t22 * a22 + q22
+            s = P00 + ri[j]
+            inv = oi[j] / s
+            e = yi[j] - n0
+            k0 = P00 * inv; k1 = P01 * inv; k2 = P02 * inv  # noqa: E702
+            X0 = n0 + k0 * e; X1 = n1 + k1 * e; X2 = n2 + k2 * e  # noqa: E702
+            P11 = P11 - k1 * P01; P12 = P12 - k1 * P02; P22 = P22 - k2 * P02  # noqa: E702
+            P01 = P01 - k1 * P00; P02 = P02 - k2 * P00; P00 = P00 - k0 * P00  # noqa: E702
+            x0[j] = X0; x1[j] = X1; x2[j] = X2  # noqa: E702
+            p00[j] = P00; p01[j] = P01; p02[j] = P02  # noqa: E702
+            p11[j] = P11; p12[j] = P12; p22[j] = P22  # noqa: E702
+            xm0[j] = X0; xm1[j] = X1; xm2[j] = X2  # noqa: E702
+            pm00[j] = P00; pm01[j] = P01; pm02[j] = P02  # noqa: E702
+            pm11[j] = P11; pm12[j] = P12; pm22[j] = P22  # noqa: E702
+
+
+@njit(**_JIT)
+def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pragma: no cover - compiled
+    """Backward pass of the robust score for one block: readings ``zc (B, m)`` (minus the prior
+    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), ``log_out (m,)``; adds each
+    particle's score to ``total (m,)`` and writes outlier responsibilities ``resp (B, m)``."""
+    b, m = zc.shape
+    M0 = xf[b - 1, 0].copy(); M1 = xf[b - 1, 1].copy(); M2 = xf[b - 1, 2].copy()  # noqa: E702
+    S00 = pf[b - 1, 0].copy(); S01 = pf[b - 1, 1].copy(); S02 = pf[b - 1, 2].copy()  # noqa: E702
+    S11 = pf[b - 1, 3].copy(); S12 = pf[b - 1, 4].copy(); S22 = pf[b - 1, 5].copy()  # noqa: E702
+    sk = np.empty(m)
+    e = np.empty(m)
+    rho = np.empty(m)
+    for i in range(b - 1, -1, -1):
+        zi = zc[i]
+        vi = v[i]
+        oi = ok[i]
+        for j in range(m):
+            sk[j] = S00[j] + vi[j]
+            e[j] = oi[j] * (zi[j] - M0[j])
+        for j in range(m):  # transcendental functions: scalar calls, kept out of the SIMD loops
+            if oi[j] != 0.0:
+                l_in = log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
+                lo_ = log_out[j]
+                hi_ = max(l_in, lo_)
+                term = hi_ + math.log(math.exp(l_in - hi_) + math.exp(lo_ - hi_))
+                total[j] += term
+                rho[j] = math.exp(l_in - term)
+                resp[i, j] = 1.0 - rho[j]
+            else:
+                rho[j] = 0.0
+                resp[i, j] = 0.0
+        for j in range(m):
+            inv = 1.0 / sk[j]
+            k0 = S00[j] * inv; k1 = S01[j] * inv; k2 = S02[j] * inv  # noqa: E702
+            g = rho[j] * e[j]
+            M0[j] += g * k0; M1[j] += g * k1; M2[j] += g * k2  # noqa: E702
+            c = rho[j] * sk[j] - rho[j] * (1.0 - rho[j]) * e[j] * e[j]
+            S00[j] -= c * k0 * k0; S01[j] -= c * k0 * k1; S02[j] -= c * k0 * k2  # noqa: E702
+            S11[j] -= c * k1 * k1; S12[j] -= c * k1 * k2; S22[j] -= c * k2 * k2  # noqa: E702
+        if i == 0:
+            break
+        a00 = A[i, 0, 0]; a01 = A[i, 0, 1]; a02 = A[i, 0, 2]  # noqa: E702
+        a10 = A[i, 1, 0]; a11 = A[i, 1, 1]; a12 = A[i, 1, 2]  # noqa: E702
+        a20 = A[i, 2, 0]; a21 = A[i, 2, 1]; a22 = A[i, 2, 2]  # noqa: E702
+        g00 = Q[i, 0, 0]; g01 = Q[i, 0, 1]; g02 = Q[i, 0, 2]  # noqa: E702
+        g11 = Q[i, 1, 1]; g12 = Q[i, 1, 2]; g22 = Q[i, 2, 2]  # noqa: E702
+        F0r = xf[i - 1, 0]; F1r = xf[i - 1, 1]; F2r = xf[i - 1, 2]  # noqa: E702
+        f00r = pf[i - 1, 0]; f01r = pf[i - 1, 1]; f02r = pf[i - 1, 2]  # noqa: E702
+        f11r = pf[i - 1, 3]; f12r = pf[i - 1, 4]; f22r = pf[i - 1, 5]  # noqa: E702
+        for j in range(m):
+            F0 = F0r[j]; F1 = F1r[j]; F2 = F2r[j]  # noqa: E702
+            f00 = f00r[j]; f01 = f01r[j]; f02 = f02r[j]  # noqa: E702
+            f11 = f11r[j]; f12 = f12r[j]; f22 = f22r[j]  # noqa: E702
+            # C = A Pf
+            c00 = a00 * f00 + a01 * f01 + a02 * f02
+            c01 = a00 * f01 + a01 * f11 + a02 * f12
+            c02 = a00 * f02 + a01 * f12 + a02 * f22
+            c10 = a10 * f00 + a11 * f01 + a12 * f02
+            c11 = a10 * f01 + a11 * f11 + a12 * f12
+            c12 = a10 * f02 + a11 * f12 + a12 * f22
+            c20 = a20 * f00 + a21 * f01 + a22 * f02
+            c21 = a20 * f01 + a21 * f11 + a22 * f12
+            c22 = a20 * f02 + a21 * f12 + a22 * f22
+            # predicted covariance Pp = C A^T + Q
+            q00 = c00 * a00 + c01 * a01 + c02 * a02 + g00
+            q01 = c00 * a10 + c01 * a11 + c02 * a12 + g01
+            q02 = c00 * a20 + c01 * a21 + c02 * a22 + g02
+            q11 = c10 * a10 + c11 * a11 + c12 * a12 + g11
+            q12 = c10 * a20 + c11 * a21 + c12 * a22 + g12
+            q22 = c20 * a20 + c21 * a21 + c22 * a22 + g22
+            # Cholesky of Pp, then X = Pp^{-1} C (= J^T) column by column
+            l00 = math.sqrt(q00)
+            l10 = q01 / l00
+            l20 = q02 / l00
+            l11 = math.sqrt(q11 - l10 * l10)
+            l21 = (q12 - l20 * l10) / l11
+            l22 = math.sqrt(q22 - l20 * l20 - l21 * l21)
+            y0 = c00 / l00; y1 = (c10 - l10 * y0) / l11; y2 = (c20 - l20 * y0 - l21 * y1) / l22  # noqa: E702
+            x20 = y2 / l22; x10 = (y1 - l21 * x20) / l11; x00 = (y0 - l10 * x10 - l20 * x20) / l00  # noqa: E702
+            y0 = c01 / l00; y1 = (c11 - l10 * y0) / l11; y2 = (c21 - l20 * y0 - l21 * y1) / l22  # noqa: E702
+            x21 = y2 / l22; x11 = (y1 - l21 * x21) / l11; x01 = (y0 - l10 * x11 - l20 * x21) / l00  # noqa: E702
+            y0 = c02 / l00; y1 = (c12 - l10 * y0) / l11; y2 = (c22 - l20 * y0 - l21 * y1) / l22  # noqa: E702
+            x22 = y2 / l22; x12 = (y1 - l21 * x22) / l11; x02 = (y0 - l10 * x12 - l20 * x22) / l00  # noqa: E702
+            # mean: Ff + J (M - A Ff)
+            d0 = M0[j] - (a00 * F0 + a01 * F1 + a02 * F2)
+            d1 = M1[j] - (a10 * F0 + a11 * F1 + a12 * F2)
+            d2 = M2[j] - (a20 * F0 + a21 * F1 + a22 * F2)
+            M0[j] = F0 + x00 * d0 + x10 * d1 + x20 * d2
+            M1[j] = F1 + x01 * d0 + x11 * d1 + x21 * d2
+            M2[j] = F2 + x02 * d0 + x12 * d1 + x22 * d2
+            # covariance: Pf + X^T (S - Pp) X
+            e00 = S00[j] - q00; e01 = S01[j] - q01; e02 = S02[j] - q02  # noqa: E702
+            e11 = S11[j] - q11; e12 = S12[j] - q12; e22 = S22[j] - q22  # noqa: E702
+            t00 = e00 * x00 + e01 * x10 + e02 * x20
+            t01 = e00 * x01 + e01 * x11 + e02 * x21
+            t02 = e00 * x02 + e01 * x12 + e02 * x22
+            t10 = e01 * x00 + e11 * x10 + e12 * x20
+            t11 = e01 * x01 + e11 * x11 + e12 * x21
+            t12 = e01 * x02 + e11 * x12 + e12 * x22
+            t20 = e02 * x00 + e12 * x10 + e22 * x20
+            t21 = e02 * x01 + e12 * x11 + e22 * x21
+            t22 = e02 * x02 + e12 * x12 + e22 * x22
+            S00[j] = f00 + x00 * t00 + x10 * t10 + x20 * t20
+            S01[j] = f01 + x00 * t01 + x10 * t11 + x20 * t21
+            S02[j] = f02 + x00 * t02 + x10 * t12 + x20 * t22
+            S11[j] = f11 + x01 * t01 + x11 * t11 + x21 * t21
+            S12[j] = f12 + x01 * t02 + x11 * t12 + x21 * t22
+            S22[j] = f22 + x02 * t02 + x12 * t12 + x22 * t22
+
+
+@njit(parallel=True, **_JIT)
+def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):  # pragma: no cover
+    n, b = rbar.shape
+    shared = z.shape[0] == 1
+    log_in = math.log1p(-eps)
+    nblk = (n + _BLOCK - 1) // _BLOCK
+    for blk in prange(nblk):
+        lo = blk * _BLOCK
+        hi = min(n, lo + _BLOCK)
+        m = hi - lo
+        y = np.empty((b, m))
+        r = np.empty((b, m))
+        zc = np.empty((b, m))
+        vv = np.empty((b, m))
+        ok = np.empty((b, m))
+        log_out = np.empty(m)
+        for j in range(m):
+            jj = lo + j
+            mu = mean[jj]
+            zr = 0 if shared else jj
+            log_out[j] = math.log(eps) + log_u[jj] if eps > 0.0 else -math.inf
+            for i in range(b):
+                r[i, j] = v[jj, i] / s
+                vv[i, j] = v[jj, i]
+                if valid[zr, i]:
+                    ok[i, j] = 1.0
+                    y[i, j] = rbar[jj, i] - mu
+                    zc[i, j] = z[zr, i] - mu
+                else:
+                    ok[i, j] = 0.0
+                    y[i, j] = 0.0
+                    zc[i, j] = 0.0
+        xf = np.empty((b, 3, m))
+        pf = np.empty((b, 6, m))
+        _filter_store(y, r, ok, A, Q, P0, xf, pf)
+        total = np.zeros(m)
+        rb = np.empty((b, m))
+        _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, log_out, total, rb)
+        for j in range(m):
+            out[lo + j] = total[j]
+            for i in range(b):
+                resp[lo + j, i] = rb[i, j]
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().numpy())
+
+
+def _rows(x: Tensor) -> np.ndarray:
+    return _np(x[None] if x.dim() == 1 else x)
+
+
+def _chain(chain):
+    return _np(chain.transitions), _np(chain.process_noise), _np(chain.initial)
+
+
+def uw_log_likelihood(chain, rbar: Tensor, v: Tensor, z: Tensor, valid: Tensor, mean: Tensor, samples: int) -> Tensor:
+    """Numba form of :func:`gbptorch.gp.state_space.gbp_log_likelihood` (sorted float64 CPU
+    inputs: ``rbar, v (N, B)``, ``z, valid (N, B)`` or ``(B,)``, ``mean (N,)``) -> ``(N,)``."""
+    n = rbar.shape[0]
+    out = np.empty(n)
+    if n:
+        _uw_kernel(_np(rbar), _np(v), _rows(z), _rows(valid.to(torch.bool)), _np(mean), float(samples),
+                   *_chain(chain), out)
+    return torch.from_numpy(out)
+
+
+def robust_log_likelihood(chain, rbar: Tensor, v: Tensor, z: Tensor, valid: Tensor, mean: Tensor, samples: int,
+                          eps: float, log_u: Tensor) -> tuple[Tensor, Tensor]:
+    """Numba form of :func:`gbptorch.gp.state_space.gbp_robust_log_likelihood` (sorted inputs)
+    -> ``(ll (N,), outlier responsibilities (N, B))``."""
+    n, b = rbar.shape
+    out = np.empty(n)
+    resp = np.zeros((n, b))
+    if n:
+        _robust_kernel(_np(rbar), _np(v), _rows(z), _rows(valid.to(torch.bool)), _np(mean), float(samples),
+                       float(eps), _np(log_u), *_chain(chain), out, resp)
+    return torch.from_numpy(out), torch.from_numpy(resp)
