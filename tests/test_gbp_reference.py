@@ -1,8 +1,9 @@
-"""The GBP against float64 GPyTorch references (design notes §4.5).
+"""The GBP against float64 GPyTorch references (design notes §4.5, §4.6).
 
-(a) the replicate-reduced local GBP == a plain GPyTorch ``ExactGP`` on all ``S x B`` casts;
-(b) the hand-written batched Cholesky path == a batch ``(P,)`` GPyTorch ``ExactGP`` on the
-    reduced data, to 1e-8 relative;
+(a) the replicate-reduced local GBP, scored by the default state-space (Kalman) solver, == a
+    plain GPyTorch ``ExactGP`` on all ``S x B`` casts with the model's own kernel module;
+(b) the state-space solver and the dense batched Cholesky path == a batch ``(P,)`` GPyTorch
+    ``ExactGP`` on the reduced data, to 1e-8 relative;
 (c) on office() and cluttered(): the GBP log-likelihood peaks at (near) the true pose and is
     smoother around it than the beam model's.
 """
@@ -72,7 +73,8 @@ def setup():
     return model, angles, poses, ranges, obs
 
 
-def _kernels(model, distance="chordal"):
+def _kernels(model, distance=None):
+    distance = model.distance if distance is None else distance
     rk = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5, distance=distance)).to(DT)
     rk.base_kernel.lengthscale = _t(HYPER["range_lengthscale"])
     rk.outputscale = _t(HYPER["range_outputscale"])
@@ -98,10 +100,18 @@ def _reference_noise(model, angles, r):
 
 
 def test_kernels_match_gpytorch(setup):
-    """The hand-written kernels == gbptorch's GPyTorch kernels == MaternKernel / RBFKernel on the
-    (cos, sin) embedding (the chordal distance is the embedded Euclidean distance)."""
-    model, angles, *_ = setup
+    """The model's kernel modules == gbptorch's GPyTorch kernels == GPyTorch's MaternKernel /
+    RBFKernel on the raw angle (the unwrapped distance is the 1-D Euclidean one) and, for the
+    chordal distance, on the (cos, sin) embedding; the hand-written formulas agree too."""
+    model0, angles, *_ = setup
     a = angles
+    lin = gpytorch.kernels.MaternKernel(nu=2.5).to(DT)
+    lin.lengthscale = _t(HYPER["range_lengthscale"])
+    with torch.no_grad():
+        assert _rel(model0.range_kernel_matrix(a), HYPER["range_outputscale"] * lin(a[:, None]).to_dense()) < 1e-12
+        un = matern52(angular_distance(a, a, "unwrapped"), HYPER["range_lengthscale"], HYPER["range_outputscale"])
+        assert _rel(un, model0.range_kernel_matrix(a)) < 1e-12
+    model = GBPModel(model0.caster, samples=16, distance="chordal", **HYPER)
     rk, nk = _kernels(model)
     emb = torch.stack([torch.cos(a), torch.sin(a)], -1)
     mat = gpytorch.kernels.MaternKernel(nu=2.5).to(DT)
@@ -109,10 +119,10 @@ def test_kernels_match_gpytorch(setup):
     rbf = gpytorch.kernels.RBFKernel().to(DT)
     rbf.lengthscale = _t(HYPER["noise_lengthscale"])
     with torch.no_grad():
-        k = model.range_kernel(a, a)
+        k = model.range_kernel_matrix(a)
         assert _rel(k, rk(a[:, None]).to_dense()) < 1e-12
         assert _rel(k, HYPER["range_outputscale"] * mat(emb).to_dense()) < 1e-12
-        kg = model.noise_kernel(a, a)
+        kg = model.noise_kernel_matrix(a)
         assert _rel(kg, nk(a[:, None]).to_dense()) < 1e-12
         assert _rel(kg, HYPER["noise_outputscale"] * rbf(emb).to_dense()) < 1e-12
         rka, _ = _kernels(model, "arc")
@@ -123,8 +133,9 @@ def test_kernels_match_gpytorch(setup):
 
 
 def test_reduced_equals_full_data_exact_gp(setup):
-    """(a) The replicate-reduced GBP == GPyTorch ExactGP on all S x B points."""
+    """(a) The replicate-reduced GBP (state-space solver) == GPyTorch ExactGP on all S x B points."""
     model, angles, poses, ranges, obs = setup
+    assert model.solver_for(angles) == "state_space"
     s, b = ranges.shape[1:]
     mu, cov = model.local_posterior(ranges, angles)
     scan = LaserScan(obs, angles, 0.02, 5.0)
@@ -150,7 +161,7 @@ def test_reduced_equals_full_data_exact_gp(setup):
             gp.train()
             lik.train()
             full = lik(gp(x_full)).log_prob(y_full)
-        k = model.range_kernel(angles, angles)
+        k = model.range_kernel_matrix(angles)
         red = torch.distributions.MultivariateNormal(
             torch.full((b,), float(r.mean()), dtype=DT), k + torch.diag(v / s)).log_prob(r.mean(0))
         corr = replicate_log_likelihood_correction(r, v)
@@ -163,10 +174,15 @@ def test_reduced_equals_full_data_exact_gp(setup):
 
 def test_noise_smoother_matches_gpytorch_noise_gp(setup):
     model, angles, _, ranges, _ = setup
-    w = noise_smoother(angles, HYPER["noise_lengthscale"], HYPER["noise_outputscale"], HYPER["noise_noise"])
+    w = noise_smoother(angles, HYPER["noise_lengthscale"], HYPER["noise_outputscale"], HYPER["noise_noise"],
+                       distance=model.distance)
     z = torch.log(ranges[0].var(0) + HYPER["variance_floor"])
     g = HYPER["noise_mean"] + (z - HYPER["noise_mean"]) @ w.T
-    assert _rel(torch.exp(g), _reference_noise(model, angles, ranges[0])) < 1e-10
+    ref = _reference_noise(model, angles, ranges[0])
+    assert _rel(torch.exp(g), ref) < 1e-10
+    # the model's smoother (its noise modules; low-rank when that is cheaper) is the same map
+    sm = model._smoother(angles)
+    assert _rel(torch.exp(sm.apply(z, HYPER["noise_mean"])), ref) < 1e-10
 
 
 def test_batched_path_equals_batch_gpytorch_exact_gp(setup):
@@ -195,9 +211,11 @@ def test_batched_path_equals_batch_gpytorch_exact_gp(setup):
         pred = lik(gp(x), noise=v)
         ref_mu, ref_cov = pred.mean + m, pred.covariance_matrix
         ref_ll = gpytorch.distributions.MultivariateNormal(ref_mu, ref_cov).log_prob(obs)
-    ll = model.log_likelihood_from_casts(LaserScan(obs, angles, 0.02, 5.0), ranges)
-    e = (_rel(mu, ref_mu), _rel(cov, ref_cov), _rel(ll, ref_ll))
-    print("batched vs GPyTorch batch ExactGP, max relative errors (mean, cov, log-lik):", e)
+    ll = model.log_likelihood_from_casts(LaserScan(obs, angles, 0.02, 5.0), ranges)  # state space
+    dense = GBPModel(model.caster, samples=16, solver="covariance", **HYPER)
+    ll_dense = dense.log_likelihood_from_casts(LaserScan(obs, angles, 0.02, 5.0), ranges)
+    e = (_rel(mu, ref_mu), _rel(cov, ref_cov), _rel(ll, ref_ll), _rel(ll_dense, ref_ll))
+    print("vs GPyTorch batch ExactGP, max relative errors (mean, cov, state-space log-lik, dense log-lik):", e)
     assert max(e) < 1e-8, e
     # the model's own gpytorch backend is the same reference
     ref = GBPModel(model.caster, samples=16, backend="gpytorch", **HYPER)

@@ -9,7 +9,11 @@ import math
 import pytest
 import torch
 
+import hashlib
+import json
+
 from gbptorch.gp.batched import NotPositiveDefiniteError
+from gbptorch.gp.kernels import AngularRBFKernel
 from gbptorch.models.gbp import GBPModel
 from gbptorch.scans import LaserScan, beam_angles
 from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, small_test_grid
@@ -112,26 +116,108 @@ def test_predict_between_beams_and_at_beams():
 
 def test_save_load_round_trip(tmp_path):
     model, scan, poses = _scan_and_poses()
-    model.set_hyperparameters(range_lengthscale=0.15, noise_mean=-3.0)
-    path = tmp_path / "gbp.pt"
+    model.set_hyperparameters(range_lengthscale=0.15, noise_mean=-3.0, outlier_probability=0.02)
+    model.fitted_for = {"num_beams": 31}
+    path = tmp_path / "gbp.json"
     model.save(path)
     loaded = GBPModel.load(path, model.caster)
     assert loaded.hyperparameters() == model.hyperparameters()
-    assert loaded.config == model.config
-    torch.testing.assert_close(loaded.log_likelihood(scan, poses), model.log_likelihood(scan, poses))
+    assert loaded.config == model.config and loaded.fitted_for == {"num_beams": 31}
+    torch.testing.assert_close(loaded.log_likelihood(scan, poses), model.log_likelihood(scan, poses), rtol=0, atol=0)
+    body = json.loads(path.read_text())
+    assert body["format"] == "gbptorch.GBPModel" and body["version"] == 2
+    assert body["map"]["map"] == model.caster.grid.fingerprint() and body["map"]["max_range"] == 5.0
     with pytest.raises(FileNotFoundError):
         GBPModel.load(tmp_path / "missing.pt", model.caster)
-    torch.save({"x": 1}, tmp_path / "bad.pt")
+
+
+def test_load_rejects_bad_files_with_their_name(tmp_path):
+    import pickle
+
+    model, _, _ = _scan_and_poses()
+    good = tmp_path / "good.json"
+    model.save(good)
+    text = good.read_text()
+    cases = {"empty.json": b"", "text.json": b"hello world\n", "pickle.pt": pickle.dumps({"a": 1}),
+             "other.json": json.dumps({"x": 1}).encode(), "truncated.json": text[: len(text) // 2].encode()}
+    # flipped bytes inside the numbers: the checksum catches them
+    flipped = bytearray(text.encode())
+    digits = [i for i, c in enumerate(flipped) if chr(c).isdigit()]
+    for i in digits[5:69]:
+        flipped[i] = ord("7") if flipped[i] != ord("7") else ord("3")
+    cases["flipped.json"] = bytes(flipped)
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+            GBPModel.load(tmp_path / name, model.caster)
+    torch.save({"x": 1}, tmp_path / "torch.pt")
     with pytest.raises(ValueError, match="not a saved GBPModel"):
-        GBPModel.load(tmp_path / "bad.pt", model.caster)
+        GBPModel.load(tmp_path / "torch.pt", model.caster)
+    # NaN / negative hyper-parameters with a consistent checksum are still refused, by name
+    for key, val in (("range_lengthscale", float("nan")), ("noise_noise", -1.0)):
+        body = json.loads(text)
+        body.pop("checksum")
+        body.pop("state")
+        body["hyperparameters"][key] = val
+        body["checksum"] = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+        (tmp_path / "bad_hyper.json").write_text(json.dumps(body))
+        with pytest.raises(ValueError, match=f"bad_hyper.json.*{key}"):
+            GBPModel.load(tmp_path / "bad_hyper.json", model.caster)
+    # another map: loads, with a warning naming both maps
+    from gbptorch.testing import BruteForceCaster as BF
+
+    other = BF(small_test_grid(0.1), 5.0)
+    with pytest.warns(UserWarning, match="saved for map"):
+        GBPModel.load(good, other)
+
+
+def test_hyperparameter_validation_names_the_parameter():
+    model = make_model()
+    for key, val in (("range_lengthscale", 0.0), ("range_outputscale", -1.0), ("noise_noise", math.nan),
+                     ("noise_mean", math.inf), ("range_lengthscale", 100.0), ("noise_mean", 50.0),
+                     ("variance_floor", 0.0), ("outlier_probability", 1.0)):
+        with pytest.raises(ValueError, match=key):
+            model.set_hyperparameters(**{key: val})
+        with pytest.raises(ValueError, match=key):
+            GBPModel(model.caster, **{key: val})
+    with pytest.raises(KeyError, match="nonsense"):
+        model.set_hyperparameters(nonsense=1.0)
+    before = model.hyperparameters()
+    with pytest.raises(ValueError):
+        model.set_hyperparameters(range_lengthscale=0.3, noise_noise=-1.0)  # nothing is changed
+    assert model.hyperparameters() == before
+
+
+def test_hyperparameters_live_in_gpytorch_modules():
+    import gpytorch
+
+    model = make_model()
+    assert isinstance(model.range_kernel, gpytorch.kernels.ScaleKernel)
+    assert isinstance(model.noise_kernel.base_kernel, AngularRBFKernel)
+    assert isinstance(model.noise_mean_module, gpytorch.means.ConstantMean)
+    assert isinstance(model.noise_likelihood, gpytorch.likelihoods.GaussianLikelihood)
+    model.set_hyperparameters(range_lengthscale=0.17)
+    assert float(model.range_kernel.base_kernel.lengthscale) == pytest.approx(0.17, rel=1e-12)
+    # the dense solver's K is the module's matrix
+    a = beam_angles(11, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(model.range_kernel_matrix(a), model.range_kernel(a[:, None]).to_dense())
+    # priors register on the modules and add up
+    from gbptorch.models.gbp import default_priors
+
+    with_priors = GBPModel(model.caster, samples=8, priors=default_priors(5.0))
+    lp = with_priors.log_prior()
+    assert lp.requires_grad and bool(torch.isfinite(lp)) and float(model.log_prior()) == 0.0
 
 
 def test_state_dict_holds_hyperparameters_in_float64():
     model = make_model()
     sd = model.state_dict()
-    for k in ("range_lengthscale", "range_outputscale", "noise_mean", "noise_lengthscale",
-              "noise_outputscale", "noise_noise", "variance_floor", "sigma_x"):
-        assert k in sd and sd[k].dtype == torch.float64
+    for k in ("range_kernel.raw_outputscale", "range_kernel.base_kernel.raw_lengthscale",
+              "noise_mean_module.raw_constant", "noise_kernel.raw_outputscale",
+              "noise_kernel.base_kernel.raw_lengthscale", "noise_likelihood.noise_covar.raw_noise",
+              "variance_floor", "sigma_x"):
+        assert k in sd and sd[k].dtype == torch.float64, k
 
 
 def test_float32_gp_dtype_close_to_float64():
@@ -163,6 +249,12 @@ def test_bad_arguments():
         GBPModel(caster, sigma_x=(0.1, 0.1))
     with pytest.raises(ValueError, match="distance"):
         GBPModel(caster, distance="euclid")
+    with pytest.raises(ValueError, match="max_range_readings"):
+        GBPModel(caster, max_range_readings="keep")
+    with pytest.raises(ValueError, match="solver"):
+        GBPModel(caster, solver="cg")
+    with pytest.raises(ValueError, match="exact only"):  # the chordal distance is not Markov
+        GBPModel(caster, distance="chordal", solver="state_space").solver_for(beam_angles(5))
     with pytest.raises(ValueError, match="dtype"):
         GBPModel(caster, dtype="float16")
 
@@ -173,6 +265,10 @@ def test_not_positive_definite_error_names_model_and_pose():
     ranges[2, :, 3] = math.nan  # a NaN cast poisons pose 2's covariance
     with pytest.raises(NotPositiveDefiniteError, match=r"GBPModel.*pose index 2"):
         model.log_likelihood_from_casts(scan, ranges)
+    # a dense system that is not positive definite names the pose and the parameter values
+    dense = GBPModel(model.caster, samples=8, solver="covariance")
+    with pytest.raises(NotPositiveDefiniteError, match=r"range_lengthscale=0.2.*pose index|pose index 2"):
+        dense.log_likelihood_from_casts(scan, ranges)
 
 
 def test_gpytorch_backend_matches_batched():
@@ -183,8 +279,8 @@ def test_gpytorch_backend_matches_batched():
 
 
 # ---------------------------------------------------------------------------- fit_gbp
-def test_fit_gbp_small_map_and_real_scans(tmp_path):
-    from gbptorch.gp.fit_gbp import fit_gbp
+def test_fit_gbp_optimises_the_models_modules(tmp_path):
+    from gbptorch.models.gbp_fit import fit_gbp
 
     grid = small_test_grid()
     caster = BruteForceCaster(grid, 5.0)
@@ -194,31 +290,81 @@ def test_fit_gbp_small_map_and_real_scans(tmp_path):
                     iterations=2, max_iter=20, history=hist)
     hp = model.hyperparameters()
     assert all(math.isfinite(v) for k, v in hp.items() if k != "sigma_x")
-    assert hp["range_lengthscale"] > 0 and hp["noise_noise"] > 0
+    # the constraints hold: every value inside its physical bounds
+    for k, (lo, hi) in model._bounds.items():
+        assert lo < hp[k] < hi, k
     assert hist[0]["step"] == "homoscedastic" and len(hist) >= 2
     # the heteroscedastic noise explains the replicates better than one constant noise
     assert max(h["objective"] for h in hist[1:]) > hist[0]["objective"]
-    path = tmp_path / "fit.pt"
+    assert model.fitted_for["num_beams"] == 15 and model.fitted_for["map"] == grid.fingerprint()
+    assert not model.training
+    path = tmp_path / "fit.json"
     model.save(path)
     assert GBPModel.load(path, caster).hyperparameters() == hp
-    # real scans at known poses: refinement raises their predictive log-likelihood
+
+
+def test_fit_gbp_on_real_scans_learns_outliers_and_cannot_run_away():
+    """Scans with 15 % random readings at known poses: EM learns a rate near 0.15, and the
+    refinement (robust objective + priors) keeps the noise level near the sensor's, where the
+    plain Gaussian objective would inflate it to explain the outliers."""
+    from gbptorch.models.gbp_fit import fit_gbp
+
+    grid = small_test_grid()
+    caster = BruteForceCaster(grid, 5.0)
+    angles = beam_angles(31, 1.5 * math.pi, dtype=torch.float64)
     g = torch.Generator().manual_seed(1)
-    poses = grid.sample_free_poses(4, generator=g, clearance=0.3, dtype=torch.float64)
-    r = caster.cast(poses, angles) + 0.02 * torch.randn(4, 15, generator=g, dtype=torch.float64)
+    poses = grid.sample_free_poses(12, generator=g, clearance=0.3, dtype=torch.float64)
+    r = caster.cast(poses, angles) + 0.02 * torch.randn(12, 31, generator=g, dtype=torch.float64)
+    out = torch.rand(12, 31, generator=g) < 0.15
+    r = torch.where(out, torch.rand(12, 31, generator=g, dtype=torch.float64) * 5.0, r).clamp(0.03, 5.0)
     scans = LaserScan(r, angles, 0.02, 5.0)
-    hist2 = []
-    refined = fit_gbp(None, caster, angles, samples=8, generator=g, scans=scans, poses=poses, iterations=1,
-                      max_iter=15, history=hist2)
-    assert hist2[-1]["step"] == "refine on scans"
-    assert hist2[-1]["objective"] > hist2[-1]["objective_before"]
-    assert bool(torch.isfinite(refined.log_likelihood(scans, poses)).all())
+    hist = []
+    model = fit_gbp(None, caster, angles, samples=8, generator=g, scans=scans, poses=poses, iterations=2,
+                    max_iter=20, history=hist)
+    eps = model.outlier_probability
+    assert 0.08 < eps < 0.25, eps
+    assert any(h["step"] == "outlier EM" for h in hist) and any(h["step"] == "refine on scans" for h in hist)
+    hp = model.hyperparameters()
+    assert hp["noise_mean"] < math.log(0.3 ** 2), hp  # noise std well below the outliers' spread
+    for k, (lo, hi) in model._bounds.items():
+        assert lo < hp[k] < hi, k
+    ll = model.log_likelihood(scans, poses)
+    assert bool(torch.isfinite(ll).all())
     with pytest.raises(ValueError, match="poses"):
         fit_gbp(None, caster, angles, scans=scans)
 
 
+def test_fit_gbp_failure_says_why():
+    from gbptorch.models.gbp_fit import GBPFitError, fit_gbp
+    from gbptorch.maps.grid import OccupancyGrid
+
+    empty = OccupancyGrid.from_occupancy(torch.zeros(40, 40, dtype=torch.bool), 0.05)
+    caster = BruteForceCaster(empty, 5.0)
+    with pytest.raises(GBPFitError, match="max range"):
+        fit_gbp(empty, caster, beam_angles(15), num_poses=3, samples=4, generator=torch.Generator().manual_seed(0))
+
+
+def test_outlier_em_recovers_the_rate():
+    from gbptorch.models.gbp_fit import fit_outlier_probability
+
+    model, scan, poses = _scan_and_poses(num_beams=61, n=1)
+    g = torch.Generator().manual_seed(3)
+    true = poses[:1].expand(40, 3)
+    r = scan.ranges.expand(40, -1).clone()
+    r = r + 0.01 * torch.randn(r.shape, generator=g, dtype=r.dtype)
+    bad = torch.rand(r.shape, generator=g) < 0.1
+    r = torch.where(bad, torch.rand(r.shape, generator=g, dtype=r.dtype) * 5.0, r).clamp(0.03, 5.0)
+    scans = LaserScan(r, scan.angles, 0.02, 5.0)
+    robust = GBPModel(model.caster, samples=8)
+    eps = fit_outlier_probability(robust, scans, true)
+    assert abs(eps - float(bad.double().mean())) < 0.03, (eps, float(bad.double().mean()))
+    resp = robust.outlier_responsibilities(scans, true)
+    assert float(resp[bad].mean()) > 0.7 and float(resp[~bad].mean()) < 0.05
+
+
 @pytest.mark.slow
 def test_fit_gbp_office_recovers_plausible_values():
-    from gbptorch.gp.fit_gbp import fit_gbp
+    from gbptorch.models.gbp_fit import fit_gbp
     from gbptorch.maps.synthetic import office
     from gbptorch.raycast import CASTERS, make_caster
 
@@ -249,7 +395,7 @@ def test_memory_budget_chunks_and_agrees():
     model, scan, poses = _scan_and_poses(n=7)
     b = scan.num_beams
     tight = GBPModel(model.caster, samples=8, max_work_bytes=2 * 32 * b * b)
-    assert tight._chunk(b) == 2 and model._chunk(b) == model.chunk_size
+    assert tight._chunk(b, 8, dense=True) == 2 and model._chunk(b, 8, dense=True) == model.chunk_size
     torch.testing.assert_close(tight.log_likelihood(scan, poses), model.log_likelihood(scan, poses),
                                rtol=1e-10, atol=1e-10)
     ranges = model.cast_samples(model.sample_poses(poses), scan.angles, scan.range_max)
@@ -273,7 +419,7 @@ def test_outlier_option_off_is_the_paper_model():
     from gbptorch.gp.batched import masked_gaussian_log_prob, outlier_robust_log_prob
 
     model, scan, poses = _scan_and_poses()
-    off = GBPModel(model.caster, samples=8, outlier_probability=0.0, outlier_test="loo")
+    off = GBPModel(model.caster, samples=8, outlier_probability=0.0, outlier_test="loo", outlier_method="hard")
     bad = _corrupt(scan, [7])
     for s in (scan, bad):
         assert torch.equal(off.log_likelihood(s, poses), model.log_likelihood(s, poses))
@@ -286,7 +432,7 @@ def test_outlier_option_off_is_the_paper_model():
 @pytest.mark.parametrize("test", ("marginal", "loo"))
 def test_one_corrupted_beam_costs_only_the_outlier_term(test):
     model, scan, poses = _scan_and_poses()
-    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS, outlier_test=test)
+    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS, outlier_test=test, outlier_method="hard")
     bad = _corrupt(scan, [7])  # a short reading far from the predicted range
     b = scan.num_beams
     log_in, log_out = math.log1p(-EPS), math.log(EPS / scan.range_max)
@@ -347,11 +493,13 @@ def test_outlier_scores_finite_batched_equals_looped_and_masking():
 
 def test_outlier_options_config_and_bad_arguments(tmp_path):
     model, scan, poses = _scan_and_poses()
-    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS, outlier_density=0.5, outlier_test="loo")
-    path = tmp_path / "robust.pt"
+    robust = GBPModel(model.caster, samples=8, outlier_probability=EPS, outlier_density=0.5, outlier_test="loo",
+                      outlier_method="hard")
+    path = tmp_path / "robust.json"
     robust.save(path)
     loaded = GBPModel.load(path, model.caster)
-    assert (loaded.outlier_probability, loaded.outlier_density, loaded.outlier_test) == (EPS, 0.5, "loo")
+    assert (loaded.outlier_probability, loaded.outlier_density, loaded.outlier_test, loaded.outlier_method) == \
+        (EPS, 0.5, "loo", "hard")
     torch.testing.assert_close(loaded.log_likelihood(scan, poses), robust.log_likelihood(scan, poses))
     with pytest.raises(ValueError, match="outlier_probability"):
         GBPModel(model.caster, outlier_probability=1.0)

@@ -106,6 +106,14 @@ def test_state_space_equals_dense(nu, b, fov, backend):
     per_pose = gbp_log_likelihood(chain, rbar, v, z[:1].expand_as(z), valid[:1].expand_as(valid), m, S,
                                   backend=backend)
     torch.testing.assert_close(shared, per_pose, rtol=1e-12, atol=1e-10)
+    # per-pose readings with one shared validity mask, and the reverse
+    mixed = gbp_log_likelihood(chain, rbar, v, z[:1].expand_as(z), valid[0], m, S, backend=backend)
+    torch.testing.assert_close(mixed, shared, rtol=1e-12, atol=1e-10)
+    mixed2 = gbp_log_likelihood(chain, rbar, v, z[0], valid[:1].expand_as(valid), m, S, backend=backend)
+    torch.testing.assert_close(mixed2, shared, rtol=1e-12, atol=1e-10)
+    rob = gbp_robust_log_likelihood(chain, rbar, v, z[:1].expand_as(z), valid[0], m, S, 0.1, -1.0, backend=backend)
+    rob_ref = gbp_robust_log_likelihood(chain, rbar, v, z[0], valid[0], m, S, 0.1, -1.0, backend=backend)
+    torch.testing.assert_close(rob, rob_ref, rtol=1e-12, atol=1e-10)
 
 
 @needs_numba

@@ -1,12 +1,13 @@
 # Gaussian beam process (Plagemann et al., RSS 2007). The caster comes from the sensor; the global
-# hyper-parameters are fitted by gbptorch.gp.fit_gbp.fit_gbp once per map + sensor + fit settings
+# hyper-parameters are fitted by gbptorch.models.gbp_fit.fit_gbp once per map + sensor + fit settings
 # and cached as JSON under cache_dir (a sweep fits each map's model once). fit.enabled=false uses
 # the class defaults (round values fitted on office() with 31 beams).
 name: gbp
 _target_: gbptorch.models.gbp.GBPModel
 samples: 16                  # S casts per particle in log_likelihood
 sigma_x: [0.05, 0.05, 0.02]  # pose-sample std (m, m, rad): the model's smoothness
-distance: chordal
+distance: unwrapped        # arc length along the scan: exact state-space solver (= the paper's arc for FOV <= 180 deg)
+solver: auto                 # state_space wherever exact, else dense
 dtype: float64
 seed: 0
 # Outlier-robust scoring (docs/gbp_outliers.md): each valid beam is an inlier of the joint

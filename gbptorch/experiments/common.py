@@ -9,7 +9,7 @@ constructor arguments, and a few keys :func:`build_model` handles itself:
   :func:`gbptorch.models.beam.fit_beam_model` from simulated ``(measured, expected)`` pairs
   (``learn_poses`` random free poses, scans from the sensor's simulator); the learned values
   replace the configured ones;
-- ``fit`` (GBP): arguments of :func:`gbptorch.gp.fit_gbp.fit_gbp` (``enabled``, ``num_poses``,
+- ``fit`` (GBP): arguments of :func:`gbptorch.models.gbp_fit.fit_gbp` (``enabled``, ``num_poses``,
   ``samples``, ``iterations``, ``max_iter``, ...). The fitted hyper-parameters are cached in
   ``cache_dir`` (default ``outputs/cache``) under a key of the map's cells, the beam angles,
   the range limit and the fit settings, so a sweep fits each map + sensor once.
@@ -103,10 +103,7 @@ def make_generator(seed: int, *parts: Any, device="cpu") -> torch.Generator:
 
 def grid_key(grid: OccupancyGrid) -> str:
     """A short hash of the map's cells, resolution and origin (the cache key of a map)."""
-    h = hashlib.sha256()
-    h.update(grid.states.detach().cpu().numpy().tobytes())
-    h.update(repr((tuple(grid.shape), float(grid.resolution), tuple(float(v) for v in grid.origin))).encode())
-    return h.hexdigest()[:16]
+    return grid.fingerprint()
 
 
 # ------------------------------------------------------------------------------ models
@@ -193,7 +190,7 @@ def _learn_beam(grid, sensor: Sensor, gen, num_poses: int, iters: int) -> dict:
 
 def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, cache_dir) -> dict:
     """Fitted GBP hyper-parameters (a dict of constructor arguments), from the cache if there."""
-    from gbptorch.gp.fit_gbp import fit_gbp
+    from gbptorch.models.gbp_fit import fit_gbp
 
     sigma_x = [float(v) for v in model_kwargs.get("sigma_x", fit.get("sigma_x", (0.05, 0.05, 0.02)))]
     fit.pop("sigma_x", None)
@@ -201,7 +198,8 @@ def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, ca
     key_src = json.dumps({"grid": grid_key(grid), "angles": [round(float(a), 9) for a in sensor.angles],
                           "range_max": sensor.range_max, "caster": type(sensor.caster).__name__,
                           "sigma_x": sigma_x, "fit": fit, "seed": fit_seed,
-                          "distance": model_kwargs.get("distance", "chordal")}, sort_keys=True)
+                          "distance": model_kwargs.get("distance", "unwrapped"),
+                          "nu": model_kwargs.get("nu", 2.5), "fit_version": 2}, sort_keys=True)
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     path = Path(cache_dir) / "gbp" / f"{key}.json" if cache_dir else None
     if path is not None and path.exists():
@@ -211,7 +209,8 @@ def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, ca
         t0 = time.perf_counter()
         g = torch.Generator().manual_seed(fit_seed)
         fitted = fit_gbp(grid, sensor.caster, sensor.angles, sigma_x=sigma_x, generator=g,
-                         range_max=sensor.range_max, distance=model_kwargs.get("distance", "chordal"), **fit)
+                         range_max=sensor.range_max, distance=model_kwargs.get("distance", "unwrapped"),
+                         nu=model_kwargs.get("nu", 2.5), **fit)
         hyper = fitted.hyperparameters()
         log.info("GBP fitted in %.1f s: %s", time.perf_counter() - t0, hyper)
         if path is not None:
@@ -219,6 +218,7 @@ def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, ca
                         "fit_seconds": time.perf_counter() - t0}, path)
     hyper = dict(hyper)
     hyper.pop("sigma_x", None)
+    hyper.pop("outlier_probability", None)  # the config's (the fit on simulated casts does not learn it)
     return hyper
 
 

@@ -192,9 +192,10 @@ def region_scores(model, scans: LaserScan, cells: CellGrid, casts: Optional[torc
 
 
 def _gbp_scores(model, scans: LaserScan, casts: torch.Tensor, chunk: int) -> torch.Tensor:
-    """GBP region scores: one Cholesky per cell for the scans with all beams valid, the model's
-    masked path for the others. With the outlier-robust option (``outlier_probability > 0``)
-    each (cell, scan) pair gets its own inlier set (:meth:`GBPModel.robust_log_prob`)."""
+    """GBP region scores ``(T, C)``. Dense solver without an outlier term: one Cholesky per cell
+    for all the scans with every beam valid; otherwise (the state-space solver, the outlier
+    term, scans with invalid beams) the model's own scorer, one scan at a time (``O(C B)`` per
+    scan with the state-space solver)."""
     from gbptorch.gp.batched import cholesky_jitter
 
     ranges = casts.to(model.dtype)
@@ -202,31 +203,25 @@ def _gbp_scores(model, scans: LaserScan, casts: torch.Tensor, chunk: int) -> tor
     t_n = scans.ranges.shape[0]
     out = torch.empty(t_n, c, dtype=torch.float64)
     full = scans.valid.all(-1)
-    if bool(full.any()):
+    if hasattr(model, "scored_beams"):
+        full = model.scored_beams(scans).all(-1)
+    dense = (getattr(model, "solver_for", None) is None or model.solver_for(scans.angles) != "state_space")
+    plain = float(getattr(model, "outlier_probability", 0.0)) == 0.0
+    done = torch.zeros(t_n, dtype=torch.bool)
+    if dense and plain and bool(full.any()):
         mu, cov = model.local_posterior(ranges, scans.angles)
         chol = cholesky_jitter(cov, name=type(model).__name__)
         logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (C,)
         obs = scans.clean_ranges.to(model.dtype)
         idx = torch.nonzero(full).squeeze(1)
-        if float(getattr(model, "outlier_probability", 0.0)) > 0.0:
-            # outlier-robust GBP: per (cell, scan) outlier labels, so the Gaussian part needs one
-            # masked factorisation per pair; chunks of cells x scans bound the work arrays
-            cell_chunk = max(1, (1 << 22) // max(1, chunk * b * b))
-            for i in range(0, idx.numel(), chunk):
-                sel = idx[i:i + chunk]
-                for k0 in range(0, c, cell_chunk):
-                    cs = slice(k0, k0 + cell_chunk)
-                    ll = model.robust_log_prob(obs[sel][None], mu[cs, None], cov[cs, None], None, scans.range_max,
-                                               lower=chol[cs, None])  # (cells, t)
-                    out[sel, cs] = ll.T.double()
-            idx = idx[:0]
         for i in range(0, idx.numel(), chunk):
             sel = idx[i:i + chunk]
             r = obs[sel].T[None] - mu[..., None]  # (C, B, t)
             y = torch.linalg.solve_triangular(chol, r, upper=False)
             ll = -0.5 * ((y * y).sum(1) + logdet[:, None] + b * math.log(2 * math.pi))  # (C, t)
             out[sel] = ll.T.double()
-    for t in torch.nonzero(~full).squeeze(1).tolist():
+        done[idx] = True
+    for t in torch.nonzero(~done).squeeze(1).tolist():
         out[t] = model.log_likelihood_from_casts(scans[t], ranges).double()
     return out
 

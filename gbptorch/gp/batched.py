@@ -51,6 +51,8 @@ __all__ = [
     "masked_gaussian_log_prob",
     "precision_log_prob",
     "outlier_robust_log_prob",
+    "sequential_outlier_log_prob",
+    "LowRankSmoother",
     "OUTLIER_TESTS",
     "replicate_log_likelihood_correction",
     "NotPositiveDefiniteError",
@@ -105,20 +107,81 @@ def noise_smoother(
     noise: Tensor | float,
     test_angles: Optional[Tensor] = None,
     distance: str = "chordal",
+    kernel=None,
 ) -> Tensor:
     """The noise GP's fixed linear smoother ``W = K_g(test, train) (K_g + s_g^2 I)^{-1}``.
 
     ``angles (B,)`` training angles, ``test_angles (Q,)`` (default: the training angles) ->
     ``W (Q, B)``; the smoothed log-noise is ``g = m_g + (z - m_g) @ W.T``. Computed in the dtype
-    of ``angles``; build it once per angle set and reuse it for every particle."""
+    of ``angles``; build it once per angle set and reuse it for every particle. ``kernel``: a
+    function ``kernel(a (n,), b (m,) or None) -> (n, m)`` (e.g. a GPyTorch kernel module's
+    matrix) used instead of the SE formula with ``lengthscale`` and ``outputscale``."""
     test = angles if test_angles is None else test_angles
-    kg = squared_exponential(angular_distance(angles, angles, distance), lengthscale, outputscale)
-    kq = squared_exponential(angular_distance(test, angles, distance), lengthscale, outputscale)
+    if kernel is not None:
+        kg = kernel(angles)
+        kq = kernel(test, angles) if test_angles is not None else kg
+    else:
+        kg = squared_exponential(angular_distance(angles, angles, distance), lengthscale, outputscale)
+        kq = squared_exponential(angular_distance(test, angles, distance), lengthscale, outputscale)
     b = angles.shape[-1]
     a = kg + noise * torch.eye(b, dtype=kg.dtype, device=kg.device)
     lg = cholesky_jitter(a, name="noise GP")
     # W = kq A^{-1}  <=>  A W^T = kq^T
     return torch.cholesky_solve(kq.mT, lg).mT
+
+
+class LowRankSmoother:
+    r"""The noise GP's smoother ``W = K_g (K_g + s_g^2 I)^{-1}`` at the training angles, applied
+    in ``O(B r)`` per particle instead of ``O(B^2)``.
+
+    ``W`` is symmetric with the eigenvectors ``U`` of ``K_g`` and eigenvalues
+    ``w_k = lambda_k / (lambda_k + s_g^2)``. The spectrum of a squared-exponential kernel decays
+    faster than exponentially, so only ``r`` components have ``w_k > tol`` (about the field of
+    view over the lengthscale, independent of ``B``); the others change ``g`` by less than
+    ``tol |z - m_g|``. With ``tol = 1e-13`` the result equals the dense smoother to float64
+    rounding. When ``r > B / 4`` the dense ``W`` is kept instead (``rank = None``).
+
+    Args:
+        kg: ``(B, B)`` noise-kernel matrix over the beam angles.
+        noise: ``s_g^2``.
+        tol: eigenvalue cut-off of ``W``.
+
+    Example:
+        >>> import torch
+        >>> a = torch.linspace(-1.5, 1.5, 361, dtype=torch.float64)
+        >>> kg = torch.exp(-0.5 * ((a[:, None] - a[None]) / 0.2) ** 2)
+        >>> sm = LowRankSmoother(kg, 0.5)
+        >>> sm.rank < 100
+        True
+        >>> z = torch.randn(4, 361, dtype=torch.float64)
+        >>> dense = z @ (kg @ torch.linalg.inv(kg + 0.5 * torch.eye(361, dtype=torch.float64))).T
+        >>> bool(torch.allclose(sm.apply(z, 0.0), dense, atol=1e-10))
+        True
+    """
+
+    def __init__(self, kg: Tensor, noise: Tensor | float, tol: float = 1e-13) -> None:
+        b = kg.shape[-1]
+        lam, u = torch.linalg.eigh(0.5 * (kg + kg.mT))
+        lam = lam.clamp_min(0.0)
+        w = lam / (lam + noise)
+        keep = w > tol
+        r = int(keep.sum())
+        if r <= b // 4:
+            self.rank: Optional[int] = r
+            self.basis = u[:, keep].contiguous()  # (B, r)
+            self.weights = w[keep]  # (r,)
+            self.dense = None
+        else:
+            self.rank = None
+            self.basis = self.weights = None
+            self.dense = (u * w) @ u.mT  # (B, B), symmetric
+
+    def apply(self, z: Tensor, mean: Tensor | float) -> Tensor:
+        """``g = m_g + W (z - m_g)`` for log-variances ``z (..., B)`` -> ``(..., B)``."""
+        d = z - mean
+        if self.rank is None:
+            return mean + d @ self.dense
+        return mean + ((d @ self.basis) * self.weights) @ self.basis.mT
 
 
 def smooth_log_noise(z: Tensor, smoother: Tensor, mean: Tensor | float) -> Tensor:
@@ -438,6 +501,67 @@ def outlier_robust_log_prob(
     n_out = outliers.sum(-1).to(ll.dtype)
     ll = ll + inliers.sum(-1).to(ll.dtype) * log_in + n_out * (log_out[..., 0] if log_out.dim() > 0 else log_out)
     return (ll, outliers) if return_outliers else ll
+
+
+def sequential_outlier_log_prob(
+    x: Tensor,
+    mu: Tensor,
+    cov: Tensor,
+    v: Tensor,
+    mask: Optional[Tensor],
+    outlier_probability: float,
+    log_outlier_density: Tensor | float,
+    order: Optional[Tensor] = None,
+    return_responsibilities: bool = False,
+):
+    r"""The outlier-robust sequential score with a dense covariance (reference / non-Markov kernels).
+
+    The same model as :func:`gbptorch.gp.state_space.gbp_robust_log_likelihood`: the valid
+    readings are scored one at a time in *reverse* ``order``, each given the ones after it,
+    ``p(x) = prod_i [(1 - eps) N(x_i; m_i, s_i) + eps u]``, with the latent Gaussian updated by
+    the inlier responsibility and moment-matched after each reading. ``O(B^3)`` per batch element.
+
+    Args:
+        x: ``(..., B)`` readings.
+        mu: ``(..., B)`` predictive means.
+        cov: ``(..., B, B)`` predictive covariance ``Sigma* = Sigma_f + diag(v)``.
+        v: ``(..., B)`` per-reading noise (``Sigma_f = cov - diag(v)`` is the latent part).
+        mask: optional ``(..., B)`` bool of valid readings.
+        outlier_probability: ``eps``; ``log_outlier_density``: ``log u``.
+        order: ``(B,)`` the beams in angle order (default ``0 .. B-1``).
+        return_responsibilities: also return the ``(..., B)`` outlier responsibilities.
+    """
+    eps = float(outlier_probability)
+    b = x.shape[-1]
+    batch = torch.broadcast_shapes(x.shape[:-1], mu.shape[:-1], cov.shape[:-2])
+    x = x.expand(*batch, b)
+    mu_f = mu.expand(*batch, b).clone()
+    sig = (cov - torch.diag_embed(v)).expand(*batch, b, b).clone()
+    valid = torch.ones_like(x, dtype=torch.bool) if mask is None else mask.expand(*batch, b)
+    log_u = torch.as_tensor(log_outlier_density, dtype=x.dtype, device=x.device)
+    log_in = math.log1p(-eps)
+    total = torch.zeros(batch, dtype=x.dtype, device=x.device)
+    resp = torch.zeros(*batch, b, dtype=x.dtype, device=x.device)
+    idx = range(b) if order is None else order.tolist()
+    v = v.expand(*batch, b)
+    for i in reversed(list(idx)):
+        o = valid[..., i]
+        s = sig[..., i, i] + v[..., i]
+        s = torch.where(o, s, torch.ones_like(s))
+        e = torch.where(o, x[..., i] - mu_f[..., i], torch.zeros_like(s))
+        l_in = log_in - 0.5 * (e * e / s + torch.log(s) + _LOG_2PI)
+        if eps > 0:
+            term = torch.logaddexp(l_in, math.log(eps) + log_u)
+        else:
+            term = l_in
+        rho = torch.where(o, torch.exp(l_in - term), torch.zeros_like(s))
+        total = total + torch.where(o, term, torch.zeros_like(term))
+        resp[..., i] = torch.where(o, 1.0 - rho, torch.zeros_like(rho))
+        k = sig[..., :, i] / s[..., None]
+        mu_f = mu_f + (rho * e)[..., None] * k
+        c = rho * s - rho * (1.0 - rho) * e * e
+        sig = sig - c[..., None, None] * (k[..., :, None] * k[..., None, :])
+    return (total, resp) if return_responsibilities else total
 
 
 def replicate_log_likelihood_correction(ranges: Tensor, v: Tensor) -> Tensor:

@@ -33,12 +33,17 @@ exp, so it is not used; ``FixedNoiseGaussianLikelihood`` silently reuses the *tr
 a test set of the same size (and adds no noise for another size) unless ``noise=`` is passed, so
 every prediction here passes the noise GP's variance at the test inputs explicitly.
 
-Replicated inputs: the many scans at the same beam angles used by the GBP are replicates. This
-class keeps the general formulation (one exact GP over all ``n`` points, each replicate its own
-empirical noise :math:`z_i`), which costs :math:`O(n^3)`; the GBP model itself uses the exact
-replicate reduction (posterior given replicate means with noise :math:`r_i / S`, design §4.5) and
-takes only the *global* hyper-parameters (:meth:`MostLikelyHeteroscedasticGP.hyperparameters`)
-from here.
+Replicated inputs (:meth:`MostLikelyHeteroscedasticGP.fit_replicates`, what the GBP's fit
+uses): ``N`` independent data sets that *share* the hyper-parameters, each with ``S`` replicates
+at the same ``B`` inputs (the GBP's ``N`` local models, ``S`` casts at ``B`` beam angles). The
+replicates are reduced exactly to their means with noise :math:`r_i / S` (Binois, Gramacy,
+Ludkovski 2018): a batch ``(N,)`` GPyTorch ``ExactGP`` of ``B`` points each, plus the term
+(:func:`gbptorch.gp.batched.replicate_log_likelihood_correction`) that makes the objective the
+full ``N S B``-point marginal likelihood. The empirical log-noise is the same closed form,
+averaged over the replicates: :math:`z_i = \log(\mathrm{mean}_s (t_{si} - \mu_i)^2 + \sigma_i^2)`.
+This form optimises the GPyTorch modules it is given *in place* (the model's own modules), while
+:meth:`~MostLikelyHeteroscedasticGP.fit` (one data set, each point its own noise, ``O(n^3)``)
+works on copies and keeps the fitted GPs.
 
 Fitting is deterministic (L-BFGS or Adam from data-driven initial values); no random numbers
 are drawn.
@@ -63,9 +68,11 @@ from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.utils.warnings import GPInputWarning
 from torch import Tensor
 
+from gbptorch.gp.batched import replicate_log_likelihood_correction
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
 
-__all__ = ["ConstantMeanExactGP", "MostLikelyHeteroscedasticGP", "fit_exact_gp", "exact_log_marginal_likelihood"]
+__all__ = ["ConstantMeanExactGP", "MostLikelyHeteroscedasticGP", "fit_exact_gp", "exact_log_marginal_likelihood",
+           "ReplicateFitRecord"]
 
 
 #: -E log(0.5 (chi2_1 + 1)): makes the true noise the fixed point of the "target" iteration
@@ -171,6 +178,16 @@ def fit_exact_gp(
         return exact_log_marginal_likelihood(model)
 
 
+def _constraint_range(module, name: str) -> tuple[float, float]:
+    """``(lower, upper)`` of a module's ``raw_<name>`` constraint (strictly inside), or +-inf."""
+    c = getattr(module, f"raw_{name}_constraint", None)
+    if c is None:
+        return -math.inf, math.inf
+    lo, hi = float(c.lower_bound), float(c.upper_bound)
+    span = hi - lo if math.isfinite(hi - lo) else 1.0
+    return lo + 1e-6 * span, hi - 1e-6 * span
+
+
 def _hyper(module: Kernel) -> dict[str, Any]:
     """Plain-float lengthscale / outputscale of a (ScaleKernel-wrapped) kernel."""
 
@@ -200,6 +217,48 @@ class FitRecord:
     accepted: bool  # improved on the best so far by more than the tolerance (iteration 0: True)
     mean_log_noise: float  # mean of log noise variance at the training inputs
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ReplicateFitRecord:
+    """One step of :meth:`MostLikelyHeteroscedasticGP.fit_replicates`."""
+
+    step: str  # "homoscedastic" or "heteroscedastic <k>"
+    objective: float  # full-data log marginal likelihood per point (nats)
+    accepted: bool
+    values: dict[str, float] = field(default_factory=dict)
+
+
+class _SharedBatchGP(gpytorch.models.ExactGP):
+    """Batch ``(N,)`` ExactGP whose mean and kernel have no batch shape (shared hyper-parameters)."""
+
+    def __init__(self, x: Tensor, y: Tensor, likelihood, mean, kernel) -> None:
+        super().__init__(x, y, likelihood)
+        self.mean_module = mean
+        self.covar_module = kernel
+
+    def forward(self, x: Tensor):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+def _lbfgs(params, loss_fn, max_iter: int) -> float:
+    """Minimise ``loss_fn()`` over ``params`` with strong-Wolfe L-BFGS; returns the final loss.
+    Raises ``FloatingPointError`` naming the problem when the loss becomes non-finite."""
+    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe",
+                            tolerance_grad=1e-7, tolerance_change=1e-10)
+
+    def closure():
+        opt.zero_grad()
+        loss = loss_fn()
+        if not torch.isfinite(loss):
+            raise FloatingPointError("the marginal likelihood became non-finite")
+        loss.backward()
+        return loss
+
+    with _settings(100_000):
+        opt.step(closure)
+        with torch.no_grad():
+            return float(loss_fn())
 
 
 class MostLikelyHeteroscedasticGP:
@@ -288,6 +347,7 @@ class MostLikelyHeteroscedasticGP:
         self.homoscedastic_gp: ConstantMeanExactGP | None = None
         self.history: list[FitRecord] = []
         self.z_: Tensor | None = None  # empirical log noise the kept noise GP was fitted to
+        self.replicate_history: list[ReplicateFitRecord] = []
         self._best_mll = float("nan")
 
     # ----------------------------------------------------------------------------------------
@@ -403,6 +463,137 @@ class MostLikelyHeteroscedasticGP:
         self.range_gp, self.noise_gp, self.z_ = best
         self._best_mll = best_mll
         return self
+
+    # ----------------------------------------------------------------------------------------
+    def fit_replicates(
+        self,
+        x: Tensor,
+        y: Tensor,
+        noise_mean: gpytorch.means.ConstantMean,
+        noise_likelihood: GaussianLikelihood,
+        *,
+        noise_targets: str = "mlhgp",
+        floor: float = 0.0,
+        mean: str = "empirical",
+    ) -> list[ReplicateFitRecord]:
+        r"""Fit shared hyper-parameters to ``N`` replicated data sets, in place (module docstring).
+
+        The range kernel is :attr:`range_kernel` and the noise process is ``noise_mean``,
+        :attr:`noise_kernel` and ``noise_likelihood``: these very modules are optimised (pass a
+        model's modules to fit the model). The scheme alternates (1) the homoscedastic range GP,
+        (2) empirical log-noise targets, (3) the noise GP, (4) the range GP with the noise fixed
+        to ``exp(g)``, ``g`` the noise GP's posterior mean, until the full-data log marginal
+        likelihood per point improves by less than ``tol`` or ``max_iter`` rounds are done; the
+        modules end at the best round.
+
+        Args:
+            x: ``(B,)`` or ``(B, d)`` inputs shared by all data sets (beam angles).
+            y: ``(N, S, B)`` targets: ``S`` replicates of each of ``N`` data sets.
+            noise_mean, noise_likelihood: the noise GP's mean and likelihood modules.
+            noise_targets: ``"mlhgp"`` (the closed-form targets above) or ``"replicate"``
+                (``log(var_s y + floor)``, the GBP's run-time estimate; one round suffices).
+            floor: added inside the logarithm of the targets.
+            mean: ``"empirical"``: each data set's constant mean is the average of its replicate
+                means over the inputs (the GBP's run-time convention).
+
+        Returns:
+            the records of the steps (also in :attr:`replicate_history`).
+        """
+        if noise_targets not in ("mlhgp", "replicate"):
+            raise ValueError(f"noise_targets must be 'mlhgp' or 'replicate', got {noise_targets!r}")
+        if mean != "empirical":
+            raise ValueError(f"mean must be 'empirical', got {mean!r}")
+        x = self._prep_x(x)
+        y = torch.as_tensor(y, device=x.device).to(self.dtype)
+        if y.dim() != 3 or y.shape[-1] != x.shape[0]:
+            raise ValueError(f"y must be (N, S, B) with B = {x.shape[0]} inputs, got {tuple(y.shape)}")
+        n, s, b = y.shape
+        if s < 2:
+            raise ValueError("fit_replicates needs S >= 2 replicates to estimate the noise")
+        if not bool(torch.isfinite(y).all()):
+            raise ValueError("y must be finite (cast ranges: check the caster and max range)")
+        dt = self.dtype
+        xb = x[None].expand(n, b, x.shape[-1])
+        rbar = y.mean(1)
+        m = rbar.mean(-1)
+        yc = rbar - m[:, None]
+        npts = n * s * b
+        floor_t = torch.tensor(float(floor), dtype=dt, device=x.device)
+        kernel, nkernel = self.range_kernel, self.noise_kernel
+        records: list[ReplicateFitRecord] = []
+
+        def values() -> dict[str, float]:
+            out = {"range_" + k: v for k, v in _hyper(kernel).items() if isinstance(v, float)}
+            out.update({"noise_" + k: v for k, v in _hyper(nkernel).items() if isinstance(v, float)})
+            out["noise_mean"] = float(noise_mean.constant.detach())
+            out["noise_noise"] = float(noise_likelihood.noise.detach())
+            return out
+
+        # (1) homoscedastic range GP: one noise c per replicate, reduced noise c / S
+        hom = GaussianLikelihood(noise_constraint=GreaterThan(1e-10)).to(device=x.device, dtype=dt)
+        hom.noise = torch.tensor(float(y.var(dim=1).mean().clamp_min(1e-8)) / s, dtype=dt)
+        gp = _SharedBatchGP(xb, yc, hom, gpytorch.means.ZeroMean(), kernel).to(dt)
+        gp.train()
+
+        def hom_loss():
+            c = hom.noise.reshape(()) * s
+            ll = hom(gp(xb)).log_prob(yc).sum() + replicate_log_likelihood_correction(y, c.expand(n, b)).sum()
+            return -ll / npts
+
+        obj = -_lbfgs(list(kernel.parameters()) + list(hom.parameters()), hom_loss, self.max_steps)
+        noise_v = (hom.noise.detach().reshape(()) * s).expand(n, b)
+        records.append(ReplicateFitRecord("homoscedastic", obj, True, dict(values(), noise=float(noise_v[0, 0]))))
+
+        best: tuple | None = None
+        for it in range(max(1, self.max_iter)):
+            # (2) empirical log-noise targets at the inputs
+            with torch.no_grad(), _settings(self.max_cholesky_size):
+                if noise_targets == "mlhgp":
+                    k = kernel(x).to_dense()
+                    lower = torch.linalg.cholesky(k + torch.diag_embed(noise_v / s))
+                    alpha = torch.cholesky_solve(yc[..., None], lower)[..., 0]
+                    mu = m[:, None] + alpha @ k  # latent posterior mean (K symmetric)
+                    w = torch.linalg.solve_triangular(lower, k.expand(n, b, b), upper=False)
+                    var_f = (k.diagonal() - w.square().sum(-2)).clamp_min(0.0)
+                    z = torch.log((y - mu[:, None, :]).square().mean(1) + var_f + floor_t)
+                else:
+                    z = torch.log(y.var(dim=1) + floor_t)
+            # (3) noise GP on z (warm-started from the modules' current values)
+            if it == 0:
+                with torch.no_grad():
+                    noise_mean.constant = z.mean().clamp(*_constraint_range(noise_mean, "constant"))
+            ngp = _SharedBatchGP(xb, z, noise_likelihood, noise_mean, nkernel).to(dt)
+            ngp.train()
+            _lbfgs(list(noise_mean.parameters()) + list(nkernel.parameters()) + list(noise_likelihood.parameters()),
+                   lambda: -noise_likelihood(ngp(xb)).log_prob(z).sum() / (n * b), self.max_steps)
+            with torch.no_grad(), _settings(self.max_cholesky_size):
+                kg = nkernel(x).to_dense()
+                a = kg + noise_likelihood.noise.reshape(()) * torch.eye(b, dtype=dt, device=x.device)
+                c_g = torch.linalg.cholesky(a)
+                mg = noise_mean.constant.reshape(())
+                g = mg + torch.cholesky_solve((z - mg).mT, c_g).mT @ kg
+                v = torch.exp(g)
+            # (4) range GP with the noise fixed
+            het = FixedNoiseGaussianLikelihood(noise=v / s).to(device=x.device, dtype=dt)
+            rgp = _SharedBatchGP(xb, yc, het, gpytorch.means.ZeroMean(), kernel).to(dt)
+            rgp.train()
+            corr = replicate_log_likelihood_correction(y, v).sum()
+            obj = -_lbfgs(list(kernel.parameters()), lambda: -(het(rgp(xb)).log_prob(yc).sum() + corr) / npts,
+                          self.max_steps)
+            improved = best is None or obj > best[0] + self.tol * max(1.0, abs(best[0]))
+            records.append(ReplicateFitRecord(f"heteroscedastic {it + 1}", obj, improved, values()))
+            if best is None or obj > best[0]:
+                best = (obj, copy.deepcopy(kernel.state_dict()), copy.deepcopy(nkernel.state_dict()),
+                        copy.deepcopy(noise_mean.state_dict()), copy.deepcopy(noise_likelihood.state_dict()))
+            noise_v = v
+            if not improved:
+                break
+        kernel.load_state_dict(best[1])
+        nkernel.load_state_dict(best[2])
+        noise_mean.load_state_dict(best[3])
+        noise_likelihood.load_state_dict(best[4])
+        self.replicate_history = records
+        return records
 
     # ----------------------------------------------------------------------------------------
     def _check_fitted(self) -> None:

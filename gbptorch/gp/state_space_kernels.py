@@ -114,6 +114,7 @@ def _kf_block(y, r, o, A, Q, P0):  # pragma: no cover - compiled
 def _uw_kernel(rbar, v, z, valid, mean, s, A, Q, P0, out):  # pragma: no cover - compiled
     n, b = rbar.shape
     shared = z.shape[0] == 1
+    vshared = valid.shape[0] == 1
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
         lo = blk * _BLOCK
@@ -129,6 +130,7 @@ def _uw_kernel(rbar, v, z, valid, mean, s, A, Q, P0, out):  # pragma: no cover -
             jj = lo + j
             mu = mean[jj]
             zr = 0 if shared else jj
+            vr = 0 if vshared else jj
             quad = 0.0
             logc = 0.0
             prod = 1.0
@@ -139,7 +141,7 @@ def _uw_kernel(rbar, v, z, valid, mean, s, A, Q, P0, out):  # pragma: no cover -
                 yr[i, j] = rb - mu
                 nr[i, j] = vi / s
                 nw[i, j] = vi / (s + 1.0)
-                if valid[zr, i]:
+                if valid[vr, i]:
                     ob[i, j] = 1.0
                     zi = z[zr, i]
                     yw[i, j] = (s * rb + zi) / (s + 1.0) - mu
@@ -340,6 +342,7 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pra
 def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):  # pragma: no cover
     n, b = rbar.shape
     shared = z.shape[0] == 1
+    vshared = valid.shape[0] == 1
     log_in = math.log1p(-eps)
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
@@ -356,11 +359,12 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
             jj = lo + j
             mu = mean[jj]
             zr = 0 if shared else jj
+            vr = 0 if vshared else jj
             log_out[j] = math.log(eps) + log_u[jj] if eps > 0.0 else -math.inf
             for i in range(b):
                 r[i, j] = v[jj, i] / s
                 vv[i, j] = v[jj, i]
-                if valid[zr, i]:
+                if valid[vr, i]:
                     ok[i, j] = 1.0
                     y[i, j] = rbar[jj, i] - mu
                     zc[i, j] = z[zr, i] - mu

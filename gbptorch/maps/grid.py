@@ -129,6 +129,16 @@ class OccupancyGrid:
             out._distance_field = self._distance_field.to(device)
         return out
 
+    def fingerprint(self) -> str:
+        """A short hash of the cells, resolution and origin: identifies the map (e.g. the map
+        a saved model or a cached table was built for)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        h.update(self.states.detach().cpu().numpy().tobytes())
+        h.update(repr((tuple(self.shape), float(self.resolution), tuple(float(v) for v in self.origin))).encode())
+        return h.hexdigest()[:16]
+
     def __repr__(self) -> str:
         h, w = self.shape
         return (f"OccupancyGrid(name={self.name!r}, shape=({h}, {w}), resolution={self.resolution}, "

@@ -6,7 +6,7 @@ from gbptorch.models.gbp import GBPModel
 from gbptorch.models.landmark import LandmarkModel, LandmarkObservation
 from gbptorch.models.likelihood_field import LikelihoodFieldModel
 from gbptorch.models.uniform import UniformModel
-from gbptorch.gp.fit_gbp import fit_gbp  # noqa: E402  (after GBPModel: fit_gbp imports it lazily)
+from gbptorch.models.gbp_fit import fit_gbp, fit_outlier_probability
 
 __all__ = [
     "MeasurementModel",
@@ -21,4 +21,5 @@ __all__ = [
     "LandmarkObservation",
     "GBPModel",
     "fit_gbp",
+    "fit_outlier_probability",
 ]

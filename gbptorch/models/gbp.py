@@ -1,68 +1,69 @@
 r"""Gaussian beam process (GBP) measurement model — Plagemann, Kersting, Pfaff, Burgard, RSS 2007.
 
 A scan is a sample of a heteroscedastic Gaussian process over the beam angle. For each pose
-``x`` the model builds a *local* GBP from ``S`` scans ray-cast at poses drawn around ``x``
+``x`` the model builds a *local* GBP from scans ray-cast at poses drawn around it
 (``x_s ~ N(x, diag(sigma_x^2))``, or uniform in a region for :meth:`~GBPModel.region_log_likelihood`)
 and scores the observed scan with the GBP's predictive distribution (paper eq. 9-10):
 
 .. math::
 
-    \bar r &= \mathrm{mean}_s R_{s\cdot}, \quad z = \log(\mathrm{var}_s R_{s\cdot} + \text{floor}),
+    \bar r_i &= \mathrm{E}[r_i], \quad z_i = \log(\mathrm{Var}[r_i] + \text{floor}),
     \quad v = \exp(m_g + W (z - m_g)),\quad W = K_g (K_g + s_g^2 I)^{-1} \\
     A &= K + \mathrm{diag}(v / S), \quad \mu^* = m + K A^{-1} (\bar r - m), \quad
     \Sigma^* = K - K A^{-1} K + \mathrm{diag}(v) \\
     \log p(z \mid x) &= \log \mathcal N(z_{\text{valid}}; \mu^*_{\text{valid}}, \Sigma^*_{\text{valid}})
 
-with the range kernel ``K`` (Matérn 5/2 of the angular distance, lengthscale ``l``, outputscale
-``sigma_f^2``), the constant mean ``m`` = the replicate mean averaged over the beams (per pose),
-and the noise GP (SE kernel, mean ``m_g``, observation noise ``s_g^2``) as a fixed ``B x B``
-smoother ``W`` shared by all particles. The ``S x B`` replicate data are reduced exactly to
-``B`` means with noise ``v / S`` (see :mod:`gbptorch.gp.batched`), so each particle costs two
-``B x B`` Cholesky factorisations, batched over particles (by default in precision form:
-diagonal updates of the fixed ``K^{-1}``, no ``B x B`` products; see ``solver``).
+with the range kernel ``K`` (a GPyTorch ``ScaleKernel(AngularMaternKernel)``, Matérn 5/2 of
+the angular distance by default), the constant mean ``m`` = the average of ``rbar`` over the
+beams (per pose), and the noise GP (GPyTorch ``ConstantMean``, ``ScaleKernel(AngularRBFKernel)``
+and ``GaussianLikelihood``: mean ``m_g``, SE kernel ``K_g``, noise ``s_g^2``) as a fixed linear
+smoother ``W`` shared by all particles. ``E[r_i]`` and ``Var[r_i]`` are the replicate mean and
+variance of ``S`` casts (``moments="samples"``), or one lookup in a precomputed
+:class:`~gbptorch.raycast.moments.MomentTable` (``moments="table"``); ``S`` is the number of
+scans the local model is built from (``v / S`` is the noise of their mean) either way.
 
-Outliers (``outlier_probability = eps > 0``; off by default, the paper's model): the joint
-Gaussian has no outlier component, so one short or random reading on a beam with a small
-predictive variance costs hundreds of nats (docs/gbp_outliers.md). With ``eps > 0`` each valid
-beam is an inlier of the joint Gaussian or, with probability ``eps``, an outlier of density ``u``
-(``outlier_density``, default ``1 / range_max``); the exact likelihood is a sum over the
-``2^B`` labellings. The model scores the one labelling of a hard classification step (hard /
-classification EM): beam ``i`` is an outlier when its responsibility
-``eps u / (eps u + (1 - eps) N(z_i; m_i, s_i^2)) > 1/2``, with the beam's marginal predictive
-``(mu*_i, Sigma*_ii)`` (``outlier_test="marginal"``) or its leave-one-out conditional given the
-other valid beams (``"loo"``: ``m_i = z_i - (Q r)_i / Q_ii``, ``s_i^2 = 1 / Q_ii``, ``Q =
-Sigma*^{-1}``, ``r = z - mu*``), and
+Solvers (``solver``): the Matérn process over the beam angle with the arc length along the
+scan is a Gauss-Markov chain, so ``"state_space"`` evaluates the same density exactly by Kalman
+filtering over the beams, ``O(B)`` per particle (:mod:`gbptorch.gp.state_space`); the dense
+solvers ``"precision"`` and ``"covariance"`` (``O(B^3)``, :mod:`gbptorch.gp.batched`) serve the
+chordal distance and are the references; ``"auto"`` picks the state-space solver wherever it is
+exact (``nu`` 3/2 or 5/2 with ``distance="unwrapped"``, or ``"arc"`` over at most 180 degrees).
 
-.. math::
-
-    \log p(z \mid x) \approx \log \mathcal N(z_I; \mu^*_I, \Sigma^*_{II})
-        + |I| \log(1 - \epsilon) + |O| \log(\epsilon u)
-
-with inliers ``I`` and outliers ``O`` among the valid beams: the exact marginal of the local
-GBP over the inliers (the masking of :func:`~gbptorch.gp.batched.masked_gaussian_log_prob`;
-the GBP itself is still built on all valid beams' casts: an outlier is a corrupted reading,
-not a missing angle). It is one term of the mixture's sum, so a lower bound, exact when the
-responsibilities are 0/1; batched with per-pose labels.
+Outliers (``outlier_probability = eps > 0``; 0 is the paper's model): the joint Gaussian has no
+outlier component, so one short or random reading on a beam with a small predictive variance
+costs hundreds of nats (docs/gbp_outliers.md). With ``eps > 0`` (``outlier_method=
+"sequential"``, default) the valid readings are scored one at a time in reverse angle order,
+each given the casts and the readings after it, as the mixture ``(1 - eps) N(z_i; m_i, s_i) +
+eps u`` (``u`` = ``outlier_density``, default ``1 / range_max``), with the Gaussian state
+updated by the inlier responsibility and moment-matched: a normalised density of the scan,
+smooth in the pose, equal to the paper's model at ``eps = 0``
+(:func:`~gbptorch.gp.state_space.gbp_robust_log_likelihood`). ``outlier_method="hard"`` keeps
+the older hard-classification score (one labelling of the ``2^B`` mixture; a lower bound,
+discontinuous in the pose; dense solvers only). Learn ``eps`` from real scans with
+:func:`gbptorch.models.gbp_fit.fit_outlier_probability` (EM).
 
 Convention:
     * hyper-parameters are global (one set per map and sensor), learned once by
-      :func:`gbptorch.gp.fit_gbp.fit_gbp`; angles in radians, ranges in metres, variances m^2.
-    * REP 117: NaN, -Inf and too-close beams drop out — the result is exactly the model of
-      the scan with those beams removed (the local GBP is built from casts at the valid angles
-      only; when the poses' scans differ in their valid beams, masked rows/columns are
-      replaced by the identity in every ``B x B`` system, batched). Max-range readings (+Inf
-      or >= ``range_max``) are scored as the value ``range_max``, consistent with the casts,
-      which are clamped to ``min(range_max, caster.max_range)`` (use a caster with
-      ``max_range == scan.range_max``). A pose whose scan has no valid beam gets
-      log-likelihood 0 (the empty product).
+      :func:`gbptorch.models.gbp_fit.fit_gbp`; they live in the GPyTorch modules
+      ``range_kernel``, ``noise_mean``, ``noise_kernel`` and ``noise_likelihood`` (float64,
+      with constraints; :meth:`GBPModel.hyperparameters` gives them as floats). In ``eval()``
+      mode (the default after construction) they are used as constants (cached kernel
+      matrices, the Numba kernels); in ``train()`` mode the score is differentiable in them.
+    * angles in radians, ranges in metres, variances m^2; ``poses (P, 3)`` robot poses in the map
+      frame; ``scan.ranges`` ``(B,)`` shared by all poses or ``(P, B)``.
+    * REP 117: NaN, -Inf and too-close beams drop out — the result is exactly the model of the
+      scan with those beams removed (no reading and no cast at that angle). Max-range readings
+      (+Inf or >= ``range_max``) are scored as the value ``range_max``
+      (``max_range_readings="score"``, consistent with the casts, which are clamped to
+      ``min(range_max, caster.max_range)``) or dropped like invalid beams (``"drop"``, the
+      paper's choice). A pose whose scan has no scored beam gets log-likelihood 0.
     * sampling: by default the ``S`` standard offsets are *common random numbers* — one draw
       shared by every pose of a call — and *antithetic* (``+e`` and ``-e``), drawn from a
       generator seeded with ``seed`` when none is passed. The likelihood is then a
-      deterministic, smooth function of the pose (batched == looped), which a particle filter
-      and a histogram filter both want. Pass ``generator=`` for fresh draws; set
-      ``common_random_numbers=False`` for independent draws per pose.
-    * dtypes: the GP linear algebra runs in ``dtype`` (float64 by default); ray casting in
-      the dtype of the poses (float32 in the filters).
+      deterministic, smooth function of the pose (batched == looped). Pass ``generator=`` for
+      fresh draws; set ``common_random_numbers=False`` for independent draws per pose.
+    * dtypes: the GP algebra runs in ``dtype`` (float64 by default); ray casting in the dtype of
+      the poses (float32 in the filters); the result is returned in the dtype of the poses.
 
 Example:
     >>> from gbptorch.maps.synthetic import office
@@ -74,48 +75,69 @@ Example:
     >>> scan = LaserScan(caster.cast(pose, angles)[0], angles, 0.05, 10.0)
     >>> model.log_likelihood(scan, pose).shape
     torch.Size([1])
+    >>> model.solver_for(angles)  # exact and linear in the number of beams
+    'state_space'
 """
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import json
 import math
 import warnings
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import gpytorch
 import torch
+from gpytorch.constraints import Interval
 from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
 from gbptorch.gp.batched import (
-    angular_distance,
+    OUTLIER_TESTS,
+    LowRankSmoother,
+    NotPositiveDefiniteError,
     cholesky_jitter,
     masked_gaussian_log_prob,
     masked_smooth_log_noise,
-    matern52,
-    OUTLIER_TESTS,
-    outlier_robust_log_prob,
     noise_smoother,
+    outlier_robust_log_prob,
     precision_log_prob,
     predict_reduced,
     reduced_posterior,
     replicate_moments,
+    sequential_outlier_log_prob,
     smooth_log_noise,
-    squared_exponential,
 )
-from gbptorch.gp.kernels import AngularMaternKernel
+from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
+from gbptorch.gp.state_space import (
+    STATE_SPACE_NUS,
+    MaternChain,
+    gbp_log_likelihood,
+    gbp_robust_log_likelihood,
+    kalman_smoother,
+    state_space_exact,
+)
 from gbptorch.models.base import Extent, MeasurementModel, sample_region_poses
 from gbptorch.raycast.base import RayCaster
 from gbptorch.scans import LaserScan
 
-__all__ = ["GBPModel", "DEFAULT_SIGMA_X"]
+__all__ = ["GBPModel", "DEFAULT_SIGMA_X", "HYPERPARAMETERS", "default_priors"]
 
 DEFAULT_SIGMA_X = (0.05, 0.05, 0.02)
-_HYPER = ("range_lengthscale", "range_outputscale", "noise_mean", "noise_lengthscale",
-          "noise_outputscale", "noise_noise", "variance_floor")
+#: the GP hyper-parameters (module values) by name
+HYPERPARAMETERS = ("range_lengthscale", "range_outputscale", "noise_mean", "noise_lengthscale",
+                   "noise_outputscale", "noise_noise")
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
+SOLVERS = ("auto", "state_space", "precision", "covariance")
+OUTLIER_METHODS = ("sequential", "hard")
+MAX_RANGE_READINGS = ("score", "drop")
+MOMENT_SOURCES = ("samples", "table")
+FORMAT = "gbptorch.GBPModel"
+FORMAT_VERSION = 2
 
 
 def _dtype_name(dtype: torch.dtype) -> str:
@@ -125,53 +147,79 @@ def _dtype_name(dtype: torch.dtype) -> str:
     raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
 
 
-class GBPModel(MeasurementModel):
-    """Gaussian beam process measurement model (see module docstring for the math).
+def _bounds(max_range: float) -> dict[str, tuple[float, float]]:
+    """Physical bounds of each hyper-parameter (the modules' ``Interval`` constraints): a
+    lengthscale between 0.001 rad and a full turn (noise: 10 rad), a range variance below
+    ``max_range^2`` (ranges lie in ``[0, max_range]``), a noise level between 1e-8 m^2 and
+    ``max_range^2``, the log-noise process' variances below 100 (a factor ``e^10`` of spread)."""
+    top = float(max_range) ** 2
+    return {"range_lengthscale": (1e-3, 2 * math.pi), "range_outputscale": (1e-8, top),
+            "noise_mean": (math.log(1e-8), math.log(top)), "noise_lengthscale": (1e-3, 10.0),
+            "noise_outputscale": (1e-6, 100.0), "noise_noise": (1e-6, 100.0)}
 
-    The default hyper-parameters are round values of what :func:`~gbptorch.gp.fit_gbp.fit_gbp`
-    learns on ``office()`` with 31 beams over 180 degrees; fit them for your map and sensor.
+
+def default_priors(max_range: float = 10.0) -> dict[str, gpytorch.priors.Prior]:
+    """Weak priors on the hyper-parameters (for refining on real scans, where a few wild
+    readings should not move them far): log-normal lengthscales around 0.1 rad (range) and
+    0.2 rad (noise), a log-normal range variance around 1 m^2, a normal log-noise mean around
+    ``log(0.05^2)``, each two to three e-folds wide."""
+    p = gpytorch.priors
+    return {"range_lengthscale": p.LogNormalPrior(math.log(0.1), 1.5),
+            "range_outputscale": p.LogNormalPrior(0.0, 2.5),
+            "noise_mean": p.NormalPrior(math.log(0.05 ** 2), 3.0),
+            "noise_lengthscale": p.LogNormalPrior(math.log(0.2), 1.5),
+            "noise_outputscale": p.LogNormalPrior(0.0, 1.5),
+            "noise_noise": p.LogNormalPrior(math.log(0.5), 1.5)}
+
+
+class GBPModel(MeasurementModel):
+    """Gaussian beam process measurement model (see the module docstring for the math).
+
+    The default hyper-parameters are round values of what
+    :func:`~gbptorch.models.gbp_fit.fit_gbp` learns on ``office()`` with 31 beams over 180
+    degrees; fit them for your map and sensor.
 
     Args:
         caster: ray caster of the map (``cast(poses (P, 3), angles (B,)) -> (P, B)``).
-        range_lengthscale: ``l`` of the range Matérn 5/2 kernel (radians).
+        range_lengthscale: ``l`` of the range Matérn kernel (radians).
         range_outputscale: ``sigma_f^2`` (m^2).
         noise_mean: ``m_g``, the noise GP's constant mean (log m^2).
         noise_lengthscale: the noise GP's SE lengthscale (radians).
         noise_outputscale: the noise GP's signal variance ((log m^2)^2).
         noise_noise: ``s_g^2``, the noise GP's observation noise ((log m^2)^2).
-        variance_floor: added to the empirical replicate variances before the log (m^2); also
-            the smallest noise level a beam effectively gets (think: the sensor's own noise).
+        variance_floor: added to the range variances before the log (m^2); also the smallest
+            noise level a beam effectively gets (think: the sensor's own noise).
         sigma_x: ``(sigma_x, sigma_y, sigma_theta)`` of the pose samples (m, m, rad); zeros give
             ``S`` identical scans (the fully peaked model).
-        samples: ``S``, scans ray-cast per pose for :meth:`log_likelihood`.
-        distance: ``"chordal"`` (default, positive definite) or ``"arc"`` angular distance.
-        dtype: dtype of the GP linear algebra (float64 default; float32 is ~2x faster and
-            fine when the variance floor keeps ``Sigma*`` well conditioned).
+        samples: ``S``, the scans the local model is built from.
+        nu: smoothness of the range kernel, 1.5 or 2.5 (the paper; default).
+        distance: ``"unwrapped"`` (default: the arc length along the scan; equal to the paper's
+            ``"arc"`` for fields of view up to 180 degrees, positive definite for any, and
+            exactly Markov), ``"arc"`` (wrapped) or ``"chordal"`` (see :mod:`gbptorch.gp.kernels`).
+        dtype: dtype of the GP linear algebra (float64 default; float32 runs the torch paths).
         seed: seed of the default (common, antithetic) pose offsets.
         antithetic: use offsets ``+e, -e`` (the sample mean pose is exactly ``x``).
         common_random_numbers: share the offsets among the poses of a call.
-        backend: ``"batched"`` (hand-written Cholesky path, default) or ``"gpytorch"`` (a
-            batch GPyTorch ``ExactGP`` on the reduced data; slower, the reference).
-        solver: how the batched backend scores scans whose valid beams all poses share:
-            ``"precision"`` (diagonal updates of the fixed ``K^{-1}``, two Cholesky factorisations
-            and no ``B x B`` products, :func:`~gbptorch.gp.batched.precision_log_prob`),
-            ``"covariance"`` (forms ``Sigma*``), or ``"auto"`` (default: precision unless
-            ``cond(K) > 1e10``). Per-pose beam masks always use the covariance form.
-        chunk_size: at most this many poses are evaluated together (a loop over chunks, not
-            particles, bounds the ``P x B x B`` work arrays, ~4 x 8 x chunk x B^2 bytes) ...
-        max_work_bytes: ... and fewer when those arrays would exceed this many bytes (default
-            512 MiB), so large beam counts (B = 361: ~500 poses a chunk) stay within memory.
+        backend: ``"batched"`` (default) or ``"gpytorch"`` (a batch GPyTorch ``ExactGP`` on the
+            reduced data per pose; slow, the reference).
+        solver: ``"auto"`` (default), ``"state_space"``, ``"precision"`` or ``"covariance"``
+            (module docstring; :meth:`solver_for` tells which one ``"auto"`` takes).
+        chunk_size: at most this many poses are evaluated together ...
+        max_work_bytes: ... and fewer when the work arrays would exceed this many bytes.
         sensor_offset: the sensor's pose on the robot.
-        outlier_probability: ``eps``, the probability that a valid beam is an outlier (a short,
-            random or failed reading the joint Gaussian does not describe). ``0`` (default) is the
-            paper's model, scored exactly as before. ``eps > 0`` scores each valid beam as an
-            inlier of the joint Gaussian or an outlier with density ``outlier_density``, by one
-            hard classification step (see "Outliers" in the module docstring and
-            :func:`~gbptorch.gp.batched.outlier_robust_log_prob`); always the covariance form.
-        outlier_density: ``u``, the outliers' density (1/m); ``None``: uniform on
-            ``[0, scan.range_max]``, ``1 / range_max``.
-        outlier_test: the per-beam predictive the classification uses: ``"marginal"`` (default,
-            ``N(mu_i, Sigma_ii)``) or ``"loo"`` (conditional on the other valid beams).
+        outlier_probability: ``eps`` in ``[0, 1)`` (module docstring); 0 is the paper's model.
+        outlier_density: ``u`` (1/m); ``None``: ``1 / scan.range_max``.
+        outlier_method: ``"sequential"`` (default) or ``"hard"`` (module docstring).
+        outlier_test: the per-beam predictive of the ``"hard"`` method: ``"marginal"`` or ``"loo"``.
+        max_range_readings: ``"score"`` (as ``range_max``, default) or ``"drop"``.
+        moments: where ``E[r]``, ``Var[r]`` come from: ``"samples"`` (``S`` casts per particle,
+            default) or ``"table"`` (a :class:`~gbptorch.raycast.moments.MomentTable` of the
+            caster's map, built on first use with ``moment_table`` arguments; or pass a table).
+            Point likelihoods only; region likelihoods and fresh ``generator`` draws cast.
+        moment_table: keyword arguments of the table (e.g. ``theta_bins``, ``cache_dir``), or a
+            :class:`~gbptorch.raycast.moments.MomentTable` built for this caster and ``sigma_x``.
+        priors: optional GPyTorch priors by hyper-parameter name (see :func:`default_priors`),
+            registered on the modules; :meth:`log_prior` sums them.
     """
 
     def __init__(
@@ -186,7 +234,8 @@ class GBPModel(MeasurementModel):
         variance_floor: float = 1e-4,
         sigma_x: Sequence[float] = DEFAULT_SIGMA_X,
         samples: int = 16,
-        distance: str = "chordal",
+        nu: float = 2.5,
+        distance: str = "unwrapped",
         dtype: Union[torch.dtype, str] = torch.float64,
         seed: int = 0,
         antithetic: bool = True,
@@ -198,47 +247,46 @@ class GBPModel(MeasurementModel):
         sensor_offset: Optional[Sequence[float]] = None,
         outlier_probability: float = 0.0,
         outlier_density: Optional[float] = None,
+        outlier_method: str = "sequential",
         outlier_test: str = "marginal",
+        max_range_readings: str = "score",
+        moments: Any = "samples",
+        moment_table: Any = None,
+        priors: Optional[Mapping[str, Any]] = None,
     ) -> None:
         super().__init__(sensor_offset)
-        eps = float(outlier_probability)
-        if not (math.isfinite(eps) and 0.0 <= eps < 1.0):
-            raise ValueError(f"outlier_probability must be in [0, 1), got {outlier_probability}")
-        if outlier_density is not None and not (math.isfinite(float(outlier_density)) and float(outlier_density) > 0):
-            raise ValueError(f"outlier_density must be positive (or None), got {outlier_density}")
-        if outlier_test not in OUTLIER_TESTS:
-            raise ValueError(f"outlier_test must be one of {OUTLIER_TESTS}, got {outlier_test!r}")
-        self.outlier_probability = eps
-        self.outlier_density = None if outlier_density is None else float(outlier_density)
-        self.outlier_test = str(outlier_test)
+        if not isinstance(caster, RayCaster):
+            raise TypeError(f"caster must be a RayCaster, got {type(caster).__name__}")
         if isinstance(dtype, str):
             if dtype not in _DTYPES:
                 raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
             dtype = _DTYPES[dtype]
         _dtype_name(dtype)
-        if distance not in ("chordal", "arc"):
-            raise ValueError(f"distance must be 'chordal' or 'arc', got {distance!r}")
+        if distance not in ("chordal", "arc", "unwrapped"):
+            raise ValueError(f"distance must be 'unwrapped', 'arc' or 'chordal', got {distance!r}")
+        if float(nu) not in (0.5, 1.5, 2.5):
+            raise ValueError(f"nu must be 0.5, 1.5 or 2.5, got {nu}")
         if backend not in ("batched", "gpytorch"):
             raise ValueError(f"backend must be 'batched' or 'gpytorch', got {backend!r}")
-        if solver not in ("auto", "precision", "covariance"):
-            raise ValueError(f"solver must be 'auto', 'precision' or 'covariance', got {solver!r}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if outlier_method not in OUTLIER_METHODS:
+            raise ValueError(f"outlier_method must be one of {OUTLIER_METHODS}, got {outlier_method!r}")
+        if outlier_test not in OUTLIER_TESTS:
+            raise ValueError(f"outlier_test must be one of {OUTLIER_TESTS}, got {outlier_test!r}")
+        if max_range_readings not in MAX_RANGE_READINGS:
+            raise ValueError(f"max_range_readings must be one of {MAX_RANGE_READINGS}, got {max_range_readings!r}")
         if int(samples) < 1:
             raise ValueError(f"samples must be >= 1, got {samples}")
-        values = dict(range_lengthscale=range_lengthscale, range_outputscale=range_outputscale,
-                      noise_mean=noise_mean, noise_lengthscale=noise_lengthscale,
-                      noise_outputscale=noise_outputscale, noise_noise=noise_noise,
-                      variance_floor=variance_floor)
-        for k, val in values.items():
-            val = float(val)
-            if not math.isfinite(val) or (k != "noise_mean" and val <= 0):
-                raise ValueError(f"GBPModel: {k} must be {'finite' if k == 'noise_mean' else 'positive'}, got {val}")
-            self.register_buffer(k, torch.tensor(val, dtype=torch.float64))
-        sx = torch.as_tensor(sigma_x, dtype=torch.float64)
-        if sx.shape != (3,) or bool((sx < 0).any()) or not bool(torch.isfinite(sx).all()):
-            raise ValueError(f"sigma_x must be three non-negative numbers, got {sigma_x}")
-        self.register_buffer("sigma_x", sx)
+        if int(chunk_size) < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+        if int(max_work_bytes) < 1:
+            raise ValueError(f"max_work_bytes must be >= 1, got {max_work_bytes}")
+        if outlier_density is not None and not (math.isfinite(float(outlier_density)) and float(outlier_density) > 0):
+            raise ValueError(f"outlier_density must be positive (or None), got {outlier_density}")
         self.caster = caster
         self.samples = int(samples)
+        self.nu = float(nu)
         self.distance = distance
         self.dtype = dtype
         self.seed = int(seed)
@@ -247,129 +295,454 @@ class GBPModel(MeasurementModel):
         self.backend = backend
         self.solver = solver
         self.chunk_size = int(chunk_size)
-        if self.chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         self.max_work_bytes = int(max_work_bytes)
-        if self.max_work_bytes < 1:
-            raise ValueError(f"max_work_bytes must be >= 1, got {max_work_bytes}")
-        self._precision_cache: "OrderedDict[Any, Optional[Tensor]]" = OrderedDict()
-        self._cache: "OrderedDict[Any, tuple[Tensor, Tensor, Tensor]]" = OrderedDict()
+        self.outlier_density = None if outlier_density is None else float(outlier_density)
+        self.outlier_method = outlier_method
+        self.outlier_test = outlier_test
+        self.max_range_readings = max_range_readings
+        #: what the hyper-parameters were fitted for (set by fit_gbp; saved with the model)
+        self.fitted_for: dict[str, Any] = {}
+
+        # ---- the GPyTorch modules that hold the hyper-parameters
+        bounds = _bounds(caster.max_range)
+        pri = dict(priors or {})
+        unknown = set(pri) - set(HYPERPARAMETERS)
+        if unknown:
+            raise KeyError(f"priors for unknown hyper-parameters {sorted(unknown)}; known: {HYPERPARAMETERS}")
+        self._bounds = bounds
+        self.range_kernel = gpytorch.kernels.ScaleKernel(
+            AngularMaternKernel(nu=self.nu, distance=distance, lengthscale_constraint=Interval(*bounds["range_lengthscale"]),
+                                lengthscale_prior=pri.get("range_lengthscale")),
+            outputscale_constraint=Interval(*bounds["range_outputscale"]), outputscale_prior=pri.get("range_outputscale"))
+        self.noise_mean_module = gpytorch.means.ConstantMean(
+            constant_constraint=Interval(*bounds["noise_mean"]), constant_prior=pri.get("noise_mean"))
+        self.noise_kernel = gpytorch.kernels.ScaleKernel(
+            AngularRBFKernel(distance=distance, lengthscale_constraint=Interval(*bounds["noise_lengthscale"]),
+                             lengthscale_prior=pri.get("noise_lengthscale")),
+            outputscale_constraint=Interval(*bounds["noise_outputscale"]), outputscale_prior=pri.get("noise_outputscale"))
+        self.noise_likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            noise_constraint=Interval(*bounds["noise_noise"]), noise_prior=pri.get("noise_noise"))
+        for m in (self.range_kernel, self.noise_mean_module, self.noise_kernel, self.noise_likelihood):
+            m.to(torch.float64)
+        self.register_buffer("variance_floor", torch.tensor(1e-4, dtype=torch.float64))
+        self.register_buffer("sigma_x", torch.tensor(DEFAULT_SIGMA_X, dtype=torch.float64))
+        self.outlier_probability = 0.0
+        self.set_hyperparameters(range_lengthscale=range_lengthscale, range_outputscale=range_outputscale,
+                                 noise_mean=noise_mean, noise_lengthscale=noise_lengthscale,
+                                 noise_outputscale=noise_outputscale, noise_noise=noise_noise,
+                                 variance_floor=variance_floor, sigma_x=sigma_x,
+                                 outlier_probability=outlier_probability)
+
+        # ---- moments source
+        self._table = None
+        self._table_kwargs: dict[str, Any] = {}
+        if isinstance(moments, str):
+            if moments not in MOMENT_SOURCES:
+                raise ValueError(f"moments must be one of {MOMENT_SOURCES} or a MomentTable, got {moments!r}")
+            self.moments = moments
+        else:
+            self.moments = "table"
+            moment_table = moments
+        if moment_table is not None and not isinstance(moment_table, Mapping):
+            self._table = moment_table
+            self._check_table(moment_table)
+        elif moment_table is not None:
+            self._table_kwargs = dict(moment_table)
+
+        self._cache: "OrderedDict[Any, Any]" = OrderedDict()
         self._offset_cache: dict[Any, Tensor] = {}
+        self.eval()
+
+    # ------------------------------------------------------------------ hyper-parameters
+    @property
+    def range_lengthscale(self) -> Tensor:
+        return self.range_kernel.base_kernel.lengthscale.reshape(())
+
+    @property
+    def range_outputscale(self) -> Tensor:
+        return self.range_kernel.outputscale.reshape(())
+
+    @property
+    def noise_mean(self) -> Tensor:
+        return self.noise_mean_module.constant.reshape(())
+
+    @property
+    def noise_lengthscale(self) -> Tensor:
+        return self.noise_kernel.base_kernel.lengthscale.reshape(())
+
+    @property
+    def noise_outputscale(self) -> Tensor:
+        return self.noise_kernel.outputscale.reshape(())
+
+    @property
+    def noise_noise(self) -> Tensor:
+        return self.noise_likelihood.noise.reshape(())
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """The hyper-parameters as Python numbers (``sigma_x`` as a list): the six GP values,
+        ``variance_floor``, ``sigma_x`` and ``outlier_probability``."""
+        out = {k: float(getattr(self, k).detach()) for k in HYPERPARAMETERS}
+        out["variance_floor"] = float(self.variance_floor)
+        out["sigma_x"] = [float(v) for v in self.sigma_x]
+        out["outlier_probability"] = float(self.outlier_probability)
+        return out
+
+    def set_hyperparameters(self, **values: Any) -> None:
+        """Set hyper-parameters by name (as :meth:`hyperparameters`), validated first: a value
+        that is not finite, not positive (all but ``noise_mean``) or outside the physical bounds
+        of the module's constraint raises ``ValueError`` naming it, and nothing is changed."""
+        checked: dict[str, Any] = {}
+        for k, val in values.items():
+            if k in HYPERPARAMETERS:
+                try:
+                    x = float(val)
+                except (TypeError, ValueError):
+                    raise ValueError(f"GBPModel: {k} must be a number, got {val!r}") from None
+                if not math.isfinite(x) or (k != "noise_mean" and x <= 0):
+                    need = "finite" if k == "noise_mean" else "positive and finite"
+                    raise ValueError(f"GBPModel: {k} must be {need}, got {val}")
+                lo, hi = self._bounds[k]
+                if not lo < x < hi:
+                    raise ValueError(f"GBPModel: {k} = {x:g} is outside its physical bounds ({lo:g}, {hi:g}) "
+                                     f"(caster max range {self.caster.max_range:g} m)")
+                checked[k] = x
+            elif k == "variance_floor":
+                x = float(val)
+                if not (math.isfinite(x) and x > 0):
+                    raise ValueError(f"GBPModel: variance_floor must be positive and finite, got {val}")
+                checked[k] = x
+            elif k == "sigma_x":
+                sx = torch.as_tensor(val, dtype=torch.float64)
+                if sx.shape != (3,) or bool((sx < 0).any()) or not bool(torch.isfinite(sx).all()):
+                    raise ValueError(f"GBPModel: sigma_x must be three non-negative finite numbers, got {val}")
+                checked[k] = sx
+            elif k == "outlier_probability":
+                x = float(val)
+                if not (math.isfinite(x) and 0.0 <= x < 1.0):
+                    raise ValueError(f"GBPModel: outlier_probability must be in [0, 1), got {val}")
+                checked[k] = x
+            else:
+                raise KeyError(f"unknown GBP hyper-parameter {k!r}; known: "
+                               f"{HYPERPARAMETERS + ('variance_floor', 'sigma_x', 'outlier_probability')}")
+        t = lambda x: torch.tensor(x, dtype=torch.float64, device=self.variance_floor.device)  # noqa: E731
+        with torch.no_grad():
+            for k, x in checked.items():
+                if k == "range_lengthscale":
+                    self.range_kernel.base_kernel.lengthscale = t(x)
+                elif k == "range_outputscale":
+                    self.range_kernel.outputscale = t(x)
+                elif k == "noise_mean":
+                    self.noise_mean_module.constant = t(x)
+                elif k == "noise_lengthscale":
+                    self.noise_kernel.base_kernel.lengthscale = t(x)
+                elif k == "noise_outputscale":
+                    self.noise_kernel.outputscale = t(x)
+                elif k == "noise_noise":
+                    self.noise_likelihood.noise = t(x)
+                elif k == "variance_floor":
+                    self.variance_floor.fill_(x)
+                elif k == "sigma_x":
+                    self.sigma_x.copy_(x.to(self.sigma_x.device))
+                elif k == "outlier_probability":
+                    self.outlier_probability = x
+        if "sigma_x" in checked and getattr(self, "_table", None) is not None and getattr(self, "_table_kwargs", None):
+            self._table = None  # a table built by the model for the old sigma_x
+        if hasattr(self, "_cache"):
+            self._cache.clear()
+
+    def gp_modules(self) -> dict[str, torch.nn.Module]:
+        """The GPyTorch modules that hold the GP hyper-parameters (what a fit optimises)."""
+        return {"range_kernel": self.range_kernel, "noise_mean": self.noise_mean_module,
+                "noise_kernel": self.noise_kernel, "noise_likelihood": self.noise_likelihood}
+
+    def log_prior(self) -> Tensor:
+        """Sum of the registered priors' log-densities at the current values (0 without priors)."""
+        total = torch.zeros((), dtype=torch.float64, device=self.variance_floor.device)
+        for gp_module in self.gp_modules().values():
+            for _, module, prior, closure, _ in gp_module.named_priors():
+                total = total + prior.log_prob(closure(module)).sum()
+        return total
+
+    def robust_log_prob(self, obs: Tensor, mu: Tensor, cov: Tensor, mask: Optional[Tensor], range_max: float,
+                        lower: Optional[Tensor] = None, return_outliers: bool = False):
+        """The hard-classification outlier score (``outlier_method="hard"``) of observations
+        ``obs (..., B)`` under a dense predictive ``mu (..., B)``, ``cov (..., B, B)``
+        (:func:`~gbptorch.gp.batched.outlier_robust_log_prob`)."""
+        return outlier_robust_log_prob(obs, mu, cov, mask, self.outlier_probability,
+                                       self.log_outlier_density(range_max), self.outlier_test, lower=lower,
+                                       name=self._name(), return_outliers=return_outliers)
+
+    def log_outlier_density(self, range_max: float) -> float:
+        """``log u``: ``log outlier_density``, or ``-log range_max`` (uniform) when it is ``None``."""
+        return math.log(self.outlier_density) if self.outlier_density is not None else -math.log(float(range_max))
+
+    def _values(self, device) -> dict[str, Tensor]:
+        """The GP hyper-parameters in the model dtype on ``device``: live (differentiable) in
+        ``train()`` mode, detached constants in ``eval()`` mode."""
+        out = {}
+        for k in HYPERPARAMETERS:
+            v = getattr(self, k)
+            if not self.training:
+                v = v.detach()
+            out[k] = v.to(device=device, dtype=self.dtype)
+        out["variance_floor"] = self.variance_floor.to(device=device, dtype=self.dtype)
+        return out
+
+    def _describe(self) -> str:
+        hp = self.hyperparameters()
+        return ", ".join(f"{k}={hp[k]:.4g}" for k in HYPERPARAMETERS + ("variance_floor",))
 
     # ------------------------------------------------------------------ config / io
     @property
     def config(self) -> dict:
-        """Constructor arguments other than the caster and the hyper-parameter buffers."""
-        return dict(samples=self.samples, distance=self.distance, dtype=_dtype_name(self.dtype),
-                    seed=self.seed, antithetic=self.antithetic,
-                    common_random_numbers=self.common_random_numbers, backend=self.backend,
-                    solver=self.solver, chunk_size=self.chunk_size, max_work_bytes=self.max_work_bytes,
-                    outlier_probability=self.outlier_probability, outlier_density=self.outlier_density,
-                    outlier_test=self.outlier_test)
+        """Constructor arguments other than the caster, the hyper-parameters and the priors."""
+        return dict(samples=self.samples, nu=self.nu, distance=self.distance, dtype=_dtype_name(self.dtype),
+                    seed=self.seed, antithetic=self.antithetic, common_random_numbers=self.common_random_numbers,
+                    backend=self.backend, solver=self.solver, chunk_size=self.chunk_size,
+                    max_work_bytes=self.max_work_bytes, outlier_density=self.outlier_density,
+                    outlier_method=self.outlier_method, outlier_test=self.outlier_test,
+                    max_range_readings=self.max_range_readings, moments=self.moments,
+                    moment_table={k: (str(v) if isinstance(v, Path) else v) for k, v in self._table_kwargs.items()},
+                    sensor_offset=[float(v) for v in self.sensor_offset])
 
-    def hyperparameters(self) -> dict[str, Any]:
-        """The global hyper-parameters as Python numbers (``sigma_x`` as a list)."""
-        out = {k: float(getattr(self, k)) for k in _HYPER}
-        out["sigma_x"] = [float(v) for v in self.sigma_x]
-        return out
-
-    def set_hyperparameters(self, **values: float) -> None:
-        """Overwrite hyper-parameter buffers in place (names as :meth:`hyperparameters`)."""
-        for k, val in values.items():
-            if k not in _HYPER and k != "sigma_x":
-                raise KeyError(f"unknown GBP hyper-parameter {k!r}")
-            buf = getattr(self, k)
-            buf.copy_(torch.as_tensor(val, dtype=buf.dtype, device=buf.device))
-        self._cache.clear()
-        self._precision_cache.clear()
+    def _map_record(self) -> dict:
+        grid = self.caster.grid
+        return {"map": grid.fingerprint(), "map_name": grid.name, "map_shape": list(grid.shape),
+                "resolution": grid.resolution, "caster": type(self.caster).__name__,
+                "max_range": self.caster.max_range}
 
     def save(self, path: Union[str, Path]) -> None:
-        """Save hyper-parameters (``state_dict``) and config; reload with :meth:`load`."""
-        torch.save({"format": "gbptorch.GBPModel/1", "config": self.config,
-                    "state_dict": {k: v.cpu() for k, v in self.state_dict().items()}}, str(path))
+        """Save configuration, hyper-parameters and what they were fitted for (map fingerprint,
+        caster, sensor) as checksummed JSON; reload with :meth:`load`."""
+        body = {"format": FORMAT, "version": FORMAT_VERSION, "config": self.config,
+                "hyperparameters": self.hyperparameters(), "map": self._map_record(),
+                "fitted_for": self.fitted_for,
+                # the modules' raw values (exact round trip; the hyper-parameters above are their
+                # constrained values, for reading and validation)
+                "state": {k: v.detach().cpu().double().reshape(-1).tolist() for k, v in self.state_dict().items()}}
+        text = json.dumps(body, sort_keys=True)
+        body["checksum"] = hashlib.sha256(text.encode()).hexdigest()
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(body, indent=1, sort_keys=True))
+        tmp.replace(path)
 
     @classmethod
     def load(cls, path: Union[str, Path], caster: RayCaster, **overrides: Any) -> "GBPModel":
-        """Rebuild a saved model for ``caster`` (the map's caster; ``overrides`` replace config)."""
+        """Rebuild a saved model for ``caster`` (``overrides`` replace config entries).
+
+        Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file for
+        anything that is not an intact saved GBPModel (empty, text, pickle, truncated, a failed
+        checksum, invalid hyper-parameters). Warns when ``caster`` is not for the map (or max
+        range) the model was saved with."""
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"GBP model file not found: {path}")
-        blob = torch.load(str(path), map_location="cpu", weights_only=True)
-        if not isinstance(blob, dict) or blob.get("format") != "gbptorch.GBPModel/1":
-            raise ValueError(f"{path}: not a saved GBPModel (missing format 'gbptorch.GBPModel/1')")
-        config = dict(blob["config"])
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"{path}: cannot read the GBP model file ({exc})") from None
+        try:
+            body = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            body = cls._load_legacy(path, exc)
+        if not isinstance(body, dict) or body.get("format") != FORMAT:
+            raise ValueError(f"{path}: not a saved GBPModel (no format {FORMAT!r})")
+        if int(body.get("version", 0)) > FORMAT_VERSION:
+            raise ValueError(f"{path}: GBPModel format version {body.get('version')} is newer than this "
+                             f"gbptorch reads ({FORMAT_VERSION})")
+        if "checksum" in body:
+            want = body.pop("checksum")
+            got = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+            if got != want:
+                raise ValueError(f"{path}: GBPModel file is corrupted (checksum mismatch)")
+        try:
+            config = dict(body["config"])
+            hyper = dict(body["hyperparameters"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: GBPModel file lacks {exc}") from None
         config.update(overrides)
-        model = cls(caster, **config)
-        model.load_state_dict(blob["state_dict"])
+        try:
+            model = cls(caster, **config, **{k: hyper[k] for k in hyper})
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: invalid saved GBPModel: {exc}") from None
+        state = body.get("state")
+        if state is not None:
+            own = model.state_dict()
+            try:
+                model.load_state_dict({k: torch.tensor(v, dtype=own[k].dtype).reshape(own[k].shape)
+                                       for k, v in state.items()})
+            except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+                raise ValueError(f"{path}: GBPModel state does not fit the model: {exc}") from None
+            got = model.hyperparameters()
+            for k in HYPERPARAMETERS:
+                if not (math.isfinite(got[k]) and abs(got[k] - float(hyper[k])) <= 1e-9 * max(1.0, abs(got[k]))):
+                    raise ValueError(f"{path}: GBPModel state and hyper-parameters disagree on {k} "
+                                     f"({got[k]} vs {hyper[k]})")
+        model.fitted_for = dict(body.get("fitted_for") or {})
+        rec = body.get("map") or {}
+        here = model._map_record()
+        if rec and (rec.get("map") != here["map"] or abs(float(rec.get("max_range", here["max_range"]))
+                                                         - here["max_range"]) > 1e-9):
+            warnings.warn(f"{path}: the GBP was saved for map {rec.get('map_name')!r} ({rec.get('map')}, max range "
+                          f"{rec.get('max_range')} m) but is loaded for {here['map_name']!r} ({here['map']}, max "
+                          f"range {here['max_range']} m); its hyper-parameters may not fit", stacklevel=2)
         return model
 
+    @staticmethod
+    def _load_legacy(path: Path, why: Exception) -> dict:
+        """Format 1 (a torch file of buffers) -> the format-2 body; anything else -> ValueError."""
+        try:
+            blob = torch.load(str(path), map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear error
+            raise ValueError(f"{path}: not a saved GBPModel (neither JSON: {why}; nor a torch file: "
+                             f"{type(exc).__name__})") from None
+        if not isinstance(blob, dict) or blob.get("format") != "gbptorch.GBPModel/1":
+            raise ValueError(f"{path}: not a saved GBPModel (a torch file without format 'gbptorch.GBPModel/1')")
+        sd = blob.get("state_dict", {})
+        try:
+            hyper = {k: float(sd[k]) for k in HYPERPARAMETERS + ("variance_floor",)}
+            hyper["sigma_x"] = [float(v) for v in sd["sigma_x"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: legacy GBPModel file lacks {exc}") from None
+        config = dict(blob.get("config", {}))
+        hyper["outlier_probability"] = float(config.pop("outlier_probability", 0.0))
+        config.setdefault("distance", "chordal")  # format 1's default
+        return {"format": FORMAT, "version": 1, "config": config, "hyperparameters": hyper}
+
     def extra_repr(self) -> str:
-        hp = self.hyperparameters()
-        return ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in hp.items()) + \
-            f", samples={self.samples}, distance={self.distance!r}, dtype={_dtype_name(self.dtype)}"
+        return (self._describe() + f", outlier_probability={self.outlier_probability:g}, samples={self.samples}, "
+                f"nu={self.nu}, distance={self.distance!r}, moments={self.moments!r}, dtype={_dtype_name(self.dtype)}")
 
-    # ------------------------------------------------------------------ matrices (cached)
-    def _hyper(self, name: str, device) -> Tensor:
-        return getattr(self, name).to(device=device, dtype=self.dtype)
+    # ------------------------------------------------------------------ kernel matrices (cached)
+    def _key(self, *parts) -> tuple:
+        hp = tuple(float(getattr(self, k).detach()) for k in HYPERPARAMETERS)
+        return parts + (self.dtype, self.distance, self.nu, hp)
 
-    def range_kernel(self, a: Tensor, b: Tensor) -> Tensor:
-        """Range-process covariance ``k(a (n,), b (m,)) -> (n, m)`` in the model dtype."""
-        a, b = a.to(self.dtype), b.to(self.dtype)
-        return matern52(angular_distance(a, b, self.distance), self._hyper("range_lengthscale", a.device),
-                        self._hyper("range_outputscale", a.device))
-
-    def noise_kernel(self, a: Tensor, b: Tensor) -> Tensor:
-        """Noise-process covariance ``(n, m)`` (SE of the angular distance)."""
-        a, b = a.to(self.dtype), b.to(self.dtype)
-        return squared_exponential(angular_distance(a, b, self.distance),
-                                   self._hyper("noise_lengthscale", a.device),
-                                   self._hyper("noise_outputscale", a.device))
-
-    def _matrices(self, angles: Tensor, test_angles: Optional[Tensor] = None) -> tuple[Tensor, Tensor, Tensor]:
-        """``(K (B, B), W (Q, B), K_g (B, B))``: range kernel over the beam angles, the noise
-        smoother (to ``test_angles``, default the beams) and the noise kernel, cached per angle
-        set and hyper-parameters (the same angles for every particle: computed once)."""
-        key = (angles.detach().cpu().numpy().tobytes(),
-               None if test_angles is None else test_angles.detach().cpu().numpy().tobytes(),
-               str(angles.device), self.dtype, self.distance,
-               tuple(float(getattr(self, k)) for k in _HYPER))
+    def _cached(self, key, build):
+        if self.training:
+            return build()
         hit = self._cache.get(key)
         if hit is not None:
             self._cache.move_to_end(key)
             return hit
-        a = angles.to(self.dtype)
-        k = self.range_kernel(a, a)
-        w = noise_smoother(a, self._hyper("noise_lengthscale", a.device), self._hyper("noise_outputscale", a.device),
-                           self._hyper("noise_noise", a.device),
-                           test_angles=None if test_angles is None else test_angles.to(self.dtype),
-                           distance=self.distance)
-        kg = self.noise_kernel(a, a)
-        self._cache[key] = (k, w, kg)
-        while len(self._cache) > 8:
+        val = build()
+        self._cache[key] = val
+        while len(self._cache) > 24:
             self._cache.popitem(last=False)
-        return k, w, kg
+        return val
+
+    @staticmethod
+    def _akey(a: Tensor) -> tuple:
+        return (a.detach().cpu().numpy().tobytes(), str(a.device))
+
+    def range_kernel_matrix(self, a: Tensor, b: Optional[Tensor] = None) -> Tensor:
+        """``k(a (n,), b (m,)) -> (n, m)`` of :attr:`range_kernel` in the model dtype."""
+        mod = self.range_kernel
+        if self.dtype != torch.float64:
+            mod = copy.deepcopy(mod).to(self.dtype)
+        a = a.to(self.dtype)[:, None]
+        b = a if b is None else b.to(self.dtype)[:, None]
+        with torch.set_grad_enabled(self.training and torch.is_grad_enabled()):
+            return mod(a, b).to_dense()
+
+    def noise_kernel_matrix(self, a: Tensor, b: Optional[Tensor] = None) -> Tensor:
+        """``k_g(a, b)`` of :attr:`noise_kernel` in the model dtype."""
+        mod = self.noise_kernel
+        if self.dtype != torch.float64:
+            mod = copy.deepcopy(mod).to(self.dtype)
+        a = a.to(self.dtype)[:, None]
+        b = a if b is None else b.to(self.dtype)[:, None]
+        with torch.set_grad_enabled(self.training and torch.is_grad_enabled()):
+            return mod(a, b).to_dense()
+
+    # backwards-compatible names
+    def range_kernel_fn(self, a: Tensor, b: Tensor) -> Tensor:  # pragma: no cover - alias
+        return self.range_kernel_matrix(a, b)
+
+    def _k(self, angles: Tensor) -> Tensor:
+        return self._cached(self._key("K", *self._akey(angles)), lambda: self.range_kernel_matrix(angles))
+
+    def _kg(self, angles: Tensor) -> Tensor:
+        return self._cached(self._key("Kg", *self._akey(angles)), lambda: self.noise_kernel_matrix(angles))
+
+    def _smoother(self, angles: Tensor) -> LowRankSmoother:
+        def build():
+            kg = self._kg(angles)
+            return LowRankSmoother(kg, self._values(kg.device)["noise_noise"])
+        return self._cached(self._key("W", *self._akey(angles)), build)
+
+    def _chain(self, angles: Tensor) -> MaternChain:
+        def build():
+            hp = self._values(angles.device)
+            return MaternChain(angles.to(self.dtype), self.nu, hp["range_lengthscale"], hp["range_outputscale"],
+                               dtype=self.dtype)
+        return self._cached(self._key("chain", *self._akey(angles)), build)
 
     def _k_inverse(self, angles: Tensor) -> Optional[Tensor]:
-        """``K^{-1}`` for the precision solver, or ``None`` when ``K`` is too ill-conditioned
-        (``cond > 1e10``, ``solver="auto"``); cached like :meth:`_matrices`."""
-        key = (angles.detach().cpu().numpy().tobytes(), str(angles.device), self.dtype, self.distance,
-               float(self.range_lengthscale), float(self.range_outputscale), self.solver)
-        if key in self._precision_cache:
-            self._precision_cache.move_to_end(key)
-            return self._precision_cache[key]
-        k, _, _ = self._matrices(angles)
-        eig = torch.linalg.eigvalsh(k.double())
-        cond = float(eig[-1] / eig[0]) if float(eig[0]) > 0 else math.inf
-        limit = 1e10 if self.dtype == torch.float64 else 1e4
-        if self.solver == "auto" and not cond < limit:
-            k_inv = None
-        else:
+        """``K^{-1}`` for the precision solver, or ``None`` when ``K`` is too ill-conditioned."""
+        def build():
+            k = self._k(angles)
+            eig = torch.linalg.eigvalsh(k.detach().double())
+            cond = float(eig[-1] / eig[0]) if float(eig[0]) > 0 else math.inf
+            limit = 1e10 if self.dtype == torch.float64 else 1e4
+            if self.solver == "auto" and not cond < limit:
+                return None
             k_inv = torch.cholesky_inverse(cholesky_jitter(k, name=f"{type(self).__name__} range kernel"))
-            k_inv = 0.5 * (k_inv + k_inv.mT)
-        self._precision_cache[key] = k_inv
-        while len(self._precision_cache) > 8:
-            self._precision_cache.popitem(last=False)
-        return k_inv
+            return 0.5 * (k_inv + k_inv.mT)
+        return self._cached(self._key("Kinv", self.solver, *self._akey(angles)), build)
+
+    def solver_for(self, angles: Tensor, per_pose_masks: bool = False) -> str:
+        """The solver that scores a scan with these (valid) beam ``angles (B,)``: the
+        configured one, or for ``solver="auto"`` the state-space solver wherever it is exact
+        (``nu`` 3/2 or 5/2 with the unwrapped arc distance, or the arc over at most 180
+        degrees), else the precision form (all beams valid, well-conditioned ``K``, no outlier
+        term) or the covariance form. ``"gpytorch"`` for the GPyTorch backend."""
+        if self.backend == "gpytorch":
+            return "gpytorch"
+        exact = state_space_exact(angles, self.nu, self.distance)
+        if self.solver == "state_space":
+            if not exact:
+                raise ValueError(
+                    f"GBPModel: solver='state_space' is exact only for nu in {STATE_SPACE_NUS} with "
+                    f"distance='unwrapped' (or 'arc' over at most 180 degrees); got nu={self.nu}, "
+                    f"distance={self.distance!r} over {math.degrees(float(angles.max() - angles.min())):.1f} degrees")
+            if self.outlier_probability > 0 and self.outlier_method == "hard":
+                raise ValueError("GBPModel: outlier_method='hard' needs a dense solver ('covariance')")
+            return "state_space"
+        if self.solver == "auto" and exact and not (self.outlier_probability > 0 and self.outlier_method == "hard"):
+            return "state_space"
+        if self.solver in ("auto", "precision") and self.outlier_probability == 0.0 and not per_pose_masks:
+            if self.solver == "precision" or self._k_inverse(angles) is not None:
+                return "precision"
+        return "covariance"
+
+    # ------------------------------------------------------------------ moment tables
+    @property
+    def moment_table(self):
+        """The :class:`~gbptorch.raycast.moments.MomentTable` of ``moments="table"`` (built on
+        first use for the caster's map, max range and ``sigma_x``; cached on disk when
+        ``moment_table`` has a ``cache_dir``)."""
+        if self._table is None:
+            from gbptorch.raycast.moments import MomentTable
+
+            kw = dict(self._table_kwargs)
+            kw.setdefault("unknown_is_occupied", self.caster.unknown_is_occupied)
+            self._table = MomentTable(self.caster.grid, self.caster.max_range,
+                                      sigma_x=[float(v) for v in self.sigma_x], **kw)
+            self._check_table(self._table)
+        return self._table
+
+    def _check_table(self, table) -> None:
+        sx = [float(v) for v in torch.as_tensor(table.sigma_x, dtype=torch.float64)]
+        if any(abs(a - float(b)) > 1e-12 for a, b in zip(sx, self.sigma_x)):
+            raise ValueError(f"GBPModel: the moment table was built for sigma_x {sx}, the model has "
+                             f"{[float(v) for v in self.sigma_x]}")
+        if abs(float(table.max_range) - self.caster.max_range) > 1e-9:
+            raise ValueError(f"GBPModel: the moment table was built for max range {table.max_range} m, the "
+                             f"caster has {self.caster.max_range} m")
+        if table.grid is not self.caster.grid and table.grid.fingerprint() != self.caster.grid.fingerprint():
+            raise ValueError("GBPModel: the moment table was built for another map than the caster's")
 
     # ------------------------------------------------------------------ sampling and casting
     def _unit_offsets(self, n: int, kind: str, generator: Optional[torch.Generator], p: int) -> Tensor:
@@ -414,40 +787,47 @@ class GBPModel(MeasurementModel):
         top = self.caster.max_range if range_max is None else min(float(range_max), self.caster.max_range)
         return r.clamp(max=top)
 
-    # ------------------------------------------------------------------ the local GBP
+    # ------------------------------------------------------------------ the local GBP (dense)
     def local_posterior(self, ranges: Tensor, angles: Tensor, mask: Optional[Tensor] = None
                         ) -> tuple[Tensor, Tensor]:
         """Predictive ``mu* (P, B)``, ``Sigma* (P, B, B)`` of a new scan at the training angles
-        from replicate casts ``ranges (P, S, B)``.
+        from replicate casts ``ranges (P, S, B)`` (the dense reference).
 
         ``mask (P, B)``: build each pose's GBP on its valid angles only (the model of the scan
         with the other beams removed; masked rows/columns of ``Sigma*`` are 0)."""
         s = ranges.shape[-2]
-        floor = self._hyper("variance_floor", ranges.device)
-        rbar, z = replicate_moments(ranges, floor)
-        k, w, kg = self._matrices(angles)
-        m_g = self._hyper("noise_mean", ranges.device)
+        rbar, z = replicate_moments(ranges, self._values(ranges.device)["variance_floor"])
+        v, m = self._noise_and_mean(z, rbar, angles, mask)
+        if mask is None and self.backend == "gpytorch":
+            return self._posterior_gpytorch(angles, rbar, v, s, m)
+        return reduced_posterior(self._k(angles), rbar, v, s, m, mask=mask, name=self._name())
+
+    def _name(self) -> str:
+        return f"{type(self).__name__}({self._describe()})"
+
+    def _noise_and_mean(self, z: Tensor, rbar: Tensor, angles: Tensor, mask: Optional[Tensor]):
+        """Noise levels ``v (P, B)`` (the noise GP's posterior mean of the log-variances ``z``)
+        and the constant prior means ``m (P,)``, on each pose's valid beams."""
+        hp = self._values(z.device)
         if mask is None:
-            v = torch.exp(smooth_log_noise(z, w, m_g))
-            m = rbar.mean(-1)
-            if self.backend == "gpytorch":
-                return self._posterior_gpytorch(angles, rbar, v, s, m)
-        else:
-            g = masked_smooth_log_noise(z, kg, self._hyper("noise_noise", ranges.device), m_g, mask,
-                                        name=f"{type(self).__name__} noise GP")
-            v = torch.exp(g)
-            n = mask.sum(-1).clamp_min(1).to(rbar.dtype)
-            m = torch.where(mask, rbar, torch.zeros_like(rbar)).sum(-1) / n
-        return reduced_posterior(k, rbar, v, s, m, mask=mask, name=type(self).__name__)
+            if self.training:
+                w = noise_smoother(angles.to(self.dtype), hp["noise_lengthscale"], hp["noise_outputscale"],
+                                   hp["noise_noise"], distance=self.distance, kernel=self.noise_kernel_matrix)
+                g = smooth_log_noise(z, w, hp["noise_mean"])
+            else:
+                g = self._smoother(angles).apply(z, hp["noise_mean"])
+            return torch.exp(g), rbar.mean(-1)
+        g = masked_smooth_log_noise(z, self._kg(angles), hp["noise_noise"], hp["noise_mean"], mask,
+                                    name=f"{type(self).__name__} noise GP")
+        n = mask.sum(-1).clamp_min(1).to(rbar.dtype)
+        return torch.exp(g), torch.where(mask, rbar, torch.zeros_like(rbar)).sum(-1) / n
 
     def _posterior_gpytorch(self, angles: Tensor, rbar: Tensor, v: Tensor, s: int, m: Tensor):
-        """The reference path: a batch (P,) GPyTorch ``ExactGP`` on the reduced data."""
+        """The reference path: a batch (P,) GPyTorch ``ExactGP`` on the reduced data, with this
+        model's range kernel module."""
         p, b = rbar.shape
         x = angles.to(device=rbar.device, dtype=self.dtype)[:, None].expand(p, b, 1)
-        kernel = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5, distance=self.distance))
-        kernel = kernel.to(device=rbar.device, dtype=self.dtype)
-        kernel.base_kernel.lengthscale = self._hyper("range_lengthscale", rbar.device)
-        kernel.outputscale = self._hyper("range_outputscale", rbar.device)
+        kernel = self.range_kernel if self.dtype == torch.float64 else copy.deepcopy(self.range_kernel).to(self.dtype)
         lik = gpytorch.likelihoods.FixedNoiseGaussianLikelihood(noise=v / s).to(device=rbar.device, dtype=self.dtype)
         gp = _ReducedGP(x, rbar - m[:, None], lik, kernel).to(device=rbar.device, dtype=self.dtype)
         gp.eval()
@@ -458,10 +838,19 @@ class GBPModel(MeasurementModel):
             pred = lik(gp(x), noise=v)  # noise= : the test noise, not the training noise v / S
             return pred.mean + m[:, None], pred.covariance_matrix
 
-    def _split_scan(self, scan: LaserScan) -> tuple[Optional[Tensor], Optional[Tensor]]:
-        """``(index, mask)``: ``index`` of the beams every pose shares as valid (``None``: all),
-        or a per-pose ``mask (P, B)`` when the scans' valid sets differ (``index`` all beams)."""
+    # ------------------------------------------------------------------ scoring
+    def scored_beams(self, scan: LaserScan) -> Tensor:
+        """``(..., B)`` bool: the beams the model scores (:attr:`LaserScan.valid`, minus the
+        max-range readings with ``max_range_readings="drop"``)."""
         valid = scan.valid
+        if self.max_range_readings == "drop":
+            valid = valid & ~scan.is_max
+        return valid
+
+    def _split_scan(self, scan: LaserScan) -> tuple[Optional[Tensor], Optional[Tensor]]:
+        """``(index, mask)``: ``index`` of the beams every pose shares as scored (``None``: all),
+        or a per-pose ``mask (P, B)`` when the scans' scored sets differ (``index`` all beams)."""
+        valid = self.scored_beams(scan)
         if valid.dim() == 2 and not bool((valid == valid[:1]).all()):
             return None, valid
         v1 = valid if valid.dim() == 1 else valid[0]
@@ -469,21 +858,11 @@ class GBPModel(MeasurementModel):
             return None, None
         return torch.nonzero(v1).squeeze(1), None
 
-    def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor) -> Tensor:
-        """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` at ``scan.angles``
-        -> ``(P,)`` in the model dtype (REP 117 as in the module docstring)."""
-        chunk = self._chunk(scan.num_beams)
-        if ranges.shape[0] > chunk:
-            return torch.cat([self.log_likelihood_from_casts(self._scan_rows(scan, i, chunk), ranges[i:i + chunk])
-                              for i in range(0, ranges.shape[0], chunk)])
-        index, mask = self._split_scan(scan)
-        if index is not None:
-            ranges = ranges[..., index]
-        return self._score(scan, ranges, index, mask)
-
-    def _chunk(self, num_beams: int) -> int:
-        """Poses per chunk: ``chunk_size``, fewer when ``4 x 8 x chunk x B^2 > max_work_bytes``."""
-        return max(1, min(self.chunk_size, self.max_work_bytes // (32 * num_beams * num_beams)))
+    def _chunk(self, num_beams: int, samples: int, dense: bool) -> int:
+        """Poses per chunk: ``chunk_size``, fewer when the work arrays would exceed
+        ``max_work_bytes`` (dense: ~32 B^2 bytes a pose; state space: ~48 S B)."""
+        per = 32 * num_beams * num_beams if dense else 48 * max(1, samples) * num_beams + 256 * num_beams
+        return max(1, min(self.chunk_size if dense else 1 << 30, self.max_work_bytes // per))
 
     @staticmethod
     def _scan_rows(scan: LaserScan, start: int, size: int) -> LaserScan:
@@ -492,48 +871,96 @@ class GBPModel(MeasurementModel):
             return scan
         return LaserScan(scan.ranges[start:start + size], scan.angles, scan.range_min, scan.range_max)
 
-    def _score(self, scan: LaserScan, ranges: Tensor, index: Optional[Tensor], mask: Optional[Tensor]) -> Tensor:
-        obs = scan.clean_ranges.to(device=ranges.device, dtype=self.dtype)
-        angles = scan.angles.to(ranges.device)
+    def _score(self, scan: LaserScan, rbar: Tensor, var: Tensor, s: int, index: Optional[Tensor],
+               mask: Optional[Tensor], return_responsibilities: bool = False):
+        """``log p(z | local GBP)`` from the range moments ``rbar, var (P, B')`` at the scored
+        beams ``index`` (or all beams with a per-pose ``mask``) -> ``(P,)`` in the model dtype."""
+        p = rbar.shape[0]
+        dev = rbar.device
+        obs = scan.clean_ranges.to(device=dev, dtype=self.dtype)
+        angles = scan.angles.to(dev)
+        if index is not None:
+            obs, angles = obs[..., index], angles[index]
+        if mask is not None:
+            mask = mask.to(dev)
+        hp = self._values(dev)
+        z = torch.log(var + hp["variance_floor"])
+        v, m = self._noise_and_mean(z, rbar, angles, mask)
+        eps = self.outlier_probability
+        log_u = self.log_outlier_density(scan.range_max)
+        solver = self.solver_for(angles, per_pose_masks=mask is not None)
+        valid = mask if mask is not None else torch.ones(angles.shape[0], dtype=torch.bool, device=dev)
+        resp = None
+        if solver == "state_space":
+            chain = self._chain(angles)
+            backend = "torch" if self.training else "auto"
+            if eps > 0:
+                ll, resp = gbp_robust_log_likelihood(chain, rbar, v, obs, valid, m, s, eps, log_u, backend=backend,
+                                                     return_responsibilities=True)
+            else:
+                ll = gbp_log_likelihood(chain, rbar, v, obs, valid, m, s, backend=backend)
+        elif solver == "precision":
+            ll = precision_log_prob(self._k_inverse(angles), rbar, v, s, m, obs, name=self._name())
+        else:
+            if solver == "gpytorch" and mask is None:
+                mu, cov = self._posterior_gpytorch(angles, rbar, v, s, m)
+            else:
+                mu, cov = reduced_posterior(self._k(angles), rbar, v, s, m, mask=mask, name=self._name())
+            if eps == 0.0:
+                ll = masked_gaussian_log_prob(obs, mu, cov, mask, name=self._name())
+            elif self.outlier_method == "hard":
+                ll, out = outlier_robust_log_prob(obs, mu, cov, mask, eps, log_u, self.outlier_test,
+                                                  name=self._name(), return_outliers=True)
+                resp = out.to(ll.dtype)
+            else:
+                vv = torch.where(mask, v, torch.zeros_like(v)) if mask is not None else v
+                ll, resp = sequential_outlier_log_prob(obs, mu, cov, vv, mask, eps, log_u,
+                                                       order=torch.argsort(angles), return_responsibilities=True)
+        ll = ll.to(device=dev)
+        bad = ~torch.isfinite(ll)
+        if bool(bad.any()):
+            i = int(bad.nonzero()[0, 0])
+            raise NotPositiveDefiniteError(
+                f"{self._name()}: log-likelihood not finite for pose index {i} (solver {solver!r}; NaN or "
+                f"infinite casts, or a predictive covariance that is not positive definite)")
+        if return_responsibilities:
+            if resp is None:
+                resp = torch.zeros(p, angles.shape[0], dtype=ll.dtype, device=dev)
+            return ll, resp.to(dev)
+        return ll
+
+    def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor) -> Tensor:
+        """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` at ``scan.angles``
+        -> ``(P,)`` in the model dtype (REP 117 as in the module docstring)."""
+        chunk = self._chunk(scan.num_beams, ranges.shape[-2], dense=True)
+        if ranges.shape[0] > chunk:
+            return torch.cat([self.log_likelihood_from_casts(self._scan_rows(scan, i, chunk), ranges[i:i + chunk])
+                              for i in range(0, ranges.shape[0], chunk)])
+        index, mask = self._split_scan(scan)
         if index is not None:
             if index.numel() == 0:
                 return torch.zeros(ranges.shape[0], dtype=self.dtype, device=ranges.device)
-            obs, angles = obs[..., index], angles[index]
-        if mask is not None:
-            mask = mask.to(ranges.device)
-        elif self.backend == "batched" and self.solver != "covariance" and self.outlier_probability == 0.0:
-            k_inv = self._k_inverse(angles)
-            if k_inv is not None:
-                s = ranges.shape[-2]
-                rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
-                _, w, _ = self._matrices(angles)
-                v = torch.exp(smooth_log_noise(z, w, self._hyper("noise_mean", ranges.device)))
-                return precision_log_prob(k_inv, rbar, v, s, rbar.mean(-1), obs, name=type(self).__name__)
-        mu, cov = self.local_posterior(ranges, angles, mask)
-        if self.outlier_probability > 0.0:
-            return self.robust_log_prob(obs, mu, cov, mask, scan.range_max)
-        return masked_gaussian_log_prob(obs, mu, cov, mask, name=type(self).__name__)
+            ranges = ranges[..., index]
+        self._check_casts(ranges)
+        rbar, var = _replicate_mean_var(ranges)
+        return self._score(scan, rbar, var, ranges.shape[-2], index, mask)
 
-    def log_outlier_density(self, range_max: float) -> float:
-        """``log u``: ``log outlier_density``, or ``-log range_max`` (uniform) when it is ``None``."""
-        return math.log(self.outlier_density) if self.outlier_density is not None else -math.log(float(range_max))
-
-    def robust_log_prob(self, obs: Tensor, mu: Tensor, cov: Tensor, mask: Optional[Tensor], range_max: float,
-                        lower: Optional[Tensor] = None, return_outliers: bool = False):
-        """The outlier-robust score of observations ``obs (..., B)`` under the predictive
-        ``mu (..., B)``, ``cov (..., B, B)`` (REP-117 ``mask (..., B)`` or ``None``) with this
-        model's ``outlier_probability``, density and test
-        (:func:`~gbptorch.gp.batched.outlier_robust_log_prob`)."""
-        return outlier_robust_log_prob(obs, mu, cov, mask, self.outlier_probability,
-                                       self.log_outlier_density(range_max), self.outlier_test, lower=lower,
-                                       name=type(self).__name__, return_outliers=return_outliers)
+    @staticmethod
+    def _check_casts(ranges: Tensor) -> None:
+        bad = ~torch.isfinite(ranges)
+        if bool(bad.any()):
+            i = int(bad.reshape(ranges.shape[0], -1).any(-1).nonzero()[0, 0])
+            raise NotPositiveDefiniteError(f"GBPModel: non-finite casts for pose index {i} (a caster returned "
+                                           f"NaN or Inf): the local GBP is undefined")
 
     def _log_likelihood_at(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
-        p, chunk = sample_poses.shape[0], self._chunk(scan.num_beams)
+        p = sample_poses.shape[0]
+        dense = self.solver_for(scan.angles) != "state_space"
+        chunk = self._chunk(scan.num_beams, sample_poses.shape[1], dense)
         if p <= chunk:
             return self._log_likelihood_chunk(scan, sample_poses, out_dtype)
         return torch.cat([self._log_likelihood_chunk(self._scan_rows(scan, i, chunk), sample_poses[i:i + chunk],
-                                                     out_dtype)  # bounds the P x B x B work arrays
+                                                     out_dtype)
                           for i in range(0, p, chunk)])
 
     def _log_likelihood_chunk(self, scan: LaserScan, sample_poses: Tensor, out_dtype: torch.dtype) -> Tensor:
@@ -542,16 +969,74 @@ class GBPModel(MeasurementModel):
             return torch.zeros(sample_poses.shape[0], dtype=out_dtype, device=sample_poses.device)
         angles = scan.angles if index is None else scan.angles[index]
         ranges = self.cast_samples(sample_poses, angles, scan.range_max)  # only the beams used
-        return self._score(scan, ranges, None if index is None else index, mask).to(out_dtype)
+        rbar, var = _replicate_mean_var(ranges)
+        return self._score(scan, rbar, var, ranges.shape[-2], index, mask).to(out_dtype)
+
+    def range_moments(self, scan: LaserScan, poses: Tensor) -> tuple[Tensor, Tensor]:
+        """``E[r]``, ``Var[r]`` ``(P, B)`` of the casts at ``scan.angles`` under the pose noise,
+        from the moment table (``moments="table"``) or ``S`` casts."""
+        if self.moments == "table":
+            return self._table_moments(scan, poses, scan.angles)
+        ranges = self.cast_samples(self.sample_poses(poses), scan.angles, scan.range_max)
+        return _replicate_mean_var(ranges)
+
+    def _table_moments(self, scan: LaserScan, poses: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
+        table = self.moment_table
+        top = min(float(scan.range_max), self.caster.max_range)
+        if abs(top - float(table.max_range)) > 1e-9:
+            raise ValueError(f"GBPModel: the moment table holds ranges clamped at {table.max_range} m but this scan "
+                             f"needs {top} m (scan range_max {scan.range_max}); build the caster for the sensor's "
+                             f"max range or use moments='samples'")
+        mean, var = table.moments(self.sensor_poses(poses), angles.to(poses.dtype))
+        return mean.to(self.dtype), var.to(self.dtype)
+
+    def _log_likelihood_table(self, scan: LaserScan, poses: Tensor) -> Tensor:
+        p = poses.shape[0]
+        chunk = self._chunk(scan.num_beams, 1, self.solver_for(scan.angles) != "state_space")
+        if p > chunk:
+            return torch.cat([self._log_likelihood_table(self._scan_rows(scan, i, chunk), poses[i:i + chunk])
+                              for i in range(0, p, chunk)])
+        index, mask = self._split_scan(scan)
+        if index is not None and index.numel() == 0:
+            return torch.zeros(p, dtype=poses.dtype, device=poses.device)
+        angles = scan.angles if index is None else scan.angles[index]
+        mean, var = self._table_moments(scan, poses, angles)
+        return self._score(scan, mean, var, self.samples, index, mask).to(poses.dtype)
 
     # ------------------------------------------------------------------ the interface
     def log_likelihood(self, scan: LaserScan, poses: Tensor, generator: Optional[torch.Generator] = None) -> Tensor:
-        """``log p(z | x)`` for robot poses ``(P, 3)`` -> ``(P,)`` (in the model dtype).
+        """``log p(z | x)`` for robot poses ``(P, 3)`` -> ``(P,)`` (in the dtype of the poses).
 
         ``generator``: draw fresh pose offsets from it (default: the model's fixed, seeded,
-        common offsets, see the module docstring)."""
+        common offsets, or the moment table, see the module docstring)."""
         self.check_inputs(scan, poses)
+        if self.moments == "table" and generator is None:
+            return self._log_likelihood_table(scan, poses)
         return self._log_likelihood_at(scan, self.sample_poses(poses, generator), poses.dtype)
+
+    def outlier_responsibilities(self, scan: LaserScan, poses: Tensor) -> Tensor:
+        """``(P, B)`` posterior probability that each reading is an outlier under the current
+        ``outlier_probability`` (0 at unscored beams and when ``outlier_probability = 0``): the
+        E step of :func:`~gbptorch.models.gbp_fit.fit_outlier_probability`."""
+        self.check_inputs(scan, poses)
+        p, b = poses.shape[0], scan.num_beams
+        out = torch.zeros(p, b, dtype=self.dtype, device=poses.device)
+        index, mask = self._split_scan(scan)
+        if index is not None and index.numel() == 0:
+            return out
+        angles = scan.angles if index is None else scan.angles[index]
+        if self.moments == "table":
+            rbar, var = self._table_moments(scan, poses, angles)
+            s = self.samples
+        else:
+            ranges = self.cast_samples(self.sample_poses(poses), angles, scan.range_max)
+            rbar, var = _replicate_mean_var(ranges)
+            s = ranges.shape[-2]
+        _, resp = self._score(scan, rbar, var, s, index, mask, return_responsibilities=True)
+        if index is None:
+            return resp
+        out[:, index] = resp
+        return out
 
     def region_log_likelihood(
         self,
@@ -601,29 +1086,57 @@ class GBPModel(MeasurementModel):
             angles: ``(B,)`` beam angles of the training casts.
             test_angles: ``(Q,)`` angles to predict at (default: ``angles``).
             range_max: clamp of the casts (default: the caster's max range).
-            full_cov: return ``(P, Q, Q)`` covariances instead of variances.
+            full_cov: return ``(P, Q, Q)`` covariances instead of variances (dense solver).
+            generator: fresh pose offsets for the casts.
 
         Returns:
             ``mean (P, Q)`` and ``var (P, Q)`` (or ``cov (P, Q, Q)``), including the noise at
-            the test angles (the noise GP's prediction there, ``exp`` of its mean).
+            the test angles (the noise GP's posterior mean there). With the state-space solver
+            the variances come from a Rauch-Tung-Striebel smoother over the training and test
+            angles together (``O(B + Q)`` per pose).
         """
         test = angles if test_angles is None else test_angles
-        xs = self.sample_poses(poses, generator)
-        ranges = self.cast_samples(xs, angles, range_max)
-        s = ranges.shape[-2]
         a = angles.to(self.dtype)
         t = test.to(device=a.device, dtype=self.dtype)
-        rbar, z = replicate_moments(ranges, self._hyper("variance_floor", ranges.device))
-        k, w_train, _ = self._matrices(angles)
-        _, w_test, _ = self._matrices(angles, test)
-        m_g = self._hyper("noise_mean", a.device)
-        v = torch.exp(smooth_log_noise(z, w_train, m_g))
-        v_test = torch.exp(smooth_log_noise(z, w_test, m_g))
-        k_cross = self.range_kernel(t, a)
-        k_diag = self._hyper("range_outputscale", a.device).expand(t.shape[0])
-        k_test = self.range_kernel(t, t) if full_cov else None
-        return predict_reduced(k, k_cross, k_diag, rbar, v, v_test, s, rbar.mean(-1), k_test=k_test,
-                               name=type(self).__name__)
+        top = self.caster.max_range if range_max is None else min(float(range_max), self.caster.max_range)
+        if self.moments == "table" and generator is None and abs(top - self.caster.max_range) < 1e-9:
+            mean_r, var_r = self.moment_table.moments(self.sensor_poses(poses), angles.to(poses.dtype))
+            rbar, var = mean_r.to(self.dtype), var_r.to(self.dtype)
+            s = self.samples
+        else:
+            ranges = self.cast_samples(self.sample_poses(poses, generator), angles, range_max)
+            rbar, var = _replicate_mean_var(ranges)
+            s = ranges.shape[-2]
+        hp = self._values(a.device)
+        z = torch.log(var + hp["variance_floor"])
+        v, m = self._noise_and_mean(z, rbar, a, None)
+        w_test = noise_smoother(a, hp["noise_lengthscale"], hp["noise_outputscale"], hp["noise_noise"],
+                                test_angles=t, distance=self.distance, kernel=self.noise_kernel_matrix)
+        v_test = torch.exp(smooth_log_noise(z, w_test, hp["noise_mean"]))
+        both = torch.cat([a, t])
+        if (not full_cov and self.backend == "batched" and self.solver in ("auto", "state_space")
+                and state_space_exact(both, self.nu, self.distance)):
+            chain = MaternChain(both, self.nu, hp["range_lengthscale"], hp["range_outputscale"], dtype=self.dtype)
+            p, b, q = rbar.shape[0], a.shape[0], t.shape[0]
+            y = torch.cat([rbar - m[:, None], torch.zeros(p, q, dtype=self.dtype, device=a.device)], -1)
+            noise = torch.cat([v / s, torch.ones(p, q, dtype=self.dtype, device=a.device)], -1)
+            observed = torch.cat([torch.ones(b, dtype=torch.bool, device=a.device),
+                                  torch.zeros(q, dtype=torch.bool, device=a.device)])
+            mean_f, var_f = kalman_smoother(chain, y, noise, observed)
+            return m[:, None] + mean_f[:, b:], var_f[:, b:] + v_test
+        k = self._k(angles)
+        k_cross = self.range_kernel_matrix(t, a)
+        k_diag = hp["range_outputscale"].expand(t.shape[0])
+        k_test = self.range_kernel_matrix(t) if full_cov else None
+        return predict_reduced(k, k_cross, k_diag, rbar, v, v_test, s, m, k_test=k_test, name=self._name())
+
+
+def _replicate_mean_var(ranges: Tensor) -> tuple[Tensor, Tensor]:
+    """Replicate mean and unbiased variance of ``ranges (P, S, B)`` (variance 0 for ``S = 1``)."""
+    s = ranges.shape[-2]
+    rbar = ranges.mean(dim=-2)
+    var = ranges.var(dim=-2, correction=1) if s > 1 else torch.zeros_like(rbar)
+    return rbar, var
 
 
 class _ReducedGP(gpytorch.models.ExactGP):
