@@ -11,7 +11,10 @@ Convention:
     :func:`use_numba` decides per call: Numba is used for CPU tensors that do not require
     gradients, when it is importable and not disabled with ``GBPTORCH_NUMBA=0``.
     :func:`sync_threads` makes Numba use as many threads as torch (``torch.get_num_threads()``),
-    so the two never oversubscribe the cores together.
+    so the two never oversubscribe the cores together. Numba runs on its ``workqueue`` threading
+    layer (unless ``NUMBA_THREADING_LAYER`` says otherwise): its OpenMP layer shares libgomp with
+    torch, and launching it raised torch's own thread count (measured: 1 -> 2 after the first
+    parallel kernel); :func:`sync_threads` also puts torch's count back should it change.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ try:  # pragma: no cover - depends on the environment
     import numba as _numba
     from numba import njit, prange
 
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        _numba.config.THREADING_LAYER = "workqueue"
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     _numba = None
@@ -59,10 +64,14 @@ def use_numba(*tensors: torch.Tensor) -> bool:
 
 
 def sync_threads() -> int:
-    """Set Numba's thread count to torch's (capped by Numba's pool size); returns it."""
+    """Set Numba's thread count to torch's (capped by Numba's pool size); returns it. Torch's
+    own count is left as it was (launching Numba's pool must not change it)."""
     if not HAVE_NUMBA:
         return 1
-    n = max(1, min(torch.get_num_threads(), _numba.config.NUMBA_NUM_THREADS))
+    n_torch = torch.get_num_threads()
+    n = max(1, min(n_torch, _numba.config.NUMBA_NUM_THREADS))
     if _numba.get_num_threads() != n:
         _numba.set_num_threads(n)
+    if torch.get_num_threads() != n_torch:
+        torch.set_num_threads(n_torch)
     return n

@@ -13,8 +13,9 @@ from gbptorch.raycast.base import RayCaster
 from gbptorch.raycast.exact import ExactCaster
 from gbptorch.raycast.lut import LookupTableCaster
 from gbptorch.raycast.marching import MarchingCaster
+from gbptorch.raycast.moments import MomentTable
 
-__all__ = ["RayCaster", "ExactCaster", "MarchingCaster", "LookupTableCaster", "make_caster", "CASTERS"]
+__all__ = ["RayCaster", "ExactCaster", "MarchingCaster", "LookupTableCaster", "MomentTable", "make_caster", "CASTERS"]
 
 CASTERS: dict[str, type] = {"exact": ExactCaster, "marching": MarchingCaster, "lut": LookupTableCaster}
 
