@@ -1,73 +1,72 @@
-"""GBP measurement-model speed: particle likelihoods per second, split into ray casting and GP.
+"""GBP measurement-model speed: the state-space solver and moment tables against the dense path.
 
-For B beams, S samples per particle and P particles, one "update" is what a particle filter
-does per scan: draw the S poses per particle, ray-cast them (P * S * B rays; particles uniform over the office's free space,
-the scan from a fixed corridor pose), reduce the
-replicates, smooth the noise, and evaluate the local GBP (two batched B x B Cholesky
-factorisations per particle). Reported per configuration: cast time, GP time, total, particle
-likelihoods/s. In the same run: log-log slopes of the GP time in P and B, the batched GPyTorch
-path (``backend="gpytorch"``), and the paper's formulation — one GPyTorch ``ExactGP`` per
-particle on the full S x B training set — measured on a few particles and stated as such.
+What one particle-filter step costs with the GBP, split into its parts, on ``office()`` (10 m
+max range), all measured side by side in one run:
 
-Usage:
-    .venv/bin/python benchmarks/gbp.py            # full grid (skips what exceeds memory/time)
-    .venv/bin/python benchmarks/gbp.py --quick    # B in {31, 61}, S = 16, P in {100, 1000}
-    options: --json PATH (default benchmarks/results/gbp.json), --caster NAME, --threads N
+* **moments** — per particle and beam the mean and variance of the cast range under the pose
+  noise: one moment-table lookup (``moments="table"``) or ``S = 16`` lookup-table casts and
+  their sample moments (the path before moment tables);
+* **GP** — ``log p(z | local GBP)`` from those moments: the state-space (Kalman) solver
+  (Numba kernel; and its PyTorch reference) or the dense ``B x B`` solvers (the precision form,
+  the default before the state-space solver, and the covariance form). The dense solvers are
+  timed on as many particles as fit a few seconds and scaled linearly in P (their cost is
+  exactly linear in P; the rows say so);
+* **PF step** — ``ParticleFilter.predict`` + ``update`` (likelihood, normalisation,
+  systematic resampling every step) with the GBP, moment table + state-space solver, against the
+  pre-issue configuration (16 LUT casts + dense precision solver), at 10,000 particles x 181
+  beams (180 degrees) and 1,000 particles x 1,440 beams (a 0.25 degree, 360 degree scanner).
+
+Also: the log-log slope of the time in B from 61 to 1,440 beams (P = 1,000, 360 degree scans),
+and the agreement of the solvers on the benchmark data (float64 relative difference).
+
+Targets (issue 7; 2-core CPU): PF step at 10,000 x 181 >= 10 Hz; 1,000 x 1,440 <= 0.5 s per
+step; slope in B <= 1.1.
+
+Usage::
+
+    .venv/bin/python benchmarks/gbp.py            # everything (~3 minutes on 2 cores)
+    .venv/bin/python benchmarks/gbp.py --quick    # fewer sizes
+    options: --threads N (default 2), --json PATH (default benchmarks/results/gbp.json),
+             --cache-dir DIR (moment table and lookup table, default outputs/cache)
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import platform
 import sys
 import time
-import warnings
 from pathlib import Path
 
-import gpytorch
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gbptorch.gp.kernels import AngularMaternKernel  # noqa: E402
+from benchmarks.common import machine_info, markdown_table, set_threads, write_json  # noqa: E402
+from gbptorch.filters import ParticleFilter  # noqa: E402
 from gbptorch.maps.synthetic import office  # noqa: E402
-from gbptorch.models.gbp import GBPModel  # noqa: E402
-from gbptorch.raycast import CASTERS, make_caster  # noqa: E402
+from gbptorch.models.gbp import GBPModel, _replicate_mean_var  # noqa: E402
+from gbptorch.motion import OdometryMotionModel  # noqa: E402
+from gbptorch.raycast import MomentTable, make_caster  # noqa: E402
 from gbptorch.scans import LaserScan, beam_angles  # noqa: E402
 
 MAX_RANGE = 10.0
-MAX_RAYS = 1.2e8        # skip a configuration that casts more rays than this per update (the
-                        # GP work arrays are chunked by the model: GBPModel.max_work_bytes)
+TRUE_POSE = torch.tensor([[3.0, 7.0, 0.3]])  # office corridor, looking along it
+DENSE_BUDGET_S = 4.0  # time the dense solvers on at most this long a batch, then scale in P
 
 
-def machine_info() -> dict:
-    return dict(python=platform.python_version(), torch=torch.__version__, gpytorch=gpytorch.__version__,
-                platform=platform.platform(), processor=platform.processor() or platform.machine(),
-                cpu_count=os.cpu_count(), threads=torch.get_num_threads(),
-                cuda=torch.cuda.get_device_name(0) if torch.cuda.is_available() else None)
-
-
-CPU_TIMES: list = []  # process CPU seconds of the last timeit's best run
-
-
-def timeit(fn, repeat: int = 3) -> float:
-    """Best wall time of ``fn()`` over ``repeat`` runs after one warm-up (the minimum is the
-    least disturbed by other processes on a shared machine). The process CPU time of the
-    same runs goes to ``CPU_TIMES`` (minimum): on a loaded machine it is the steadier number
-    (it counts every thread, so with T threads it is up to T x the wall time)."""
+def best_time(fn, repeat: int = 5, budget: float = 10.0) -> float:
+    """Minimum wall time of ``fn()`` over ``repeat`` runs after one warm-up (the least disturbed
+    by other processes on a shared machine)."""
     fn()
-    times, cpu = [], []
+    times = []
     for _ in range(repeat):
-        c0, t0 = time.process_time(), time.perf_counter()
+        t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-        if sum(times) > 20.0:  # keep slow configurations short
+        if sum(times) > budget:
             break
-    CPU_TIMES[:] = [min(cpu)]
     return min(times)
 
 
@@ -77,200 +76,190 @@ def slope(xs, ys) -> float:
     return sum((a - mx) * (b - my) for a, b in zip(lx, ly)) / sum((a - mx) ** 2 for a in lx)
 
 
-def make_scan(caster, angles, gen, true=None) -> tuple[LaserScan, torch.Tensor]:
-    if true is None:
-        true = caster.grid.sample_free_poses(1, generator=gen, clearance=0.5)
-    z = caster.cast(true, angles)[0]
-    z = torch.where(z >= MAX_RANGE, torch.full_like(z, math.inf), z + 0.01 * torch.randn(z.shape, generator=gen))
-    return LaserScan(z, angles, 0.05, MAX_RANGE), true
+def make_scan(caster, angles) -> LaserScan:
+    g = torch.Generator().manual_seed(1)
+    z = caster.cast(TRUE_POSE, angles)[0]
+    z = torch.where(z >= MAX_RANGE, torch.full_like(z, math.inf), z + 0.01 * torch.randn(z.shape, generator=g))
+    return LaserScan(z, angles, 0.05, MAX_RANGE)
 
 
-TRUE_POSE = torch.tensor([[3.0, 7.0, 0.3]])  # office corridor, looking along it
-PARTICLES: dict = {}
+def particles(grid, p: int) -> torch.Tensor:
+    """The first ``p`` of a fixed draw of 10,000 poses near the truth (tracking-like spread)."""
+    g = torch.Generator().manual_seed(123)
+    base = TRUE_POSE.expand(10000, 3) + torch.randn(10000, 3, generator=g) * torch.tensor([0.3, 0.3, 0.1])
+    return base[:p].contiguous()
 
 
-def particles(caster, p: int) -> torch.Tensor:
-    """The same particles for every configuration: uniform over the free space (as in global
-    localization), the first ``p`` of a fixed seeded draw of 10000."""
-    if "all" not in PARTICLES:
-        PARTICLES["all"] = caster.grid.sample_free_poses(10000, generator=torch.Generator().manual_seed(123),
-                                                         clearance=0.1)
-    return PARTICLES["all"][:p]
+def angles_for(b: int, fov: float) -> torch.Tensor:
+    if fov >= 2 * math.pi - 1e-9:  # a full turn: B beams 360/B degrees apart
+        return (torch.arange(b, dtype=torch.float64) * (2 * math.pi / b) - math.pi).float()
+    return beam_angles(b, fov)
 
 
-def bench_config(caster, b: int, s: int, p: int, gen, dtype=torch.float64, backend="batched", repeat=3) -> dict:
-    angles = beam_angles(b, math.pi)
-    scan, _ = make_scan(caster, angles, gen, TRUE_POSE)
-    poses = particles(caster, p)
-    model = GBPModel(caster, samples=s, dtype=dtype, backend=backend)
-    with torch.no_grad():
-        xs = model.sample_poses(poses)
-        t_cast = timeit(lambda: model.cast_samples(xs, angles, MAX_RANGE), repeat)
-        c_cast = CPU_TIMES[0]
-        ranges = model.cast_samples(xs, angles, MAX_RANGE)
-        t_gp = timeit(lambda: model.log_likelihood_from_casts(scan, ranges), repeat)
-        c_gp = CPU_TIMES[0]
-        t_total = timeit(lambda: model.log_likelihood(scan, poses), repeat)
-        c_total = CPU_TIMES[0]
-    return dict(B=b, S=s, P=p, dtype=str(dtype).replace("torch.", ""), backend=backend, cast_s=t_cast, gp_s=t_gp,
-                total_s=t_total, cast_cpu_s=c_cast, gp_cpu_s=c_gp, total_cpu_s=c_total,
-                likelihoods_per_s=p / t_total, rays_per_s=p * s * b / t_cast)
+def gp_rows(models: dict, scan: LaserScan, mean: torch.Tensor, var: torch.Tensor, s: int, p_full: int) -> list:
+    """Time each solver's ``log p(z | moments)`` (dense ones on a sub-batch, scaled in P)."""
+    rows = []
+    ref = None
+    for name, model in models.items():
+        dense = name.startswith("dense")
+        p = mean.shape[0]
+        if dense:  # how many particles fit the budget: time 8, scale
+            t8 = best_time(lambda: model._score(scan, mean[:8], var[:8], s, None, None), repeat=1, budget=30)
+            p = int(max(8, min(p, DENSE_BUDGET_S / max(t8 / 8, 1e-9))))
+        m, v = mean[:p], var[:p]
+        t = best_time(lambda: model._score(scan, m, v, s, None, None), repeat=3 if dense else 5)
+        ll = model._score(scan, m[:64], v[:64], s, None, None)
+        if ref is None:
+            ref = ll
+        rel = float(((ll - ref) / ref.abs().clamp_min(1e-12)).abs().max())
+        rows.append(dict(solver=name, P=p_full, timed_P=p, seconds=t * p_full / p, scaled=p != p_full,
+                         per_particle_us=1e6 * t / p, rel_diff_to_first=rel))
+    return rows
 
 
-class _FullGP(gpytorch.models.ExactGP):
-    def __init__(self, x, y, lik, kernel, mean):
-        super().__init__(x, y, lik)
-        self.mean_module, self.covar_module = mean, kernel
-
-    def forward(self, x):
-        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
-
-
-def paper_per_particle(caster, b: int, s: int, n_particles: int, gen) -> dict:
-    """The paper's formulation: per particle one GPyTorch ExactGP on all S x B casts (noise v
-    from the same smoother, given to it for free), predictive at the B beams with noise v,
-    log N(z; mu*, Sigma*). A Python loop over ``n_particles`` particles; casting excluded."""
-    angles = beam_angles(b, math.pi)
-    scan, _ = make_scan(caster, angles, gen, TRUE_POSE)
-    poses = particles(caster, n_particles)
-    model = GBPModel(caster, samples=s)
-    with torch.no_grad():
-        ranges = model.cast_samples(model.sample_poses(poses), angles, MAX_RANGE)
-        from gbptorch.gp.batched import replicate_moments, smooth_log_noise
-
-        _, z = replicate_moments(ranges, model.variance_floor)
-        _, w, _ = model._matrices(angles)
-        v_all = torch.exp(smooth_log_noise(z, w, model.noise_mean))
-    a = angles.double()[:, None]
-    obs = scan.clean_ranges.double()
-    lls = []
-
-    def run():
-        lls.clear()
-        for i in range(n_particles):
-            r = ranges[i]
-            v = v_all[i]
-            x = a.repeat(s, 1)
-            kernel = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5)).double()
-            kernel.base_kernel.lengthscale = model.range_lengthscale
-            kernel.outputscale = model.range_outputscale
-            mean = gpytorch.means.ConstantMean().double()
-            mean.constant = r.mean()
-            lik = gpytorch.likelihoods.FixedNoiseGaussianLikelihood(noise=v.repeat(s)).double()
-            gp = _FullGP(x, r.reshape(-1), lik, kernel, mean).double().eval()
-            lik.eval()
-            with torch.no_grad(), gpytorch.settings.fast_computations(False, False, False), \
-                    gpytorch.settings.max_cholesky_size(10 ** 6), warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                pred = lik(gp(a), noise=v)
-                lls.append(pred.log_prob(obs))
-
-    t = timeit(run, repeat=1)
-    c = CPU_TIMES[0]
-    batched = model.log_likelihood_from_casts(scan, ranges)
-    err = float((torch.stack(lls) - batched).abs().max() / batched.abs().max())
-    return dict(B=b, S=s, particles=n_particles, seconds=t, per_particle_s=t / n_particles,
-                per_particle_cpu_s=c / n_particles, max_rel_diff=err)
+def pf_step_time(model, grid, scan: LaserScan, p: int, steps: int = 6) -> float:
+    """Median wall time of ``predict`` + ``update`` (resampling every step) over ``steps`` steps."""
+    pf = ParticleFilter(model, OdometryMotionModel(0.01, 0.01, 0.01, 0.01), p, ess_threshold=1.0,
+                        generator=torch.Generator().manual_seed(0), grid=grid)
+    pf.initialize_gaussian(TRUE_POSE[0], torch.diag(torch.tensor([0.1, 0.1, 0.05]) ** 2))
+    odom = torch.tensor([[0.0, 0.0, 0.0], [1e-3, 0.0, 0.0]])
+    pf.predict(odom[0], odom[1])
+    pf.update(scan)  # warm-up (compiles the kernels, fills the caches)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        pf.predict(odom[0], odom[1])
+        pf.update(scan)
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=str(Path(__file__).resolve().parent / "results" / "gbp.json"))
-    ap.add_argument("--caster", default="lut" if "lut" in CASTERS else "marching")
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache-dir", default="outputs/cache")
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    gen = torch.Generator().manual_seed(args.seed)
-    load0 = os.getloadavg()
+    set_threads(args.threads)
     grid = office()
-    caster = make_caster(args.caster, grid, MAX_RANGE)
-    if args.quick:
-        bs, ss, ps = (31, 61), (16,), (100, 1000)
-    else:
-        bs, ss, ps = (31, 61, 181, 361), (8, 16, 32), (100, 1000, 10000)
-    rows, skipped = [], []
+    lut = make_caster("lut", grid, MAX_RANGE, cache_dir=args.cache_dir)
+    t0 = time.perf_counter()
+    table = MomentTable(grid, MAX_RANGE, sigma_x=(0.05, 0.05, 0.02), cache_dir=args.cache_dir)
+    table_s = time.perf_counter() - t0
+    print(f"moment table: {table.num_rows} rows x {table.theta_bins} bins, {table.nbytes / 1e6:.0f} MB, "
+          f"{'from cache' if table.from_cache else f'built in {table_s:.1f} s'}", flush=True)
+
+    fast = GBPModel(lut, samples=16, moments=table)                  # moment table + state space
+    casts = GBPModel(lut, samples=16)                                # 16 LUT casts + state space
+    old = GBPModel(lut, samples=16, solver="precision", distance="chordal")  # the pre-issue default
+    solvers = {"state_space (numba)": fast,
+               "state_space (torch reference)": GBPModel(lut, samples=16, moments=table),
+               "dense precision (pre-issue default)": GBPModel(lut, samples=16, solver="precision"),
+               "dense covariance": GBPModel(lut, samples=16, solver="covariance")}
+    os.environ.setdefault("GBPTORCH_NUMBA", "1")
+
+    # ------------------------------------------------------------ A. moments: table vs casts
+    moment_rows = []
+    sizes = [(1000, 61), (10000, 181), (1000, 1440)] if not args.quick else [(1000, 61), (2000, 181)]
+    for p, b in sizes:
+        fov = 2 * math.pi if b == 1440 else math.pi
+        a = angles_for(b, fov)
+        poses = particles(grid, p)
+        sensor = fast.sensor_poses(poses)
+        t_tab = best_time(lambda: table.moments(sensor, a))
+        xs = casts.sample_poses(poses)
+        t_cast = best_time(lambda: _replicate_mean_var(casts.cast_samples(xs, a, MAX_RANGE)), repeat=3)
+        moment_rows.append(dict(P=p, B=b, table_s=t_tab, casts16_s=t_cast, speedup=t_cast / t_tab,
+                                table_M_per_s=p * b / t_tab / 1e6))
+        print(f"moments P={p} B={b}: table {t_tab:.4f} s, 16 casts {t_cast:.4f} s ({t_cast / t_tab:.1f}x)", flush=True)
+
+    # ------------------------------------------------------------ B. GP part vs B (and the slope)
+    gp_rows_all = []
+    bs = (61, 181, 361, 721, 1440) if not args.quick else (61, 181, 361)
+    p = 1000
     for b in bs:
-        for s in ss:
-            for p in ps:
-                rays = p * s * b
-                if rays > MAX_RAYS:
-                    skipped.append(dict(B=b, S=s, P=p, rays=rays, reason=f"rays {rays:.1e} > {MAX_RAYS:.0e}"))
-                    continue
-                row = bench_config(caster, b, s, p, gen)
-                rows.append(row)
-                print(f"B={b:4d} S={s:3d} P={p:6d}: cast {row['cast_s']:.4f} s  GP {row['gp_s']:.4f} s  "
-                      f"total {row['total_s']:.4f} s  ({row['likelihoods_per_s']:.0f} likelihoods/s; CPU s: cast "
-                      f"{row['cast_cpu_s']:.4f} GP {row['gp_cpu_s']:.4f} total {row['total_cpu_s']:.4f})", flush=True)
-    extra = []
-    for dtype, backend, p in ((torch.float32, "batched", 1000), (torch.float64, "gpytorch", 1000)):
-        row = bench_config(caster, 61, 16, p, gen, dtype=dtype, backend=backend)
-        extra.append(row)
-        print(f"B=61 S=16 P={p} {row['dtype']} {backend}: GP {row['gp_s']:.4f} s total {row['total_s']:.4f} s", flush=True)
-    paper = paper_per_particle(caster, 61, 16, 3 if args.quick else 5, gen)
-    print(f"paper formulation (GPyTorch ExactGP per particle on S x B = {61 * 16} points): "
-          f"{paper['per_particle_s']:.4f} s per particle (on {paper['particles']} particles), "
-          f"max rel. diff to batched {paper['max_rel_diff']:.1e}", flush=True)
+        a = angles_for(b, 2 * math.pi)
+        scan = make_scan(lut, a)
+        poses = particles(grid, p)
+        mean, var = table.moments(fast.sensor_poses(poses), a)
+        mean, var = mean.double(), var.double()
+        torch_ref = solvers["state_space (torch reference)"]
+        os.environ["GBPTORCH_NUMBA"] = "1"
+        rows = []
+        for name, model in solvers.items():
+            if name == "state_space (torch reference)":
+                os.environ["GBPTORCH_NUMBA"] = "0"
+            r = gp_rows({name: model}, scan, mean, var, 16, p)[0]
+            os.environ["GBPTORCH_NUMBA"] = "1"
+            rows.append(r)
+        ll_fast = fast._score(scan, mean[:64], var[:64], 16, None, None)
+        for r, (name, model) in zip(rows, solvers.items()):
+            if name == "state_space (torch reference)":
+                os.environ["GBPTORCH_NUMBA"] = "0"
+            ll = model._score(scan, mean[:64], var[:64], 16, None, None)
+            os.environ["GBPTORCH_NUMBA"] = "1"
+            r["rel_diff_to_numba"] = float(((ll - ll_fast) / ll_fast.abs()).abs().max())
+            r["B"] = b
+            r.pop("rel_diff_to_first", None)
+        gp_rows_all += rows
+        print("GP B=%d: " % b + ", ".join(f"{r['solver']} {r['seconds']:.4f} s" for r in rows), flush=True)
+    del torch_ref
 
-    def find(b, s, p, rs=rows):
-        for r in rs:
-            if (r["B"], r["S"], r["P"]) == (b, s, p):
-                return r
-        return None
+    # ------------------------------------------------------------ C. the full PF step
+    step_rows = []
+    cases = [(10000, 181, math.pi), (1000, 1440, 2 * math.pi)] if not args.quick else [(2000, 181, math.pi)]
+    for p, b, fov in cases:
+        a = angles_for(b, fov)
+        scan = make_scan(lut, a)
+        t_new = pf_step_time(fast, grid, scan, p)
+        t_casts = pf_step_time(casts, grid, scan, p)
+        # the pre-issue configuration on a sub-batch (linear in P), scaled
+        p_old = max(50, min(p, int(p * DENSE_BUDGET_S / max(1e-9, 50 * pf_step_time(old, grid, scan, 50, 2) / 50 * p))))
+        t_old = pf_step_time(old, grid, scan, p_old, 3) * p / p_old
+        step_rows.append(dict(P=p, B=b, fov_deg=round(math.degrees(fov)), table_state_space_s=t_new,
+                              hz=1.0 / t_new, casts16_state_space_s=t_casts, pre_issue_s=t_old,
+                              pre_issue_timed_P=p_old, speedup_vs_pre_issue=t_old / t_new))
+        print(f"PF step P={p} B={b}: table+state space {t_new:.4f} s ({1 / t_new:.1f} Hz); 16 casts+state space "
+              f"{t_casts:.4f} s; pre-issue (casts+dense precision) {t_old:.3f} s "
+              f"(timed on {p_old} particles, scaled)", flush=True)
 
-    slopes = {}
-    sp = [r for r in rows if r["B"] == 61 and r["S"] == 16]
-    if len(sp) >= 2:
-        slopes["gp_time_vs_P(B=61,S=16)"] = slope([r["P"] for r in sp], [r["gp_s"] for r in sp])
-        slopes["cast_time_vs_P(B=61,S=16)"] = slope([r["P"] for r in sp], [r["cast_s"] for r in sp])
-    sb = [r for r in rows if r["S"] == 16 and r["P"] == 100]
-    if len(sb) >= 2:
-        slopes["gp_time_vs_B(P=100,S=16)"] = slope([r["B"] for r in sb], [r["gp_s"] for r in sb])
-        slopes["cast_time_vs_B(P=100,S=16)"] = slope([r["B"] for r in sb], [r["cast_s"] for r in sb])
-    ss_ = [r for r in rows if r["B"] == 61 and r["P"] == 1000]
-    if len(ss_) >= 2:
-        slopes["total_time_vs_S(B=61,P=1000)"] = slope([r["S"] for r in ss_], [r["total_s"] for r in ss_])
-    target = find(61, 16, 1000)
-    summary = {}
-    if target is not None:
-        per_particle_batched = target["total_s"] / 1000
-        summary = dict(
-            target_config="P=1000, B=61, S=16",
-            total_s=target["total_s"], total_cpu_s=target["total_cpu_s"], target_total_s=0.25,
-            meets_time_target=target["total_s"] <= 0.25,
-            speedup_vs_paper_gp_only=paper["per_particle_s"] / (target["gp_s"] / 1000),
-            speedup_vs_paper_whole_update=paper["per_particle_s"] / per_particle_batched,
-            speedup_vs_gpytorch_batched_gp=extra[1]["gp_s"] / target["gp_s"],
-            float32_gp_speedup=target["gp_s"] / extra[0]["gp_s"],
-        )
-    # ---------------------------------------------------------------- table
+    # slopes in B at P = 1000 (360 degree scans)
+    full_b = []
+    for b in bs:
+        a = angles_for(b, 2 * math.pi)
+        full_b.append(pf_step_time(fast, grid, make_scan(lut, a), 1000))
+    gp_ss = [r["seconds"] for r in gp_rows_all if r["solver"] == "state_space (numba)"]
+    slopes = {"PF step time vs B (P=1000, table + state space)": slope(bs, full_b),
+              "GP time vs B (P=1000, state space, numba)": slope(bs, gp_ss),
+              "GP time vs B (P=1000, dense precision)": slope(bs, [r["seconds"] for r in gp_rows_all
+                                                                    if r["solver"].startswith("dense precision")])}
+    # ------------------------------------------------------------ tables
     print()
-    print(f"GBP likelihood benchmark, caster={args.caster!r}, map=office(), {torch.get_num_threads()} threads, "
-          f"torch {torch.__version__}")
+    print(f"GBP benchmark, office(), max range {MAX_RANGE} m, {torch.get_num_threads()} torch threads "
+          f"(Numba the same), torch {torch.__version__}")
+    print("\n### Moments per (particle, beam): moment table vs 16 LUT casts\n")
+    print(markdown_table(moment_rows))
+    print("\n### log p(z | local GBP) from the moments, P = 1000, 360-degree scans (dense rows timed on "
+          "timed_P particles and scaled)\n")
+    print(markdown_table(gp_rows_all, ["B", "solver", "seconds", "per_particle_us", "timed_P", "rel_diff_to_numba"]))
+    print("\n### Full particle-filter step (predict + update + resample)\n")
+    print(markdown_table(step_rows))
     print()
-    print("| B | S | P | cast (s) | GP (s) | total (s) | likelihoods/s | rays/s | CPU s: cast / GP / total |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows + extra:
-        label = str(r["P"]) if r in rows else f"{r['P']} ({r['dtype']}, {r['backend']})"
-        print(f"| {r['B']} | {r['S']} | {label} | {r['cast_s']:.4f} | {r['gp_s']:.4f} | {r['total_s']:.4f} | "
-              f"{r['likelihoods_per_s']:.0f} | {r['rays_per_s']:.2e} | {r['cast_cpu_s']:.4f} / {r['gp_cpu_s']:.4f} / "
-              f"{r['total_cpu_s']:.4f} |")
-    print()
-    print(f"paper formulation, one GPyTorch ExactGP per particle on all S x B points (B=61, S=16; measured on "
-          f"{paper['particles']} particles, casting excluded): {paper['per_particle_s'] * 1e3:.1f} ms per particle")
     for k, v in slopes.items():
-        print(f"log-log slope {k}: {v:.2f}")
-    for k, v in summary.items():
-        print(f"{k}: {v:.3g}" if isinstance(v, float) else f"{k}: {v}")
-    for sk in skipped:
-        print(f"skipped B={sk['B']} S={sk['S']} P={sk['P']}: {sk['reason']}")
-    out = dict(benchmark="gbp", machine=machine_info(), load_average_start=load0, load_average_end=os.getloadavg(), caster=args.caster, map="office()", quick=args.quick,
-               rows=rows, extra=extra, paper_per_particle=paper, slopes=slopes, summary=summary, skipped=skipped)
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
+        print(f"log-log slope, {k}: {v:.2f}")
+    print("PF step time vs B (P=1000): " + ", ".join(f"B={b}: {t:.4f} s" for b, t in zip(bs, full_b)))
+    out = dict(benchmark="gbp", machine=machine_info(), map="office()", max_range=MAX_RANGE, quick=args.quick,
+               moment_table=dict(rows=table.num_rows, bins=table.theta_bins, megabytes=table.nbytes / 1e6,
+                                 build_s=table.build_seconds, from_cache=table.from_cache),
+               moments=moment_rows, gp=gp_rows_all, pf_step=step_rows, slopes=slopes,
+               pf_step_vs_B=dict(zip([str(b) for b in bs], full_b)),
+               targets={"pf_step_10000x181_hz>=10": step_rows[0]["hz"] >= 10 if not args.quick else None,
+                        "pf_step_1000x1440_s<=0.5": (step_rows[1]["table_state_space_s"] <= 0.5
+                                                     if not args.quick else None),
+                        "slope_B<=1.1": slopes["PF step time vs B (P=1000, table + state space)"] <= 1.1})
+    path = write_json(out, args.json)
     print(f"\nwrote {path}")
     return 0
 

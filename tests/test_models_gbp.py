@@ -525,3 +525,94 @@ def test_kld_fast_scores_with_outliers_equal_the_model():
     for t in range(3):
         torch.testing.assert_close(got[t], robust.log_likelihood_from_casts(scans[t], casts).double(),
                                    rtol=1e-10, atol=1e-8)
+
+
+# ---------------------------------------------------------------------------- moment tables, max range, wrap
+def _table_model(**kw):
+    from gbptorch.raycast import MomentTable
+
+    grid = small_test_grid()
+    caster = BruteForceCaster(grid, 5.0)
+    table = MomentTable(grid, 5.0, sigma_x=kw.pop("sigma_x", (0.05, 0.05, 0.02)), theta_bins=180)
+    return GBPModel(caster, samples=8, moments=table, sigma_x=table.sigma_x, **kw), table
+
+
+class TestGBPModelMomentTable(BaseMeasurementModelTestCase):
+    """The shared checks with the moment-table source (one lookup per beam instead of casts)."""
+
+    _table = None
+
+    def create_model(self, grid, dtype, device):
+        from gbptorch.raycast import MomentTable
+
+        if TestGBPModelMomentTable._table is None or TestGBPModelMomentTable._table.grid is not grid:
+            TestGBPModelMomentTable._table = MomentTable(grid, self.max_range, theta_bins=180)
+        return GBPModel(BruteForceCaster(grid, self.max_range), samples=8, moments=TestGBPModelMomentTable._table).to(device)
+
+    @pytest.mark.parametrize("dtype", (torch.float32, torch.float64))
+    def test_region_log_likelihood(self, dtype):
+        # regions are built from casts (the table holds the point model's sigma_x blur only)
+        grid, model, scan, poses = self._setup(dtype)
+        with torch.no_grad():
+            r = model.region_log_likelihood(scan, poses, extent=torch.tensor([0.1, 0.1, 0.05]), samples=8)
+            assert r.shape == (poses.shape[0],) and r.dtype == dtype and bool(torch.isfinite(r).all())
+
+
+def test_moment_table_model_matches_many_samples():
+    """The table path == the casting path in the limit of many samples (S = 512 antithetic
+    casts with the exact caster, same sigma_x, same virtual S in v / S)."""
+    model_t, table = _table_model()
+    model, scan, poses = _scan_and_poses(num_beams=61)
+    mean_t, var_t = model_t.range_moments(scan, poses)
+    many = GBPModel(model.caster, samples=512, sigma_x=table.sigma_x)
+    mean_s, var_s = many.range_moments(scan, poses)
+    err = (mean_t - mean_s).abs()
+    assert float(err.median()) < 0.01 and float((var_t.sqrt() - var_s.sqrt()).abs().median()) < 0.01
+    # the likelihoods: same S in the noise of the mean; close in log-likelihood per beam
+    many8 = GBPModel(model.caster, samples=8, sigma_x=table.sigma_x)
+    ll_t = model_t.log_likelihood(scan, poses)
+    ll_s = many8._score(scan, mean_s, var_s, 8, None, None)
+    # at the true pose within 0.1 nats per beam; the ranking of the poses around it the same
+    assert float((ll_t[0] - ll_s[0]).abs()) / scan.num_beams < 0.1, (ll_t, ll_s)
+    assert torch.equal(torch.argsort(ll_t), torch.argsort(ll_s)), (ll_t, ll_s)
+    with pytest.raises(ValueError, match="sigma_x"):
+        GBPModel(model.caster, moments=table, sigma_x=(0.1, 0.1, 0.02))
+
+
+def test_max_range_readings_drop_equals_removing_them():
+    model, scan, poses = _scan_and_poses()
+    r = scan.ranges.clone()
+    r[[3, 9, 20]] = math.inf
+    with_max = LaserScan(r, scan.angles, scan.range_min, scan.range_max)
+    drop = GBPModel(model.caster, samples=8, max_range_readings="drop")
+    r_nan = r.clone()
+    r_nan[[3, 9, 20]] = math.nan
+    torch.testing.assert_close(drop.log_likelihood(with_max, poses),
+                               drop.log_likelihood(LaserScan(r_nan, scan.angles, scan.range_min, scan.range_max),
+                                                   poses), rtol=1e-12, atol=1e-10)
+    assert not torch.allclose(model.log_likelihood(with_max, poses), drop.log_likelihood(with_max, poses))
+
+
+def test_predict_state_space_smoother_equals_dense():
+    model, scan, poses = _scan_and_poses(num_beams=41)
+    a = beam_angles(41, math.pi, dtype=torch.float64)  # 180 degrees: exact for the state space
+    test = torch.cat([0.5 * (a[1:] + a[:-1]), a[:3]])
+    mean_ss, var_ss = model.predict(poses, a, test)
+    dense = GBPModel(model.caster, samples=8, solver="covariance")
+    mean_d, var_d = dense.predict(poses, a, test)
+    torch.testing.assert_close(mean_ss, mean_d, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(var_ss, var_d, rtol=1e-7, atol=1e-10)
+
+
+def test_short_outlier_component_is_normalised_and_helps_short_readings():
+    model, scan, poses = _scan_and_poses()
+    short = GBPModel(model.caster, samples=8, outlier_probability=0.1, outlier_short_fraction=0.6,
+                     outlier_short_rate=1.5)
+    z = torch.linspace(0, 60, 300001, dtype=torch.float64)
+    for mu, v in ((2.0, 0.01), (0.3, 0.25), (4.0, 4.0)):
+        _, lp = short.outlier_log_densities(z[None], torch.full((1, z.numel()), mu, dtype=torch.float64),
+                                            torch.full((1, z.numel()), v, dtype=torch.float64), 5.0)
+        assert float(torch.trapezoid(lp.exp()[0], z)) == pytest.approx(1.0, abs=1e-6)
+    uniform = GBPModel(model.caster, samples=8, outlier_probability=0.1)
+    bad = _corrupt(scan, [7, 8, 9], 0.2)  # an unmapped obstacle in front of the wall
+    assert float(short.log_likelihood(bad, poses[:1])) > float(uniform.log_likelihood(bad, poses[:1])) + 3.0

@@ -39,7 +39,7 @@ from torch import Tensor
 
 from gbptorch.filters.resampling import effective_sample_size, normalize_log_weights, resample
 from gbptorch.geometry import circular_mean, wrap_angle
-from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.motion import OdometryMotionModel
 
 __all__ = ["ParticleFilter", "UpdateInfo", "kld_bound"]
@@ -70,6 +70,7 @@ class UpdateInfo:
     injected: int = 0
     inject_probability: float = 0.0
     num_particles: int = 0
+    off_free: int = 0  # particles given weight 0 by the map prior (``map_prior``)
 
 
 @dataclass
@@ -96,6 +97,13 @@ class ParticleFilter:
         grid: the map: global initialisation, injection, re-initialisation.
         device, dtype: of the particles (default: the grid's device, float32).
         clearance: free-space samples keep this distance (m) from obstacles.
+        map_prior: ``None`` (default) or ``"occupied"`` / ``"not_free"``: particles whose cell is
+            occupied (or, with ``"not_free"``, occupied, unknown or off the map) get weight 0 in
+            every update: the map says the robot cannot be there. Needs ``grid``. Cast-based
+            models score a pose inside a wall from casts that start in the wall (range 0) and
+            a few that leave it: a broad, uninformative local model, which can outscore the
+            truth where the truth is poorly explained (measured on the Intel log,
+            docs/real_data.md).
 
     Example:
         One predict / update cycle, tracking from a known start pose:
@@ -127,12 +135,17 @@ class ParticleFilter:
                  ess_threshold: float = 0.5, augmented: Optional[Sequence[float]] = None,
                  kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
                  grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,
-                 clearance: float = 0.0) -> None:
+                 clearance: float = 0.0, map_prior: Optional[str] = None) -> None:
         if num_particles < 1:
             raise ValueError(f"num_particles must be >= 1, got {num_particles}")
         if not 0.0 <= ess_threshold <= 1.0:
             raise ValueError(f"ess_threshold must be in [0, 1], got {ess_threshold}")
         resample(torch.zeros(1), resampling)  # validates the name
+        if map_prior not in (None, "occupied", "not_free"):
+            raise ValueError(f"map_prior must be None, 'occupied' or 'not_free', got {map_prior!r}")
+        if map_prior is not None and grid is None:
+            raise ValueError("map_prior needs the map: pass grid=")
+        self.map_prior = map_prior
         self.model = model
         self.motion = motion
         self.resampling = resampling
@@ -243,6 +256,11 @@ class ParticleFilter:
         bad = ~torch.isfinite(ll)
         info.nonfinite = int(bad.sum())
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
+        if self.map_prior is not None:
+            state = self.grid.state_at(self.particles[:, :2])
+            off = state == CellState.OCCUPIED if self.map_prior == "occupied" else state != CellState.FREE
+            info.off_free = int(off.sum())
+            ll = torch.where(off, torch.full_like(ll, -math.inf), ll)
         lw = self.log_weights + ll
         total = torch.logsumexp(lw.to(torch.float64), dim=0)
         if not bool(torch.isfinite(total)):

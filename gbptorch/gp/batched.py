@@ -527,7 +527,8 @@ def sequential_outlier_log_prob(
         cov: ``(..., B, B)`` predictive covariance ``Sigma* = Sigma_f + diag(v)``.
         v: ``(..., B)`` per-reading noise (``Sigma_f = cov - diag(v)`` is the latent part).
         mask: optional ``(..., B)`` bool of valid readings.
-        outlier_probability: ``eps``; ``log_outlier_density``: ``log u``.
+        outlier_probability: ``eps``; ``log_outlier_density``: ``log u``, a float, a ``(...)``
+            tensor or a ``(..., B)`` tensor of per-reading outlier densities.
         order: ``(B,)`` the beams in angle order (default ``0 .. B-1``).
         return_responsibilities: also return the ``(..., B)`` outlier responsibilities.
     """
@@ -539,6 +540,7 @@ def sequential_outlier_log_prob(
     sig = (cov - torch.diag_embed(v)).expand(*batch, b, b).clone()
     valid = torch.ones_like(x, dtype=torch.bool) if mask is None else mask.expand(*batch, b)
     log_u = torch.as_tensor(log_outlier_density, dtype=x.dtype, device=x.device)
+    log_u = log_u.reshape(*log_u.shape, 1).expand(*batch, b) if log_u.dim() < len(batch) + 1 else log_u.expand(*batch, b)
     log_in = math.log1p(-eps)
     total = torch.zeros(batch, dtype=x.dtype, device=x.device)
     resp = torch.zeros(*batch, b, dtype=x.dtype, device=x.device)
@@ -551,7 +553,7 @@ def sequential_outlier_log_prob(
         e = torch.where(o, x[..., i] - mu_f[..., i], torch.zeros_like(s))
         l_in = log_in - 0.5 * (e * e / s + torch.log(s) + _LOG_2PI)
         if eps > 0:
-            term = torch.logaddexp(l_in, math.log(eps) + log_u)
+            term = torch.logaddexp(l_in, math.log(eps) + log_u[..., i])
         else:
             term = l_in
         rho = torch.where(o, torch.exp(l_in - term), torch.zeros_like(s))

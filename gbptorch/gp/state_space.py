@@ -375,7 +375,8 @@ def gbp_robust_log_likelihood(chain: MaternChain, rbar: Tensor, v: Tensor, z: Te
     matched (module docstring). ``eps = 0`` gives :func:`gbp_log_likelihood` exactly.
 
     Args: as :func:`gbp_log_likelihood`, plus ``outlier_probability`` (``eps`` in [0, 1)),
-    ``log_outlier_density`` (``log u``, a float or an ``(N,)`` tensor) and
+    ``log_outlier_density`` (``log u``: a float, an ``(N,)`` tensor, or an ``(N, B)`` tensor of
+    per-reading outlier densities in the input angle order) and
     ``return_responsibilities``: also return the ``(N, B)`` *outlier* responsibilities
     ``1 - rho_i`` (0 at invalid beams; the E step of the outlier rate's EM).
     """
@@ -385,7 +386,8 @@ def gbp_robust_log_likelihood(chain: MaternChain, rbar: Tensor, v: Tensor, z: Te
     dt = chain.initial.dtype
     rbar, v, mean, z = rbar.to(dt), v.to(dt), mean.to(dt), z.to(dt)
     n = rbar.shape[0]
-    log_u = torch.as_tensor(log_outlier_density, dtype=dt, device=rbar.device).expand(n).contiguous()
+    log_u = torch.as_tensor(log_outlier_density, dtype=dt, device=rbar.device)
+    log_u = (log_u.reshape(-1, 1) if log_u.dim() <= 1 else chain.sort(log_u)).expand(n, rbar.shape[-1]).contiguous()
     if _numba_backend(backend, rbar, v, z, mean, log_u, *chain.tensors()):
         from gbptorch.gp.state_space_kernels import robust_log_likelihood
 
@@ -435,7 +437,7 @@ def _robust_torch(chain: MaternChain, rbar: Tensor, v: Tensor, z: Tensor, valid:
         pf.append(p)
     # pass 2: backward over the readings on the chain f | rbar
     log_in = math.log1p(-eps)
-    log_out = (math.log(eps) + log_u) if eps > 0 else None
+    log_out = (math.log(eps) + log_u) if eps > 0 else None  # (N, B)
     mu, sig = xf[-1], pf[-1]
     ll = torch.zeros(n, dtype=dt, device=rbar.device)
     resp = torch.zeros(n, b, dtype=dt, device=rbar.device)
@@ -448,7 +450,7 @@ def _robust_torch(chain: MaternChain, rbar: Tensor, v: Tensor, z: Tensor, valid:
         if log_out is None:
             term, rho = l_in, torch.ones_like(l_in)
         else:
-            term = torch.logaddexp(log_in + l_in, log_out)
+            term = torch.logaddexp(log_in + l_in, log_out[:, i])
             rho = torch.exp(log_in + l_in - term)
         ll = ll + torch.where(o, term, torch.zeros_like(term))
         resp[:, i] = torch.where(o, 1.0 - rho, torch.zeros_like(rho))

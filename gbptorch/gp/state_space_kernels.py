@@ -231,7 +231,7 @@ def _filter_store(y, r, o, A, Q, P0, xf, pf):  # pragma: no cover - compiled
 @njit(**_JIT)
 def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pragma: no cover - compiled
     """Backward pass of the robust score for one block: readings ``zc (B, m)`` (minus the prior
-    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), ``log_out (m,)``; adds each
+    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), ``log_out (B, m)``; adds each
     particle's score to ``total (m,)`` and writes outlier responsibilities ``resp (B, m)``."""
     b, m = zc.shape
     M0 = xf[b - 1, 0].copy(); M1 = xf[b - 1, 1].copy(); M2 = xf[b - 1, 2].copy()  # noqa: E702
@@ -244,13 +244,14 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pra
         zi = zc[i]
         vi = v[i]
         oi = ok[i]
+        lo_i = log_out[i]
         for j in range(m):
             sk[j] = S00[j] + vi[j]
             e[j] = oi[j] * (zi[j] - M0[j])
         for j in range(m):  # transcendental functions: scalar calls, kept out of the SIMD loops
             if oi[j] != 0.0:
                 l_in = log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
-                lo_ = log_out[j]
+                lo_ = lo_i[j]
                 hi_ = max(l_in, lo_)
                 term = hi_ + math.log(math.exp(l_in - hi_) + math.exp(lo_ - hi_))
                 total[j] += term
@@ -354,14 +355,14 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         zc = np.empty((b, m))
         vv = np.empty((b, m))
         ok = np.empty((b, m))
-        log_out = np.empty(m)
+        log_out = np.empty((b, m))
         for j in range(m):
             jj = lo + j
             mu = mean[jj]
             zr = 0 if shared else jj
             vr = 0 if vshared else jj
-            log_out[j] = math.log(eps) + log_u[jj] if eps > 0.0 else -math.inf
             for i in range(b):
+                log_out[i, j] = math.log(eps) + log_u[jj, i] if eps > 0.0 else -math.inf
                 r[i, j] = v[jj, i] / s
                 vv[i, j] = v[jj, i]
                 if valid[vr, i]:

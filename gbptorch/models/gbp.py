@@ -192,6 +192,11 @@ class GBPModel(MeasurementModel):
         sigma_x: ``(sigma_x, sigma_y, sigma_theta)`` of the pose samples (m, m, rad); zeros give
             ``S`` identical scans (the fully peaked model).
         samples: ``S``, the scans the local model is built from.
+        range_offset: ``b`` (m), added to the predicted ranges: a reading is ``f + b`` plus
+            noise. Ray casting stops at the *boundary* of the first occupied cell, while the
+            surface a mapped cell stands for lies inside it, so on a map built from scans the
+            readings are longer than the casts by about half a cell (Intel log: median +2 cm
+            at 5 cm cells). :func:`~gbptorch.models.gbp_fit.fit_gbp` learns it from real scans.
         nu: smoothness of the range kernel, 1.5 or 2.5 (the paper; default).
         distance: ``"unwrapped"`` (default: the arc length along the scan; equal to the paper's
             ``"arc"`` for fields of view up to 180 degrees, positive definite for any, and
@@ -210,6 +215,13 @@ class GBPModel(MeasurementModel):
         outlier_probability: ``eps`` in ``[0, 1)`` (module docstring); 0 is the paper's model.
         outlier_density: ``u`` (1/m); ``None``: ``1 / scan.range_max``.
         outlier_method: ``"sequential"`` (default) or ``"hard"`` (module docstring).
+        outlier_short_fraction: ``w``, the share of outliers that are *short* readings (an
+            unmapped obstacle in front of the expected surface, the beam model's ``p_short``):
+            the outlier density is ``(1 - w) u + w p_short(z)``, ``p_short(z) proportional to
+            lambda exp(-lambda z) Phi((mu - z) / s)`` on ``z >= 0`` — exponential below the
+            expected range ``mu`` with a soft cut-off of the beam's own noise std ``s`` (smooth
+            in the pose; normalised in closed form). 0 (default): uniform outliers only.
+        outlier_short_rate: ``lambda`` (1/m) of the short readings.
         outlier_test: the per-beam predictive of the ``"hard"`` method: ``"marginal"`` or ``"loo"``.
         max_range_readings: ``"score"`` (as ``range_max``, default) or ``"drop"``.
         moments: where ``E[r]``, ``Var[r]`` come from: ``"samples"`` (``S`` casts per particle,
@@ -234,6 +246,7 @@ class GBPModel(MeasurementModel):
         variance_floor: float = 1e-4,
         sigma_x: Sequence[float] = DEFAULT_SIGMA_X,
         samples: int = 16,
+        range_offset: float = 0.0,
         nu: float = 2.5,
         distance: str = "unwrapped",
         dtype: Union[torch.dtype, str] = torch.float64,
@@ -248,6 +261,8 @@ class GBPModel(MeasurementModel):
         outlier_probability: float = 0.0,
         outlier_density: Optional[float] = None,
         outlier_method: str = "sequential",
+        outlier_short_fraction: float = 0.0,
+        outlier_short_rate: float = 1.0,
         outlier_test: str = "marginal",
         max_range_readings: str = "score",
         moments: Any = "samples",
@@ -326,12 +341,16 @@ class GBPModel(MeasurementModel):
             m.to(torch.float64)
         self.register_buffer("variance_floor", torch.tensor(1e-4, dtype=torch.float64))
         self.register_buffer("sigma_x", torch.tensor(DEFAULT_SIGMA_X, dtype=torch.float64))
+        self.range_offset = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
         self.outlier_probability = 0.0
+        self.outlier_short_fraction = 0.0
+        self.outlier_short_rate = 1.0
         self.set_hyperparameters(range_lengthscale=range_lengthscale, range_outputscale=range_outputscale,
                                  noise_mean=noise_mean, noise_lengthscale=noise_lengthscale,
                                  noise_outputscale=noise_outputscale, noise_noise=noise_noise,
-                                 variance_floor=variance_floor, sigma_x=sigma_x,
-                                 outlier_probability=outlier_probability)
+                                 variance_floor=variance_floor, sigma_x=sigma_x, range_offset=range_offset,
+                                 outlier_probability=outlier_probability,
+                                 outlier_short_fraction=outlier_short_fraction, outlier_short_rate=outlier_short_rate)
 
         # ---- moments source
         self._table = None
@@ -380,11 +399,15 @@ class GBPModel(MeasurementModel):
 
     def hyperparameters(self) -> dict[str, Any]:
         """The hyper-parameters as Python numbers (``sigma_x`` as a list): the six GP values,
-        ``variance_floor``, ``sigma_x`` and ``outlier_probability``."""
+        ``variance_floor``, ``range_offset``, ``sigma_x`` and the outlier process
+        (``outlier_probability``, ``outlier_short_fraction``, ``outlier_short_rate``)."""
         out = {k: float(getattr(self, k).detach()) for k in HYPERPARAMETERS}
         out["variance_floor"] = float(self.variance_floor)
+        out["range_offset"] = float(self.range_offset.detach())
         out["sigma_x"] = [float(v) for v in self.sigma_x]
         out["outlier_probability"] = float(self.outlier_probability)
+        out["outlier_short_fraction"] = float(self.outlier_short_fraction)
+        out["outlier_short_rate"] = float(self.outlier_short_rate)
         return out
 
     def set_hyperparameters(self, **values: Any) -> None:
@@ -411,19 +434,29 @@ class GBPModel(MeasurementModel):
                 if not (math.isfinite(x) and x > 0):
                     raise ValueError(f"GBPModel: variance_floor must be positive and finite, got {val}")
                 checked[k] = x
+            elif k == "range_offset":
+                x = float(val)
+                if not (math.isfinite(x) and abs(x) < 1.0):
+                    raise ValueError(f"GBPModel: range_offset must be finite and below 1 m in size, got {val}")
+                checked[k] = x
             elif k == "sigma_x":
                 sx = torch.as_tensor(val, dtype=torch.float64)
                 if sx.shape != (3,) or bool((sx < 0).any()) or not bool(torch.isfinite(sx).all()):
                     raise ValueError(f"GBPModel: sigma_x must be three non-negative finite numbers, got {val}")
                 checked[k] = sx
-            elif k == "outlier_probability":
+            elif k in ("outlier_probability", "outlier_short_fraction"):
                 x = float(val)
                 if not (math.isfinite(x) and 0.0 <= x < 1.0):
-                    raise ValueError(f"GBPModel: outlier_probability must be in [0, 1), got {val}")
+                    raise ValueError(f"GBPModel: {k} must be in [0, 1), got {val}")
+                checked[k] = x
+            elif k == "outlier_short_rate":
+                x = float(val)
+                if not (math.isfinite(x) and 0.0 < x <= 1e3):
+                    raise ValueError(f"GBPModel: outlier_short_rate must be in (0, 1000] 1/m, got {val}")
                 checked[k] = x
             else:
                 raise KeyError(f"unknown GBP hyper-parameter {k!r}; known: "
-                               f"{HYPERPARAMETERS + ('variance_floor', 'sigma_x', 'outlier_probability')}")
+                               f"{HYPERPARAMETERS + ('variance_floor', 'range_offset', 'sigma_x', 'outlier_probability', 'outlier_short_fraction', 'outlier_short_rate')}")
         t = lambda x: torch.tensor(x, dtype=torch.float64, device=self.variance_floor.device)  # noqa: E731
         with torch.no_grad():
             for k, x in checked.items():
@@ -441,10 +474,12 @@ class GBPModel(MeasurementModel):
                     self.noise_likelihood.noise = t(x)
                 elif k == "variance_floor":
                     self.variance_floor.fill_(x)
+                elif k == "range_offset":
+                    self.range_offset.fill_(x)
                 elif k == "sigma_x":
                     self.sigma_x.copy_(x.to(self.sigma_x.device))
-                elif k == "outlier_probability":
-                    self.outlier_probability = x
+                elif k in ("outlier_probability", "outlier_short_fraction", "outlier_short_rate"):
+                    setattr(self, k, x)
         if "sigma_x" in checked and getattr(self, "_table", None) is not None and getattr(self, "_table_kwargs", None):
             self._table = None  # a table built by the model for the old sigma_x
         if hasattr(self, "_cache"):
@@ -476,6 +511,34 @@ class GBPModel(MeasurementModel):
         """``log u``: ``log outlier_density``, or ``-log range_max`` (uniform) when it is ``None``."""
         return math.log(self.outlier_density) if self.outlier_density is not None else -math.log(float(range_max))
 
+    def outlier_log_densities(self, obs: Tensor, rbar: Tensor, v: Tensor, range_max: float) -> tuple:
+        """``(log u_rand, log p_short (P, B) or None)``: the two outlier components' log-densities
+        of the readings ``obs (B,) / (P, B)`` given the expected ranges ``rbar (P, B)`` and noise
+        ``v (P, B)`` (``None`` when ``outlier_short_fraction = 0``).
+
+        ``log p_short(z) = log lambda - lambda z + log Phi((mu - z)/s) - log Z``,
+        ``Z = Phi(mu/s) - exp(-lambda mu + lambda^2 s^2 / 2) Phi((mu - lambda s^2)/s)``
+        (the exponential times a normal CDF, integrated over ``z >= 0``)."""
+        log_rand = self.log_outlier_density(range_max)
+        if self.outlier_short_fraction == 0.0:
+            return log_rand, None
+        lam = float(self.outlier_short_rate)
+        sd = v.sqrt()
+        mu = rbar
+        log_a = torch.special.log_ndtr(mu / sd)
+        log_b = -lam * mu + 0.5 * lam * lam * v + torch.special.log_ndtr((mu - lam * v) / sd)
+        log_z = log_a + torch.log1p(-torch.exp((log_b - log_a).clamp(max=-1e-12)))
+        log_ps = math.log(lam) - lam * obs + torch.special.log_ndtr((mu - obs) / sd) - log_z
+        return log_rand, log_ps
+
+    def _outlier_log_density(self, obs: Tensor, rbar: Tensor, v: Tensor, range_max: float):
+        """``log u`` of the mixture: a float (uniform only) or a ``(P, B)`` tensor."""
+        log_rand, log_ps = self.outlier_log_densities(obs, rbar, v, range_max)
+        if log_ps is None:
+            return log_rand
+        w = self.outlier_short_fraction
+        return torch.logaddexp(math.log1p(-w) + log_rand + torch.zeros_like(log_ps), math.log(w) + log_ps)
+
     def _values(self, device) -> dict[str, Tensor]:
         """The GP hyper-parameters in the model dtype on ``device``: live (differentiable) in
         ``train()`` mode, detached constants in ``eval()`` mode."""
@@ -486,11 +549,13 @@ class GBPModel(MeasurementModel):
                 v = v.detach()
             out[k] = v.to(device=device, dtype=self.dtype)
         out["variance_floor"] = self.variance_floor.to(device=device, dtype=self.dtype)
+        b = self.range_offset if self.training else self.range_offset.detach()
+        out["range_offset"] = b.to(device=device, dtype=self.dtype)
         return out
 
     def _describe(self) -> str:
         hp = self.hyperparameters()
-        return ", ".join(f"{k}={hp[k]:.4g}" for k in HYPERPARAMETERS + ("variance_floor",))
+        return ", ".join(f"{k}={hp[k]:.4g}" for k in HYPERPARAMETERS + ("variance_floor", "range_offset"))
 
     # ------------------------------------------------------------------ config / io
     @property
@@ -796,11 +861,19 @@ class GBPModel(MeasurementModel):
         ``mask (P, B)``: build each pose's GBP on its valid angles only (the model of the scan
         with the other beams removed; masked rows/columns of ``Sigma*`` are 0)."""
         s = ranges.shape[-2]
-        rbar, z = replicate_moments(ranges, self._values(ranges.device)["variance_floor"])
+        hp = self._values(ranges.device)
+        rbar, z = replicate_moments(ranges, hp["variance_floor"])
+        rbar = self._offset(rbar, hp, self.caster.max_range)
         v, m = self._noise_and_mean(z, rbar, angles, mask)
         if mask is None and self.backend == "gpytorch":
             return self._posterior_gpytorch(angles, rbar, v, s, m)
         return reduced_posterior(self._k(angles), rbar, v, s, m, mask=mask, name=self._name())
+
+    def _offset(self, rbar: Tensor, hp: dict, top: float) -> Tensor:
+        """``min(rbar + range_offset, top)`` (the readings' offset from the casts)."""
+        if self.training or float(hp["range_offset"]) != 0.0:
+            return (rbar + hp["range_offset"]).clamp(max=top)
+        return rbar
 
     def _name(self) -> str:
         return f"{type(self).__name__}({self._describe()})"
@@ -885,9 +958,10 @@ class GBPModel(MeasurementModel):
             mask = mask.to(dev)
         hp = self._values(dev)
         z = torch.log(var + hp["variance_floor"])
+        rbar = self._offset(rbar, hp, min(float(scan.range_max), self.caster.max_range))
         v, m = self._noise_and_mean(z, rbar, angles, mask)
         eps = self.outlier_probability
-        log_u = self.log_outlier_density(scan.range_max)
+        log_u = self._outlier_log_density(obs, rbar, v, scan.range_max) if eps > 0 else 0.0
         solver = self.solver_for(angles, per_pose_masks=mask is not None)
         valid = mask if mask is not None else torch.ones(angles.shape[0], dtype=torch.bool, device=dev)
         resp = None
@@ -1109,6 +1183,7 @@ class GBPModel(MeasurementModel):
             s = ranges.shape[-2]
         hp = self._values(a.device)
         z = torch.log(var + hp["variance_floor"])
+        rbar = self._offset(rbar, hp, top)
         v, m = self._noise_and_mean(z, rbar, a, None)
         w_test = noise_smoother(a, hp["noise_lengthscale"], hp["noise_outputscale"], hp["noise_noise"],
                                 test_angles=t, distance=self.distance, kernel=self.noise_kernel_matrix)

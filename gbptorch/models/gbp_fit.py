@@ -15,12 +15,14 @@ With real ``scans`` at known ``poses`` (e.g. a log with corrected poses):
 * the outlier rate ``eps`` is learned by EM (:func:`fit_outlier_probability`): the E step is
   the model's posterior outlier probability of every reading
   (:meth:`~gbptorch.models.gbp.GBPModel.outlier_responsibilities`), the M step their mean;
-* with ``refine=True`` the GP hyper-parameters (not ``sigma_x`` or the floor) are then refined by
-  maximising the model's own robust log-likelihood of the real scans plus the log-priors
-  (:func:`~gbptorch.models.gbp.default_priors` unless ``priors`` are given) — the quantity a
-  filter uses. The modules' interval constraints keep every value physical (lengthscales
+* with ``refine=True`` the range offset ``b`` (readings minus casts; half a cell on maps built
+  from scans) is then fitted by maximising the model's own robust log-likelihood of the real
+  scans — the quantity a filter uses — alternating with the EM of ``eps``; with
+  ``refine_gp=True`` the six GP hyper-parameters too, under priors centred at the simulated fit
+  (or ``priors``). The modules' interval constraints keep every value physical (lengthscales
   below a turn, variances below ``max_range^2``); a refinement that does not improve the
-  objective, or breaks down numerically, is undone and says why in ``history``.
+  objective, or breaks down numerically, is undone and says why in ``history``; one that ends
+  at a physical bound raises :class:`GBPFitError`.
 
 Large scans: the GP fit uses at most ``max_fit_beams`` evenly spaced beams (the
 hyper-parameters are scales in radians and metres, not per beam); the refinement uses all.
@@ -60,7 +62,7 @@ from torch import Tensor
 
 from gbptorch.gp.heteroscedastic import MostLikelyHeteroscedasticGP
 from gbptorch.maps.grid import OccupancyGrid
-from gbptorch.models.gbp import DEFAULT_SIGMA_X, HYPERPARAMETERS, GBPModel, default_priors
+from gbptorch.models.gbp import DEFAULT_SIGMA_X, HYPERPARAMETERS, GBPModel
 from gbptorch.raycast.base import RayCaster
 from gbptorch.scans import LaserScan
 
@@ -131,6 +133,7 @@ def fit_gbp(
     max_iter: int = 60,
     noise_targets: str = "mlhgp",
     refine: bool = True,
+    refine_gp: bool = False,
     learn_outliers: bool = True,
     variance_floor: float = 1e-4,
     distance: str = "unwrapped",
@@ -163,15 +166,21 @@ def fit_gbp(
         max_iter: L-BFGS iterations per GP fit.
         noise_targets: ``"mlhgp"`` (closed-form most-likely-heteroscedastic targets) or
             ``"replicate"`` (the run-time empirical log-variances).
-        refine: refine on the real scans (robust objective + priors).
+        refine: refine the range offset on the real scans (robust objective).
+        refine_gp: also refine the six GP hyper-parameters on the real scans, under priors
+            centred at the values of the fit on simulated casts (log-normal, 0.5 e-folds; or
+            ``priors``). Off by default: the likelihood of real scans at their *true* poses
+            always prefers noise levels below the pose-sampling spread that ``sigma_x`` puts into
+            the model (on the Intel log it drove the noise mean to its lower bound), which a
+            filter whose particles are not at the true pose pays for.
         learn_outliers: learn ``outlier_probability`` from the real scans by EM (needs ``scans``;
             without scans the model keeps ``model_kwargs.get("outlier_probability", 0)``).
         variance_floor, distance, nu, dtype, sensor_offset, model_kwargs: passed to the model.
         range_max: clamp of the casts (default: the scans' or the caster's max range).
         max_fit_beams: at most this many evenly spaced beams in the GP fit.
         max_refine_scans: at most this many (evenly spaced) real scans in EM and refinement.
-        priors: priors by hyper-parameter name for the refinement (default
-            :func:`~gbptorch.models.gbp.default_priors`).
+        priors: priors by hyper-parameter name for ``refine_gp`` (default: centred at the
+            simulated fit; :func:`~gbptorch.models.gbp.default_priors` are generic ones).
         history: if a list, one dict per step (objective, values) is appended.
 
     Returns:
@@ -204,9 +213,8 @@ def fit_gbp(
     if range_max is None:
         range_max = caster.max_range
     top = min(float(range_max), caster.max_range)
-    use_priors = dict(default_priors(top) if priors is None else priors) if (scans is not None and refine) else None
     model = GBPModel(caster, variance_floor=variance_floor, sigma_x=sigma_x, samples=s, distance=distance, nu=nu,
-                     dtype=dtype, sensor_offset=sensor_offset, priors=use_priors, **model_kwargs)
+                     dtype=dtype, sensor_offset=sensor_offset, **model_kwargs)
 
     sub = _fit_beams(angles, int(max_fit_beams))
     fit_angles = angles[sub]
@@ -235,14 +243,17 @@ def fit_gbp(
     _check_at_bounds(model, "GP fit on simulated casts")
 
     if scans is not None:
+        if refine and refine_gp:
+            model = _with_priors(model, priors)
         idx = _fit_beams(torch.arange(scans.ranges.shape[0]), int(max_refine_scans))
         sc, ps = scans[idx], poses[idx]
         for rnd in range(2 if refine else 1):
             if learn_outliers:
                 fit_outlier_probability(model, sc, ps, history=history)
             if refine:
-                _refine_on_scans(model, sc, ps, history, max_iter)
+                _refine_on_scans(model, sc, ps, history, max_iter, gp=refine_gp)
         model.eval()
+        _check_at_bounds(model, "refinement on real scans")
     model.fitted_for = {
         "map": caster.grid.fingerprint(), "map_name": caster.grid.name, "max_range": top,
         "num_beams": int(angles.numel()), "angle_min": float(angles.min()), "angle_max": float(angles.max()),
@@ -286,10 +297,28 @@ def fit_outlier_probability(model: GBPModel, scans: LaserScan, poses: Tensor, it
     return eps
 
 
-def _refine_on_scans(model: GBPModel, scans: LaserScan, poses: Tensor, history, max_iter: int) -> None:
-    """Maximise ``sum_n log p(z_n | x_n) + log prior`` over the GP modules' raw parameters (the
-    casts fixed: the model's own seeded offsets, or its moment table). Undone when it does not
-    improve the objective or breaks down."""
+def _with_priors(model: GBPModel, priors: Optional[Mapping[str, Any]]) -> GBPModel:
+    """A copy of ``model`` with priors on its GP hyper-parameters: ``priors``, or log-normal
+    (normal for the noise mean) priors centred at its current values, 0.5 e-folds wide."""
+    import gpytorch
+
+    hp = model.hyperparameters()
+    if priors is None:
+        priors = {k: (gpytorch.priors.NormalPrior(hp[k], 0.5) if k == "noise_mean"
+                      else gpytorch.priors.LogNormalPrior(math.log(hp[k]), 0.5)) for k in HYPERPARAMETERS}
+    cfg = model.config
+    cfg.pop("moment_table", None)
+    new = GBPModel(model.caster, priors=priors, moment_table=model._table if model._table is not None
+                   else (model._table_kwargs or None), **cfg, **hp)
+    new.load_state_dict(model.state_dict())
+    return new
+
+
+def _refine_on_scans(model: GBPModel, scans: LaserScan, poses: Tensor, history, max_iter: int,
+                     gp: bool = False) -> None:
+    """Maximise ``sum_n log p(z_n | x_n) (+ log prior)`` over the range offset (and, with
+    ``gp``, the GP modules' raw parameters; the casts fixed: the model's own seeded offsets, or
+    its moment table). Undone when it does not improve the objective or breaks down."""
     from gbptorch.gp.heteroscedastic import _lbfgs
 
     with torch.no_grad():
@@ -307,12 +336,15 @@ def _refine_on_scans(model: GBPModel, scans: LaserScan, poses: Tensor, history, 
     n_scored = float(model.scored_beams(scans).sum())
     if n_scored == 0:
         return
-    params = [p for m in model.gp_modules().values() for p in m.parameters()]
+    params = [model.range_offset]
+    if gp:
+        params += [p for m in model.gp_modules().values() for p in m.parameters()]
     start = copy.deepcopy({k: m.state_dict() for k, m in model.gp_modules().items()})
+    start_offset = float(model.range_offset.detach())
 
     def objective() -> Tensor:
         ll = model._score(scans, rbar, var, s, index, mask).sum()
-        return -(ll + model.log_prior()) / n_scored
+        return -(ll + (model.log_prior() if gp else 0.0)) / n_scored
 
     model.train()
     try:
@@ -327,6 +359,8 @@ def _refine_on_scans(model: GBPModel, scans: LaserScan, poses: Tensor, history, 
     if why is not None:
         for k, m in model.gp_modules().items():
             m.load_state_dict(start[k])
+        with torch.no_grad():
+            model.range_offset.fill_(start_offset)
     model._cache.clear()
     if history is not None:
         history.append(dict(step="refine on scans", objective=-after if why is None else -before,
