@@ -1,25 +1,35 @@
 """Ray-casting throughput and accuracy: exact traversal vs marching vs the lookup table.
 
 For each map (the Stata basement and Willow Garage ROS maps when ../shared/datasets is present,
-and the synthetic office), max range 10 m, two query patterns:
+and the synthetic office), max range 10 m, three query patterns:
 
 * ``random``: N rays from uniform free-space positions with uniform headings (``cast_rays``);
-* ``poses x beams``: 1000 poses x 61 beams over 180 degrees (``cast``: the filter's pattern).
+* ``1000x61``: 1000 poses x 61 beams over 180 degrees (``cast``: the filter's pattern);
+* ``10000x181``: 10000 poses x 181 beams over 180 degrees (``cast``).
 
-Reports rays/s (median of repeats, wall clock, ``torch.set_num_threads(2)`` by default), the
-speed-up over the exact caster measured in the same run (the exact caster's random-ray rate
-on the first 100k of the rays), the LUT build time and memory, and the
-error vs the exact caster (median / p90 / p99, metres). Writes ``benchmarks/results/raycast.json``.
+Reports rays/s (median of repeats, or the minimum with ``--stat min``, wall clock, ``torch.set_num_threads(2)`` by default), the
+speed-up over the exact caster measured in the same run (the exact caster's rates other than
+1000x61 are timed on the first ~100k rays), the LUT build time and memory, and the error vs the
+exact caster (median / p90 / p99, metres; poses x beams: over the rays of the first 1000 poses).
+The lookup-table casters have two implementations, timed back to back on the same queries: the
+fused Numba kernel (``path=numba``, the default on the CPU) and the eager-torch reference
+(``path=torch``, ``GBPTORCH_NUMBA=0``); ``numba_vs_torch`` is their speed ratio, and their
+outputs must be identical (``identical``, checked). Writes ``benchmarks/results/raycast.json``.
 
     .venv/bin/python benchmarks/raycast.py            # full run (1 M random rays)
     .venv/bin/python benchmarks/raycast.py --quick    # 100 k rays, office only, fewer repeats
+    .venv/bin/python benchmarks/raycast.py --casters lut lut+offset   # only the lookup tables
+    .venv/bin/python benchmarks/raycast.py --stat min --cache-dir /tmp/luts   # on a loaded machine
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,9 +40,38 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import markdown_table, set_threads, time_it, write_results  # noqa: E402
 from gbptorch.maps.grid import OccupancyGrid  # noqa: E402
+from gbptorch._jit import HAVE_NUMBA  # noqa: E402
 from gbptorch.raycast import ExactCaster, make_caster  # noqa: E402
 
 MAX_RANGE = 10.0
+# poses x beams patterns: name -> (poses, beams over 180 degrees)
+POSE_PATTERNS = {"1000x61": (1000, 61), "10000x181": (10000, 181)}
+ERR_POSES = 1000  # errors of the poses x beams patterns: over the rays of the first 1000 poses
+CASTER_NAMES = ("exact", "marching", "lut", "lut+offset")
+
+
+def timed(fn, repeats: int, device, stat: str = "median") -> float:
+    """Seconds per call of ``fn``: the median (``time_it``) or the minimum of ``repeats`` calls
+    after a warm-up (``stat="min"``: robust to other processes stalling this one's threads on a
+    shared machine)."""
+    if stat == "median":
+        return time_it(fn, repeats=repeats, device=device)
+    fn()
+    return min(time_it(fn, repeats=1, warmup=0, device=device) for _ in range(repeats))
+
+
+@contextlib.contextmanager
+def numba_disabled():
+    """Run the block with ``GBPTORCH_NUMBA=0`` (the casters' torch reference paths)."""
+    old = os.environ.get("GBPTORCH_NUMBA")
+    os.environ["GBPTORCH_NUMBA"] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["GBPTORCH_NUMBA"]
+        else:
+            os.environ["GBPTORCH_NUMBA"] = old
 
 
 def real_maps() -> list[OccupancyGrid]:
@@ -74,6 +113,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--maps", nargs="*", default=None, help="subset of map names")
+    ap.add_argument("--casters", nargs="*", default=None, choices=CASTER_NAMES,
+                    help="subset of casters (default: all; lut+offset not with --quick)")
+    ap.add_argument("--stat", choices=("median", "min"), default="median",
+                    help="per-call time statistic over the repeats (min: for a loaded machine)")
+    ap.add_argument("--cache-dir", default=None,
+                    help="on-disk cache of the lookup tables (build_s is then the first build's time)")
     ap.add_argument("--json", default=None, help="output path (default benchmarks/results/raycast.json)")
     args = ap.parse_args()
     set_threads(args.threads)
@@ -83,59 +128,100 @@ def main() -> None:
     maps = synthetic_maps() if args.quick else real_maps() + synthetic_maps()
     if args.maps:
         maps = [m for m in maps if m.name.split("(")[0] in args.maps or m.name in args.maps]
-    angles = torch.linspace(-math.pi / 2, math.pi / 2, 61, device=device)
+    wanted = args.casters or [c for c in CASTER_NAMES if not (args.quick and c == "lut+offset")]
+    # the Numba kernels run for CPU tensors only: elsewhere both paths are the torch one
+    compare_paths = HAVE_NUMBA and device.type == "cpu" and os.environ.get("GBPTORCH_NUMBA", "1") != "0"
 
-    rows, builds = [], []
+    rows, builds, paired = [], [], []
     for grid in maps:
         grid_d = grid.to(device)
         x, y, th = (v.to(device) for v in free_rays(grid, n_rays, seed=0))
-        poses = grid.sample_free_poses(1000, generator=torch.Generator().manual_seed(1)).to(device)
+        queries = {"random": (x, y, th)}
+        for pattern, (n_poses, n_beams) in POSE_PATTERNS.items():
+            poses = grid.sample_free_poses(n_poses, generator=torch.Generator().manual_seed(1)).to(device)
+            queries[pattern] = (poses, torch.linspace(-math.pi / 2, math.pi / 2, n_beams, device=device))
+        print(f"{grid.name}: exact references, lookup-table build ...", flush=True)
         exact = ExactCaster(grid_d, MAX_RANGE)
-        ref_random = exact.cast_rays(x, y, th)
-        ref_pb = exact.cast(poses, angles)
-        casters = {"exact": exact, "marching": make_caster("marching", grid_d, MAX_RANGE)}
-        t0 = time.perf_counter()
-        lut = make_caster("lut", grid_d, MAX_RANGE)
-        build_wall = time.perf_counter() - t0
-        casters["lut"] = lut
+        refs = {pattern: (exact.cast_rays(*q) if pattern == "random" else exact.cast(q[0][:ERR_POSES], q[1]))
+                for pattern, q in queries.items()}
+        casters = {}
+        if "exact" in wanted:
+            casters["exact"] = exact
+        if "marching" in wanted:
+            casters["marching"] = make_caster("marching", grid_d, MAX_RANGE)
+        with contextlib.ExitStack() as stack:  # the second table loads the first's build
+            cache = args.cache_dir or stack.enter_context(tempfile.TemporaryDirectory())
+            t0 = time.perf_counter()
+            lut = make_caster("lut", grid_d, MAX_RANGE, cache_dir=cache)
+            build_wall = time.perf_counter() - t0
+            if "lut" in wanted:
+                casters["lut"] = lut
+            if "lut+offset" in wanted:
+                casters["lut+offset"] = make_caster("lut", grid_d, MAX_RANGE, offset_correction=True, cache_dir=cache)
         builds.append(dict(map=grid.name, shape=f"{grid.shape[0]}x{grid.shape[1]}", resolution=grid.resolution,
                            region=lut.region, theta_bins=lut.theta_bins, rows=lut.num_rows,
-                           build_rays=(lut.num_rows - 1) * lut.theta_bins, build_s=round(build_wall, 2),
-                           memory_MB=round(lut.nbytes / 1e6, 1)))
-        if not args.quick:
-            casters["lut+offset"] = make_caster("lut", grid_d, MAX_RANGE, offset_correction=True)
+                           build_rays=(lut.num_rows - 1) * lut.theta_bins,
+                           build_s=round(lut.build_seconds if lut.from_cache else build_wall, 2),
+                           from_cache=lut.from_cache, memory_MB=round(lut.nbytes / 1e6, 1)))
         base = {}
         for name, c in casters.items():
-            for pattern in ("random", "poses x beams"):
-                if pattern == "random":
-                    fn = lambda c=c: c.cast_rays(x, y, th)  # noqa: E731
-                    n, ref = n_rays, ref_random
-                else:
-                    fn = lambda c=c: c.cast(poses, angles)  # noqa: E731
-                    n, ref = poses.shape[0] * angles.shape[0], ref_pb
-                if name == "exact" and pattern == "random":
-                    # the reference is slow: time it on the first 100k rays (its output is ref_random)
-                    k = min(n, 100_000)
-                    sec = time_it(lambda: exact.cast_rays(x[:k], y[:k], th[:k]), repeats=1, device=device) * n / k
-                    err = np.zeros(1)
-                else:
-                    sec = time_it(fn, repeats=repeats if pattern == "random" else 5 * repeats, device=device)
-                    err = (fn() - ref).abs().double().cpu().numpy()
-                rate = n / sec
-                base.setdefault(pattern, rate)
-                rows.append(dict(map=grid.name, caster=name, pattern=pattern, rays=n, seconds=sec,
-                                 Mrays_per_s=rate / 1e6, speedup_vs_exact=rate / base[pattern],
-                                 err_median_m=float(np.median(err)), err_p90_m=float(np.percentile(err, 90)),
-                                 err_p99_m=float(np.percentile(err, 99))))
-                print(f"{grid.name:18s} {name:11s} {pattern:14s} {rate / 1e6:8.2f} M rays/s  "
-                      f"err median {np.median(err):.2e} p99 {np.percentile(err, 99):.2e}", flush=True)
-    cols = ["map", "caster", "pattern", "Mrays_per_s", "speedup_vs_exact", "err_median_m", "err_p90_m", "err_p99_m"]
+            paths = ("numba", "torch") if name.startswith("lut") and compare_paths else ("torch",)
+            for pattern, q in queries.items():
+                ref = refs[pattern]
+                fn = (lambda c=c, q=q: c.cast_rays(*q)) if pattern == "random" else (lambda c=c, q=q: c.cast(*q))
+                n = q[0].numel() if pattern == "random" else q[0].shape[0] * q[1].shape[0]
+                reps = repeats if pattern != "1000x61" else 5 * repeats
+                outs, by_path = {}, {}
+                for path in paths:
+                    ctx = numba_disabled() if path == "torch" and name.startswith("lut") else contextlib.nullcontext()
+                    with ctx:
+                        if name == "exact" and pattern != "1000x61":
+                            # the reference is slow: time it on the first ~100k rays (its output is the reference)
+                            if pattern == "random":
+                                k = min(n, 100_000)
+                                sub = lambda: exact.cast_rays(x[:k], y[:k], th[:k])  # noqa: E731
+                            else:
+                                m = max(1, 100_000 // q[1].shape[0])
+                                k = m * q[1].shape[0]
+                                sub = lambda: exact.cast(q[0][:m], q[1])  # noqa: E731
+                            sec = timed(sub, 1, device, args.stat) * n / k
+                            out = ref if pattern == "random" else exact.cast(q[0][:ERR_POSES], q[1])
+                        else:
+                            sec = timed(fn, reps, device, args.stat)
+                            out = fn()
+                    outs[path] = out
+                    err = (out[:ref.shape[0]] - ref).abs().double().cpu().numpy()
+                    rate = n / sec
+                    base.setdefault(pattern, rate)
+                    row = dict(map=grid.name, caster=name, path=path, pattern=pattern, rays=n, seconds=sec,
+                               Mrays_per_s=rate / 1e6, speedup_vs_exact=rate / base[pattern],
+                               err_median_m=float(np.median(err)), err_p90_m=float(np.percentile(err, 90)),
+                               err_p99_m=float(np.percentile(err, 99)))
+                    by_path[path] = row
+                    rows.append(row)
+                    print(f"{grid.name:18s} {name:11s} {path:6s} {pattern:10s} {rate / 1e6:8.2f} M rays/s  "
+                          f"err median {np.median(err):.2e} p99 {np.percentile(err, 99):.2e}", flush=True)
+                if len(by_path) == 2:
+                    same = bool(torch.equal(outs["numba"], outs["torch"]))
+                    ratio = by_path["numba"]["Mrays_per_s"] / by_path["torch"]["Mrays_per_s"]
+                    for row in by_path.values():
+                        row.update(numba_vs_torch=ratio, identical=same)
+                    paired.append(dict(map=grid.name, caster=name, pattern=pattern,
+                                       numba_Mrays_per_s=by_path["numba"]["Mrays_per_s"],
+                                       torch_Mrays_per_s=by_path["torch"]["Mrays_per_s"], numba_vs_torch=ratio,
+                                       identical=same))
+                    print(f"{'':18s} {name:11s} numba / torch = {ratio:.2f}x, identical: {same}", flush=True)
+    cols = ["map", "caster", "path", "pattern", "Mrays_per_s", "speedup_vs_exact", "err_median_m", "err_p90_m",
+            "err_p99_m"]
     print()
     print(markdown_table(rows, cols))
+    if paired:
+        print("\nLookup table, Numba kernel vs torch reference (same run, same queries):\n")
+        print(markdown_table(paired))
     print()
     print(markdown_table(builds))
-    out = write_results("raycast", rows, extra={"lut_builds": builds, "args": vars(args), "max_range": MAX_RANGE},
-                        path=args.json)
+    out = write_results("raycast", rows, extra={"lut_builds": builds, "lut_numba_vs_torch": paired,
+                                                "args": vars(args), "max_range": MAX_RANGE}, path=args.json)
     print(f"\nwrote {out}")
 
 
