@@ -225,6 +225,30 @@ def main(argv=None) -> int:
               f"{t_casts:.4f} s; pre-issue (casts+dense precision) {t_old:.3f} s "
               f"(timed on {p_old} particles, scaled)", flush=True)
 
+    # ------------------------------------------------------------ D. the 360-degree wrap
+    # the state-space solver cuts the circle between the last and the first beam (unwrapped arc
+    # length); the dense solvers keep it closed (chordal, or the wrapped arc): how much does it
+    # change log p(z | x) on a 360-beam scan?
+    a360 = angles_for(360, 2 * math.pi)
+    scan360 = make_scan(lut, a360)
+    poses = particles(grid, 200)
+    mean, var = table.moments(fast.sensor_poses(poses), a360)
+    mean, var = mean.double(), var.double()
+    ll_ss = fast._score(scan360, mean, var, 16, None, None)
+    wrap_rows = []
+    for dist in ("chordal", "arc"):
+        dense = GBPModel(lut, samples=16, distance=dist, solver="covariance")
+        ll_d = dense._score(scan360, mean, var, 16, None, None)
+        diff = (ll_ss - ll_d).abs()
+        order_ss, order_d = torch.argsort(ll_ss, descending=True), torch.argsort(ll_d, descending=True)
+        wrap_rows.append(dict(dense_distance=dist, median_abs_diff_nats=float(diff.median()),
+                              max_abs_diff_nats=float(diff.max()),
+                              median_rel_diff=float((diff / ll_d.abs()).median()),
+                              same_best_pose=bool(order_ss[0] == order_d[0]),
+                              top10_overlap=len(set(order_ss[:10].tolist()) & set(order_d[:10].tolist()))))
+    print("wrap (360 beams, 200 poses): " + "; ".join(f"vs dense {r['dense_distance']}: median |diff| "
+                                                     f"{r['median_abs_diff_nats']:.3f} nats" for r in wrap_rows), flush=True)
+
     # slopes in B at P = 1000 (360 degree scans)
     full_b = []
     for b in bs:
@@ -244,6 +268,9 @@ def main(argv=None) -> int:
     print("\n### log p(z | local GBP) from the moments, P = 1000, 360-degree scans (dense rows timed on "
           "timed_P particles and scaled)\n")
     print(markdown_table(gp_rows_all, ["B", "solver", "seconds", "per_particle_us", "timed_P", "rel_diff_to_numba"]))
+    print("\n### 360-degree scan, 360 beams: state space (circle cut between last and first beam) vs "
+          "dense closed-circle solvers, 200 poses\n")
+    print(markdown_table(wrap_rows))
     print("\n### Full particle-filter step (predict + update + resample)\n")
     print(markdown_table(step_rows))
     print()
@@ -253,7 +280,7 @@ def main(argv=None) -> int:
     out = dict(benchmark="gbp", machine=machine_info(), map="office()", max_range=MAX_RANGE, quick=args.quick,
                moment_table=dict(rows=table.num_rows, bins=table.theta_bins, megabytes=table.nbytes / 1e6,
                                  build_s=table.build_seconds, from_cache=table.from_cache),
-               moments=moment_rows, gp=gp_rows_all, pf_step=step_rows, slopes=slopes,
+               moments=moment_rows, gp=gp_rows_all, pf_step=step_rows, slopes=slopes, wrap=wrap_rows,
                pf_step_vs_B=dict(zip([str(b) for b in bs], full_b)),
                targets={"pf_step_10000x181_hz>=10": step_rows[0]["hz"] >= 10 if not args.quick else None,
                         "pf_step_1000x1440_s<=0.5": (step_rows[1]["table_state_space_s"] <= 0.5

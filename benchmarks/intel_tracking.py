@@ -1,145 +1,82 @@
-"""Pose tracking on the Intel Research Lab log with raw odometry, scored against the corrected poses.
+"""Pose tracking on the Intel Research Lab log: GBP, likelihood field and beam model, side by side.
 
-The map is built with :func:`gbptorch.mapping.build_map` from the corrected CARMEN log and its
-corrected (GMapping) poses; a particle filter then tracks the robot along the same log with the
-*raw* wheel odometry (``intel-odometry-raw.csv``) and the logged scans (subsampled), starting at
-the first corrected pose with small noise. Errors are the filter's mean pose against the corrected
-pose of every scan.
-
-Caveat: the map comes from the same log (and its poses), so this is a consistency check, not an
-independent benchmark. ``--split evenodd`` builds the map from the even scans and localises on
-the odd ones (odometry composed over two records), which removes the exact scan-map reuse.
+The protocol of :mod:`gbptorch.experiments.real_log`: the map from the even scans (corrected
+poses), the odd scans tracked from the raw odometry with 500 particles, every seed and beam
+count for every model; the GBP's outlier rate and range offset fitted on validation scans that
+the evaluation never sees. Reported per (model, beams): the median position error over all
+steps of all seeds with a 95 % bootstrap interval over seeds, the mean and p95, the median
+heading error, the per-seed medians, the worst error after the first 20 steps per seed, and how
+many seeds exceeded 1 m after that.
 
 Usage::
 
-    .venv/bin/python benchmarks/intel_tracking.py                       # LF model, all scans
-    .venv/bin/python benchmarks/intel_tracking.py --split evenodd --seeds 0 1 2
-    .venv/bin/python benchmarks/intel_tracking.py --model beam --json out.json
+    .venv/bin/python benchmarks/intel_tracking.py                    # 10 seeds, 61 and 180 beams (~25 min)
+    .venv/bin/python benchmarks/intel_tracking.py --seeds 0 1 --beams 61 --models lf gbp
+    options: --particles N, --threads N (default 2), --json PATH, --cache-dir DIR, --map-prior MODE
 
-Needs the shared data sets (``$GBPTORCH_DATASETS`` or ``../shared/datasets``).
+Needs the shared data sets (``$GBPTORCH_DATASETS`` or ``../shared/datasets``). The log has 180
+beams: "all beams" is 180 (the issue's 181).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import time
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gbptorch.data.carmen import to_laser_scan  # noqa: E402
-from gbptorch.data.datasets import INTEL_INIT_STD, INTEL_MOTION_NOISE, intel_raw_odometry, read_intel  # noqa: E402
-from gbptorch.filters import ParticleFilter  # noqa: E402
-from gbptorch.geometry import wrap_angle  # noqa: E402
-from gbptorch.mapping import build_map  # noqa: E402
-from gbptorch.models import BeamModel, LikelihoodFieldModel  # noqa: E402
-from gbptorch.motion import OdometryMotionModel  # noqa: E402
-from gbptorch.raycast import make_caster  # noqa: E402
-
-#: motion noise for the Intel robot: per-step raw-vs-corrected increments differ by a median
-#: 5 cm / 0.045 rad (p99 17 cm / 0.17 rad) for median steps of 0.67 m and 0.42 rad of turning.
-
-
-def load(split: str):
-    log = read_intel().flaser
-    scans = to_laser_scan(log)
-    odom = intel_raw_odometry().poses
-    gt = log.laser_poses
-    n = len(log)
-    if split == "all":
-        map_idx, loc_idx = torch.arange(n), torch.arange(n)
-    elif split == "evenodd":
-        map_idx, loc_idx = torch.arange(0, n, 2), torch.arange(1, n, 2)
-    else:
-        raise ValueError(f"split must be 'all' or 'evenodd', got {split!r}")
-    return scans, odom, gt, map_idx, loc_idx
-
-
-def make_model(name: str, grid, max_range: float = 40.0):
-    if name == "lf":
-        return LikelihoodFieldModel(grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
-    if name == "beam":
-        return BeamModel(make_caster("marching", grid, max_range), sigma_hit=0.1)
-    raise ValueError(f"model must be 'lf' or 'beam', got {name!r}")
-
-
-def track(model, grid, scans, odom, gt, idx, particles: int = 500, beams: int = 61, seed: int = 0):
-    """Run the filter over the scans ``idx`` -> (estimates (T, 3) float64, seconds, filter)."""
-    sub = scans.subsample(beams)
-    pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), particles,
-                        generator=torch.Generator().manual_seed(seed), grid=grid)
-    idx = [int(i) for i in idx]
-    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
-    t0 = time.perf_counter()
-    est = pf.run(odom, sub, idx)
-    return est, time.perf_counter() - t0, pf
-
-
-def dead_reckoning(odom, gt, idx):
-    """Raw odometry alone, anchored at the first corrected pose: ``(T, 3)`` float64."""
-    from gbptorch.geometry import compose, relative
-
-    idx = torch.as_tensor(idx)
-    rel = relative(odom[idx[0]].expand(len(idx), 3), odom[idx])
-    return compose(gt[idx[0]].expand(len(idx), 3), rel)
-
-
-def errors(est, gt) -> dict:
-    pos = torch.linalg.vector_norm(est[:, :2] - gt[:, :2], dim=-1)
-    head = wrap_angle(est[:, 2] - gt[:, 2]).abs()
-    q = torch.tensor([0.5, 0.95], dtype=torch.float64)
-    pm, p95 = pos.quantile(q).tolist()
-    hm, h95 = head.quantile(q).tolist()
-    return dict(pos_mean=float(pos.mean()), pos_median=pm, pos_p95=p95, pos_max=float(pos.max()),
-                head_mean=float(head.mean()), head_median=hm, head_p95=h95, head_max=float(head.max()))
+from benchmarks.common import machine_info, markdown_table, set_threads, write_json  # noqa: E402
+from gbptorch.experiments.real_log import MODELS, build_model, intel_setup, summarize, track_errors  # noqa: E402
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", choices=("lf", "beam"), default="lf")
-    ap.add_argument("--split", choices=("all", "evenodd"), default="all")
+    ap.add_argument("--models", nargs="+", default=["lf", "beam", "gbp", "gbp_paper"], choices=MODELS)
+    ap.add_argument("--beams", nargs="+", type=int, default=[61, 180])
+    ap.add_argument("--seeds", nargs="+", type=int, default=list(range(10)))
     ap.add_argument("--particles", type=int, default=500)
-    ap.add_argument("--beams", type=int, default=61)
-    ap.add_argument("--steps", type=int, default=0, help="only the first N localisation scans (0: all)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--map-prior", default=None, choices=[None, "occupied", "not_free"])
+    ap.add_argument("--cache-dir", default="outputs/cache")
+    ap.add_argument("--json", default=str(Path(__file__).resolve().parent / "results" / "intel_tracking.json"))
     args = ap.parse_args(argv)
-    torch.set_num_threads(args.threads)
-
-    scans, odom, gt, map_idx, loc_idx = load(args.split)
-    if args.steps:
-        loc_idx = loc_idx[: args.steps]
-    t0 = time.perf_counter()
-    grid = build_map(scans[map_idx], gt[map_idx], name="intel").grid
-    t_map = time.perf_counter() - t0
-    w, h = grid.size_m
-    print(f"map: {grid.shape[1]} x {grid.shape[0]} cells ({w:.1f} m x {h:.1f} m) from {len(map_idx)} scans "
-          f"in {t_map:.1f} s")
-    model = make_model(args.model, grid)
-    dr = errors(dead_reckoning(odom, gt, loc_idx), gt[loc_idx])
-    print(f"raw odometry alone: position mean {dr['pos_mean']:.2f} / p95 {dr['pos_p95']:.2f} / max "
-          f"{dr['pos_max']:.2f} m; heading mean {math.degrees(dr['head_mean']):.1f} deg")
-    runs = []
-    for seed in args.seeds:
-        est, secs, pf = track(model, grid, scans, odom, gt, loc_idx, args.particles, args.beams, seed)
-        e = errors(est, gt[loc_idx])
-        e.update(seed=seed, seconds=secs, ms_per_step=1000 * secs / len(loc_idx),
-                 reinitializations=pf.num_reinitializations)
-        runs.append(e)
-        print(f"seed {seed}: position mean {e['pos_mean']:.3f} / median {e['pos_median']:.3f} / "
-              f"p95 {e['pos_p95']:.3f} / max {e['pos_max']:.3f} m; heading mean {math.degrees(e['head_mean']):.2f} / "
-              f"median {math.degrees(e['head_median']):.2f} / p95 {math.degrees(e['head_p95']):.2f} deg; "
-              f"{e['ms_per_step']:.1f} ms/step")
-    out = dict(model=args.model, split=args.split, particles=args.particles, beams=args.beams,
-               steps=len(loc_idx), map_seconds=t_map, map_shape=list(grid.shape), dead_reckoning=dr, runs=runs)
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=2))
+    set_threads(args.threads)
+    setup = intel_setup()
+    h, w = setup.grid.shape
+    print(f"maps built in {setup.map_seconds:.1f} s: evaluation {w} x {h} cells from {len(setup.map_index)} scans, "
+          f"tracking {len(setup.track_index)} odd scans", flush=True)
+    rows, fitted = [], {}
+    for beams in args.beams:
+        for name in args.models:
+            t0 = time.perf_counter()
+            model = build_model(setup, name, beams, cache_dir=args.cache_dir)
+            if name.startswith("gbp"):
+                fitted[f"{name}/{beams}"] = {k: v for k, v in model.hyperparameters().items()
+                                             if k in ("outlier_probability", "range_offset")}
+                print(f"{name} {beams} beams fitted in {time.perf_counter() - t0:.1f} s: {fitted[f'{name}/{beams}']}",
+                      flush=True)
+            runs = []
+            for seed in args.seeds:
+                r = track_errors(setup, model, beams, seed, args.particles, map_prior=args.map_prior)
+                runs.append(r)
+                print(f"  {name} B={beams} seed {seed}: median {float(r['pos'].median()):.3f} m, worst after 20 "
+                      f"steps {float(r['pos'][20:].max()):.2f} m, {r['ms_per_step']:.1f} ms/step", flush=True)
+            s = summarize(runs)
+            rows.append(dict(model=name, beams=beams, **s))
+    print()
+    print(f"Intel log, {args.particles} particles, seeds {args.seeds}, map prior {args.map_prior}, "
+          f"{args.threads} threads")
+    print()
+    table = [dict(model=r["model"], beams=r["beams"], median_m=r["median"],
+                  median_ci=f"{r['median_ci'][0]:.3f}-{r['median_ci'][1]:.3f}", mean_m=r["mean"], p95_m=r["p95"],
+                  heading_median_deg=r["heading_median_deg"], seeds_over_1m=f"{r['runs_over_1m']}/{r['runs']}",
+                  worst_after_20_m=max(r["worst_after_convergence"]), ms_per_step=r["ms_per_step"]) for r in rows]
+    print(markdown_table(table))
+    out = dict(benchmark="intel_tracking", machine=machine_info(), particles=args.particles, seeds=args.seeds,
+               map_prior=args.map_prior, fitted=fitted, rows=rows)
+    print(f"\nwrote {write_json(out, args.json)}")
     return 0
 
 

@@ -127,3 +127,60 @@ def test_intel_tracking_full_log_beam_model(intel, intel_map):
     print("beam, all 910 scans:", _summary(pos, head))
     assert float(pos.mean()) < 0.15 and float(pos.quantile(0.95)) < 0.35
     assert float(head.mean()) < math.radians(2.0) and float(head.quantile(0.95)) < math.radians(5.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 7's real-log acceptance for the GBP (benchmarks/intel_tracking.py, docs/real_data.md):
+# map from the even scans (INTEL_MAP_SETTINGS), odd scans tracked from the raw odometry,
+# 500 particles, 10 seeds, 61 and 180 beams (all of the log's beams), the GBP's outlier rate and
+# range offset fitted on the validation split. About 3 minutes per beam count.
+
+ACCEPT_SEEDS = tuple(range(10))
+
+
+@pytest.fixture(scope="module")
+def intel_acceptance(shared_file, tmp_path_factory):
+    from gbptorch.experiments.real_log import build_model, intel_setup, summarize, track_errors
+
+    shared_file("intel", "intel-corrected.log.gz")
+    shared_file("intel", "intel-odometry-raw.csv")
+    setup = intel_setup()
+    cache = str(tmp_path_factory.mktemp("intel_tables"))
+    results: dict = {}
+
+    def get(name: str, beams: int) -> dict:
+        if (name, beams) not in results:
+            model = build_model(setup, name, beams, cache_dir=cache)
+            runs = [track_errors(setup, model, beams, seed) for seed in ACCEPT_SEEDS]
+            results[name, beams] = summarize(runs)
+            s = results[name, beams]
+            print(f"{name} {beams} beams: median {s['median']:.3f} m CI {s['median_ci']}, "
+                  f"runs over 1 m {s['runs_over_1m']}, worst {max(s['worst_after_convergence']):.2f} m")
+        return results[name, beams]
+
+    return get
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("beams", [61, 180])
+def test_intel_gbp_median_error(intel_acceptance, beams):
+    """The GBP's median position error over 10 seeds <= 0.10 m."""
+    assert intel_acceptance("gbp", beams)["median"] <= 0.10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("beams", [61, 180])
+@pytest.mark.xfail(reason="open (docs/real_data.md §6): single GBP runs still lose track on the "
+                          "Intel log (overconfident joint Gaussian where the map disagrees)", strict=False)
+def test_intel_gbp_no_divergence(intel_acceptance, beams):
+    """No GBP run with an error above 1 m after convergence (20 steps)."""
+    assert intel_acceptance("gbp", beams)["runs_over_1m"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("beams", [61, 180])
+@pytest.mark.xfail(reason="open (docs/real_data.md §6): the likelihood field is still more "
+                          "accurate than the GBP on the Intel log", strict=False)
+def test_intel_gbp_at_least_as_good_as_likelihood_field(intel_acceptance, beams):
+    gbp, lf = intel_acceptance("gbp", beams), intel_acceptance("lf", beams)
+    assert gbp["median"] <= lf["median"] and gbp["runs_over_1m"] <= lf["runs_over_1m"]

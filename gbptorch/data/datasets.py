@@ -31,6 +31,8 @@ __all__ = [
     "ENV_VAR",
     "INTEL_MOTION_NOISE",
     "INTEL_INIT_STD",
+    "INTEL_MAP_SETTINGS",
+    "INTEL_RANGE_MAX",
     "shared_datasets_dir",
     "dataset_path",
     "intel_log",
@@ -107,6 +109,16 @@ class RawOdometry:
 INTEL_MOTION_NOISE = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
 #: Initial particle spread (m, m, rad) around the first corrected pose for tracking on the log.
 INTEL_INIT_STD = (0.1, 0.1, 0.05)
+#: :func:`gbptorch.mapping.build_map` settings for maps built from the Intel log: its 81.8 m
+#: "no return" readings do not carve free space (they come from glass and dark surfaces as much
+#: as from open space) and a beam's pass through a cell counts less (``l_free = -0.2``), so walls
+#: seen at grazing angles are not carved open. Measured on the odd scans against the map of the
+#: even ones (hits with a cast more than 0.5 m beyond the reading, from the corrected pose): 12 %
+#: with the defaults, 5.9 % without the no-return carving, 2.6 % with both (docs/real_data.md).
+INTEL_MAP_SETTINGS = dict(carve_max_range=False, l_free=-0.2)
+#: The max range (m) the Intel scans are used with: every hit of the log is shorter (longest
+#: 25.4 m); the 81.8 m readings become REP-117 max-range readings at 30 m.
+INTEL_RANGE_MAX = 30.0
 
 
 def intel_raw_odometry(path: Optional[os.PathLike] = None) -> RawOdometry:

@@ -1,0 +1,189 @@
+"""Pose tracking on a real log (the Intel Research Lab): the maps, the splits, the models, the runs.
+
+Protocol (issue 7's real-log acceptance; docs/real_data.md):
+
+* **evaluation**: the map is built from the *even* scans with their corrected (GMapping) poses
+  (:data:`~gbptorch.data.datasets.INTEL_MAP_SETTINGS`), and a particle filter tracks the *odd*
+  scans from the *raw* wheel odometry (composed over two records), starting at the first odd
+  scan's corrected pose with :data:`~gbptorch.data.datasets.INTEL_INIT_STD`; errors are the
+  filter's mean against the corrected poses;
+* **validation** (for fitting and choosing settings; never sees an odd scan): the map is built
+  from the scans ``0 mod 4`` and the scans ``2 mod 4`` are tracked or scored against it;
+* the GBP's outlier rate and range offset are fitted on validation scans at their corrected poses
+  (:func:`gbptorch.models.gbp_fit.fit_outlier_probability`, the refinement of
+  :func:`~gbptorch.models.gbp_fit.fit_gbp`), on the validation map, and then used with the
+  evaluation map.
+
+Example:
+    >>> from gbptorch.experiments.real_log import track_errors
+    >>> # setup = intel_setup(); model = build_model(setup, "lf", 61)
+    >>> # err = track_errors(setup, model, 61, seed=0)   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import torch
+from torch import Tensor
+
+from gbptorch.data.carmen import to_laser_scan
+from gbptorch.data.datasets import (
+    INTEL_INIT_STD,
+    INTEL_MAP_SETTINGS,
+    INTEL_MOTION_NOISE,
+    INTEL_RANGE_MAX,
+    intel_raw_odometry,
+    read_intel,
+)
+from gbptorch.filters import ParticleFilter
+from gbptorch.geometry import wrap_angle
+from gbptorch.mapping import build_map
+from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.motion import OdometryMotionModel
+from gbptorch.scans import LaserScan
+
+__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS"]
+
+MODELS = ("lf", "beam", "gbp", "gbp_paper")
+
+#: The GBP for the Intel log (chosen on the validation split, docs/real_data.md): pose noise with
+#: a 0.01 rad heading spread (0.02 blurs distant structure into bimodal casts), two scans behind
+#: each local model (a predictive variance 1.5 v), max-range readings dropped (the paper),
+#: moment tables, the sequential outlier mixture with the rate and the range offset fitted on
+#: validation scans.
+INTEL_GBP = dict(sigma_x=(0.05, 0.05, 0.01), samples=2, max_range_readings="drop", moments="table")
+
+
+@dataclass
+class IntelSetup:
+    """The Intel log prepared for tracking (see the module docstring)."""
+
+    scans: LaserScan                 # (910, 180), range_max INTEL_RANGE_MAX
+    truth: Tensor                    # (910, 3) corrected poses
+    odometry: Tensor                 # (910, 3) raw odometry
+    map_index: Tensor                # scans that build the evaluation map (even)
+    track_index: Tensor              # scans that are tracked (odd)
+    val_map_index: Tensor            # validation map (0 mod 4)
+    val_index: Tensor                # validation scans (2 mod 4)
+    grid: OccupancyGrid
+    val_grid: OccupancyGrid
+    map_seconds: float = 0.0
+    cache: dict = field(default_factory=dict)
+
+
+def intel_setup(range_max: float = INTEL_RANGE_MAX, map_settings: Optional[dict] = None) -> IntelSetup:
+    """Load the log (shared data sets) and build the evaluation and validation maps."""
+    log = read_intel().flaser
+    raw = to_laser_scan(log)
+    scans = LaserScan(raw.ranges, raw.angles, raw.range_min, float(range_max))
+    truth = log.laser_poses
+    odom = intel_raw_odometry().poses
+    n = len(log)
+    kw = dict(INTEL_MAP_SETTINGS if map_settings is None else map_settings)
+    even, odd = torch.arange(0, n, 2), torch.arange(1, n, 2)
+    m0, v2 = torch.arange(0, n, 4), torch.arange(2, n, 4)
+    t0 = time.perf_counter()
+    grid = build_map(scans[even], truth[even], name="intel-even", **kw).grid
+    val_grid = build_map(scans[m0], truth[m0], name="intel-val", **kw).grid
+    return IntelSetup(scans, truth, odom, even, odd, m0, v2, grid, val_grid, time.perf_counter() - t0)
+
+
+def _gbp(setup: IntelSetup, grid: OccupancyGrid, cache_dir, **kw):
+    from gbptorch.models import GBPModel
+    from gbptorch.raycast import make_caster
+
+    caster = make_caster("lut", grid, float(setup.scans.range_max), cache_dir=cache_dir)
+    cfg = dict(INTEL_GBP)
+    cfg.update(kw)
+    table = dict(region="free", cache_dir=cache_dir)
+    return GBPModel(caster, moment_table=table, **cfg)
+
+
+def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[str] = None,
+                fit_scans: int = 3, history: Optional[list] = None):
+    """The model ``name`` for the evaluation map:
+
+    * ``"lf"``: likelihood field, ``sigma_hit = 0.1``, ``z_hit 0.9 / z_rand 0.1``, 2 m cap;
+    * ``"beam"``: beam mixture, lookup-table caster, ``sigma_hit = 0.1``;
+    * ``"gbp"``: :data:`INTEL_GBP` with the outlier rate and range offset fitted on every
+      ``fit_scans``-th validation scan (EM and refinement, twice);
+    * ``"gbp_paper"``: the paper's model (no outlier term), range offset fitted the same way.
+    """
+    from gbptorch.models import BeamModel, LikelihoodFieldModel
+    from gbptorch.models.gbp_fit import _refine_on_scans, fit_outlier_probability
+    from gbptorch.raycast import make_caster
+
+    if name == "lf":
+        return LikelihoodFieldModel(setup.grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
+    if name == "beam":
+        return BeamModel(make_caster("lut", setup.grid, float(setup.scans.range_max), cache_dir=cache_dir),
+                         sigma_hit=0.1)
+    if name not in ("gbp", "gbp_paper"):
+        raise ValueError(f"unknown model {name!r}; choose from {MODELS}")
+    key = (name, beams, fit_scans)
+    if key not in setup.cache:
+        robust = name == "gbp"
+        val = _gbp(setup, setup.val_grid, cache_dir, outlier_probability=0.05 if robust else 0.0)
+        sub = setup.scans.subsample(beams)
+        idx = setup.val_index[::fit_scans]
+        sc, ps = sub[idx], setup.truth[idx].float()
+        for _ in range(2):
+            if robust:
+                fit_outlier_probability(val, sc, ps, history=history)
+            _refine_on_scans(val, sc, ps, history, 40)
+        hp = val.hyperparameters()
+        setup.cache[key] = {k: hp[k] for k in ("outlier_probability", "range_offset")}
+    return _gbp(setup, setup.grid, cache_dir, **setup.cache[key])
+
+
+def track_errors(setup: IntelSetup, model, beams: int, seed: int, particles: int = 500,
+                 map_prior: Optional[str] = None) -> dict[str, Any]:
+    """Track the odd scans with ``particles`` particles; returns per-step position and heading
+    errors (``(T,)`` float64 tensors), the seconds per step and the re-initialisation count."""
+    sub = setup.scans.subsample(beams)
+    pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), particles,
+                        generator=torch.Generator().manual_seed(seed), grid=setup.grid, map_prior=map_prior)
+    idx = [int(i) for i in setup.track_index]
+    pf.initialize_gaussian(setup.truth[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
+    t0 = time.perf_counter()
+    est = pf.run(setup.odometry, sub, idx)
+    secs = time.perf_counter() - t0
+    g = setup.truth[idx]
+    pos = torch.linalg.vector_norm(est[:, :2] - g[:, :2], dim=-1)
+    head = wrap_angle(est[:, 2] - g[:, 2]).abs()
+    return dict(pos=pos, head=head, ms_per_step=1000.0 * secs / len(idx), reinit=pf.num_reinitializations)
+
+
+def _bootstrap(values: Tensor, stat, n: int = 2000, seed: int = 0) -> tuple[float, float]:
+    g = torch.Generator().manual_seed(seed)
+    k = values.numel()
+    idx = torch.randint(0, k, (n, k), generator=g)
+    stats = torch.stack([stat(values[i]) for i in idx])
+    lo, hi = torch.quantile(stats, torch.tensor([0.025, 0.975], dtype=stats.dtype)).tolist()
+    return float(lo), float(hi)
+
+
+def summarize(runs: list[dict], converge_after: int = 20) -> dict[str, Any]:
+    """Pool the runs of one (model, beams): the median position error over all steps of all runs
+    with a 95 % bootstrap interval over runs (resampling whole runs), per-run medians, the worst
+    error after ``converge_after`` steps per run, and the number of runs whose error exceeded
+    1 m after that."""
+    meds = torch.tensor([float(r["pos"].median()) for r in runs], dtype=torch.float64)
+    worst = torch.tensor([float(r["pos"][converge_after:].max()) for r in runs], dtype=torch.float64)
+    pooled = torch.cat([r["pos"] for r in runs])
+    heads = torch.cat([r["head"] for r in runs])
+
+    def pooled_median(sel: Tensor) -> Tensor:
+        return torch.cat([runs[int(i)]["pos"] for i in sel]).median()
+
+    lo, hi = _bootstrap(torch.arange(len(runs)), pooled_median) if len(runs) > 1 else (math.nan, math.nan)
+    return dict(runs=len(runs), median=float(pooled.median()), median_ci=(lo, hi),
+                mean=float(pooled.mean()), p95=float(pooled.quantile(0.95)),
+                heading_median_deg=math.degrees(float(heads.median())),
+                run_medians=meds.tolist(), worst_after_convergence=worst.tolist(),
+                runs_over_1m=int((worst > 1.0).sum()),
+                ms_per_step=sum(r["ms_per_step"] for r in runs) / len(runs))
