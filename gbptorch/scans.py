@@ -68,6 +68,24 @@ class LaserScan:
         self.angles = torch.as_tensor(self.angles, device=self.ranges.device)
         if not self.angles.is_floating_point():
             self.angles = self.angles.to(self.ranges.dtype)
+        self.validate()
+        self.range_min = float(self.range_min)
+        self.range_max = float(self.range_max)
+
+    def validate(self) -> None:
+        """Check the scan's invariants (run on construction, and again by every measurement
+        model, since the fields of a dataclass can be reassigned or edited in place afterwards).
+
+        Raises:
+            TypeError: ``ranges`` or ``angles`` is not a floating-point tensor.
+            ValueError: ``angles`` is not 1-D, empty, non-finite or not strictly increasing;
+                ``ranges`` and ``angles`` differ in length; or the range limits are invalid.
+        """
+        for name in ("ranges", "angles"):
+            v = getattr(self, name)
+            if not (isinstance(v, Tensor) and v.is_floating_point()):
+                what = f"dtype {v.dtype}" if isinstance(v, Tensor) else type(v).__name__
+                raise TypeError(f"{name} must be a floating-point tensor, got {what}")
         if self.angles.dim() != 1:
             raise ValueError(f"angles must be 1-D (B,), got shape {tuple(self.angles.shape)}")
         if self.angles.numel() == 0:
@@ -76,16 +94,16 @@ class LaserScan:
             raise ValueError(
                 f"ranges (..., B) and angles (B,) differ in length: ranges {tuple(self.ranges.shape)}, "
                 f"angles {tuple(self.angles.shape)}")
-        if not bool(torch.isfinite(self.angles).all()):
-            raise ValueError("angles must be finite")
+        finite = torch.isfinite(self.angles)
+        if not bool(finite.all()):
+            i = int((~finite).nonzero()[0, 0])
+            raise ValueError(f"angles must be finite: angle {i} is {float(self.angles[i])}")
         if self.angles.numel() > 1 and not bool((self.angles[1:] > self.angles[:-1]).all()):
             raise ValueError("angles must be strictly increasing")
         if not (math.isfinite(self.range_max) and self.range_max > 0):
             raise ValueError(f"range_max must be a positive finite number, got {self.range_max}")
         if not (math.isfinite(self.range_min) and 0 <= self.range_min < self.range_max):
             raise ValueError(f"need 0 <= range_min < range_max, got {self.range_min}, {self.range_max}")
-        self.range_min = float(self.range_min)
-        self.range_max = float(self.range_max)
 
     # ----------------------------------------------------------------- REP 117 masks
     @property

@@ -27,8 +27,15 @@ Convention:
     ``timestamps``; ``logger_timestamps`` holds the logger's.
 
 Lines starting with ``#`` and message types this reader does not know (PARAM, SYNC, NEFF,
-TRUEPOS, ...) are skipped; known messages with a wrong field count or a non-numeric field
-raise ``ValueError`` naming the file and the line number.
+TRUEPOS, ...) are skipped; known messages with a wrong field count, a non-numeric field or no
+beams raise ``ValueError`` naming the file and the line number, and so does a truncated or
+corrupt gzip file (naming the last line read).
+
+Max range: ROBOTLASER1 / RAWLASER1 records state the sensor's max range and
+:func:`to_laser_scan` uses it; a stated max range that is not a positive number (some loggers
+write 0) raises ``ValueError`` naming the file and the record's line, unless ``range_max`` is
+passed explicitly. FLASER records state none: :func:`to_laser_scan` then uses
+:data:`INTEL_MAX_RANGE` (the Intel log's), or the ``range_max`` passed.
 
 Example:
     >>> log = read_carmen("../shared/datasets/intel/intel-corrected.log.gz")  # doctest: +SKIP
@@ -42,6 +49,7 @@ from __future__ import annotations
 import gzip
 import math
 import os
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Union
@@ -94,8 +102,10 @@ class LaserRecords:
         timestamps: ``(T,)`` float64 ipc timestamps (s).
         logger_timestamps: ``(T,)`` float64 logger timestamps (s).
         angles: ``(B,)`` float32 beam angles (see the module's convention).
-        max_range: the sensor's max range if the record states it (ROBOTLASER1), else ``None``.
+        max_range: the sensor's max range as the first record states it (ROBOTLASER1; as
+            written, 0 included), else ``None``.
         line_numbers: ``(T,)`` 1-based line numbers in the file.
+        path: the file the records were read from (``None`` when built by hand).
     """
 
     ranges: Tensor
@@ -106,6 +116,7 @@ class LaserRecords:
     angles: Tensor
     max_range: Optional[float] = None
     line_numbers: Optional[Tensor] = None
+    path: Optional[str] = None
 
     def __len__(self) -> int:
         return int(self.ranges.shape[0])
@@ -132,13 +143,16 @@ class OdometryRecords:
 @dataclass
 class RawLaserRecords:
     """RAWLASER records (no poses): ``ranges (T, B)``, ``angles (B,)``, ``timestamps (T,)``,
-    ``logger_timestamps (T,)``, ``max_range``."""
+    ``logger_timestamps (T,)``, ``max_range`` (as the first record states it), ``line_numbers
+    (T,)`` (1-based) and the ``path`` read."""
 
     ranges: Tensor
     angles: Tensor
     timestamps: Tensor
     logger_timestamps: Tensor
     max_range: Optional[float] = None
+    line_numbers: Optional[Tensor] = None
+    path: Optional[str] = None
 
     def __len__(self) -> int:
         return int(self.ranges.shape[0])
@@ -168,11 +182,12 @@ class CarmenLog:
 
 
 def _open(path: Path):
+    """``(text file, compressed)``: gzip is recognised by its magic bytes, not the name."""
     with open(path, "rb") as fh:
         magic = fh.read(2)
     if magic == b"\x1f\x8b":
-        return gzip.open(path, "rt", encoding="utf-8", errors="replace")
-    return open(path, "rt", encoding="utf-8", errors="replace")
+        return gzip.open(path, "rt", encoding="utf-8", errors="replace"), True
+    return open(path, "rt", encoding="utf-8", errors="replace"), False
 
 
 class _Fail(ValueError):
@@ -200,6 +215,8 @@ def _parse_flaser(tok: list[str]) -> tuple:
     if len(tok) < 2:
         raise _Fail("FLASER needs a beam count")
     n = _count(tok[1], "FLASER beam count")
+    if n == 0:
+        raise _Fail("FLASER with 0 beams (a scan needs at least one)")
     if len(tok) != 2 + n + 9:
         raise _Fail(f"FLASER with {n} beams needs {2 + n + 9} fields, got {len(tok)}")
     r = _floats(tok[2:2 + n], "FLASER range")
@@ -224,6 +241,8 @@ def _parse_laser_header(tok: list[str], kind: str) -> tuple[float, float, float,
     head = _floats(tok[2:7], f"{kind} header")
     start, fov, res, max_range = head[0], head[1], head[2], head[3]
     n = _count(tok[8], f"{kind} beam count")
+    if n == 0:
+        raise _Fail(f"{kind} with 0 beams (a scan needs at least one)")
     if len(tok) < 9 + n + 1:
         raise _Fail(f"{kind} with {n} beams is truncated ({len(tok)} fields)")
     ranges = _floats(tok[9:9 + n], f"{kind} range")
@@ -277,8 +296,9 @@ def read_carmen(path: PathLike) -> CarmenLog:
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: a FLASER/ODOM/ROBOTLASER1/RAWLASER1 line is malformed (``path:line: why``),
-            or the beam count changes between records of one type.
+        ValueError: a FLASER/ODOM/ROBOTLASER1/RAWLASER1 line is malformed or has no beams
+            (``path:line: why``), the beam count changes between records of one type, or a
+            gzip file is truncated or corrupt (``path: ... after line N``).
     """
     path = Path(path)
     if not path.is_file():
@@ -289,7 +309,9 @@ def read_carmen(path: PathLike) -> CarmenLog:
     rw: dict[str, list] = {k: [] for k in ("h", "r", "ts", "lts", "ln")}
     params: dict[str, str] = {}
     skipped: dict[str, int] = {}
-    with _open(path) as fh:
+    lineno = 0
+    fh, compressed = _open(path)
+    try:
         for lineno, line in enumerate(fh, start=1):
             tok = line.split()
             if not tok or tok[0].startswith("#"):
@@ -319,24 +341,32 @@ def read_carmen(path: PathLike) -> CarmenLog:
                     skipped[kind] = skipped.get(kind, 0) + 1
             except _Fail as exc:
                 raise ValueError(f"{path}:{lineno}: malformed {kind} line: {exc}") from None
+    except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
+        if not compressed:
+            raise
+        raise ValueError(f"{path}: truncated or corrupt gzip file after line {lineno} "
+                         f"({type(exc).__name__}: {exc})") from exc
+    finally:
+        fh.close()
 
     log = CarmenLog(path=str(path), params=params, skipped=skipped)
     f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
     if fl["r"]:
         ranges = _ranges(fl["r"], "FLASER", path, fl["ln"])
         log.flaser = LaserRecords(ranges, _poses(fl["lp"]), _poses(fl["op"]), f64(fl["ts"]), f64(fl["lts"]),
-                                  flaser_angles(ranges.shape[1]), None, torch.tensor(fl["ln"]))
+                                  flaser_angles(ranges.shape[1]), None, torch.tensor(fl["ln"]), str(path))
     if od["p"]:
         log.odom = OdometryRecords(_poses(od["p"]), f64(od["v"]).reshape(-1, 3), f64(od["ts"]), f64(od["lts"]))
     if rl["r"]:
         ranges = _ranges(rl["r"], "ROBOTLASER1", path, rl["ln"])
         angles, max_range = _angles_from(rl["h"], ranges.shape[1], "ROBOTLASER1", path, rl["ln"])
         log.robotlaser = LaserRecords(ranges, _poses(rl["lp"]), _poses(rl["op"]), f64(rl["ts"]), f64(rl["lts"]),
-                                      angles, max_range, torch.tensor(rl["ln"]))
+                                      angles, max_range, torch.tensor(rl["ln"]), str(path))
     if rw["r"]:
         ranges = _ranges(rw["r"], "RAWLASER1", path, rw["ln"])
         angles, max_range = _angles_from(rw["h"], ranges.shape[1], "RAWLASER1", path, rw["ln"])
-        log.rawlaser = RawLaserRecords(ranges, angles, f64(rw["ts"]), f64(rw["lts"]), max_range)
+        log.rawlaser = RawLaserRecords(ranges, angles, f64(rw["ts"]), f64(rw["lts"]), max_range,
+                                       torch.tensor(rw["ln"]), str(path))
     return log
 
 
@@ -353,12 +383,18 @@ def to_laser_scan(
             else its ROBOTLASER1 records).
         range_max: the max-range reading (m). Readings ``>= range_max`` are max-range readings
             (REP 117: clamped to ``range_max``); the Intel log's 81.83 m readings with
-            ``range_max = INTEL_MAX_RANGE`` (81.8). Default: the records' own max range, else
-            :data:`INTEL_MAX_RANGE`. A smaller value (e.g. 40 m) treats long returns as max range.
+            ``range_max = INTEL_MAX_RANGE`` (81.8). Default: the max range the records state
+            (ROBOTLASER1 / RAWLASER1), or :data:`INTEL_MAX_RANGE` for records that state none
+            (FLASER). A smaller value (e.g. 40 m) treats long returns as max range.
         range_min: readings below it are invalid (too close). CARMEN logs write 0 for no
             return on some lasers; with the default ``0.0`` such zeros stay valid hits, pass e.g.
             ``0.01`` to mask them out.
         angles: ``(B,)`` beam angles overriding the records' (see :func:`flaser_angles`).
+
+    Raises:
+        ValueError: ``range_max`` is not given and the records state a max range that is not a
+            positive finite number (e.g. 0: the value is not made up; pass the sensor's
+            ``range_max``); the message names the file and the first record's line.
     """
     if isinstance(records, CarmenLog):
         rec = records.flaser if records.flaser is not None else records.robotlaser
@@ -366,6 +402,19 @@ def to_laser_scan(
             raise ValueError(f"{records.path}: no FLASER or ROBOTLASER1 records")
         records = rec
     if range_max is None:
-        range_max = records.max_range if records.max_range else INTEL_MAX_RANGE
+        stated = records.max_range
+        if stated is None:
+            range_max = INTEL_MAX_RANGE
+        elif math.isfinite(stated) and stated > 0:
+            range_max = stated
+        else:
+            kind = "ROBOTLASER1" if isinstance(records, LaserRecords) else "RAWLASER1"
+            lines = getattr(records, "line_numbers", None)
+            where = f"{records.path or '<records>'}" + (f":{int(lines[0])}" if lines is not None and len(lines) else "")
+            raise ValueError(f"{where}: the {kind} records state max_range {stated}, not a positive range; "
+                             f"pass the sensor's range_max to to_laser_scan explicitly")
     a = records.angles if angles is None else torch.as_tensor(angles, dtype=torch.float32)
-    return LaserScan(records.ranges, a, range_min=range_min, range_max=float(range_max))
+    try:
+        return LaserScan(records.ranges, a, range_min=range_min, range_max=float(range_max))
+    except ValueError as exc:  # e.g. a header whose resolution gives non-increasing angles
+        raise ValueError(f"{getattr(records, 'path', None) or '<records>'}: {exc}") from None

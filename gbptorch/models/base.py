@@ -6,10 +6,24 @@ Convention:
     per pose ``(P, B)``. The sensor sits at ``sensor_offset`` (x, y, theta) on the robot.
     Models are ``torch.nn.Module``s: parameters and buffers move with ``.to(device)`` and are
     saved in ``state_dict()``; fitting is a separate function next to each model.
+
+Inputs:
+    Every public method of a model that takes ``poses`` (``log_likelihood``,
+    ``region_log_likelihood``, ``sensor_poses`` and each subclass's own, e.g. the beam model's
+    ``expected_ranges``) accepts tensors, numpy arrays and lists: float32 / float64 are kept
+    (numpy float64 stays float64, lists become float32), integers become float32, and bool,
+    complex, float16 and bfloat16 poses raise ``TypeError`` naming the argument and the dtype
+    (:func:`~gbptorch.raycast.base.as_poses`; numpy and list poses go to the model's device).
+    Subclasses get this by being subclasses: the methods are wrapped when the class is created.
+    :meth:`MeasurementModel.check_inputs` then checks shapes (poses ``(P, 3)``, finite) and
+    re-validates the scan (:meth:`~gbptorch.scans.LaserScan.validate`: ranges and angles of one
+    length, finite and increasing angles), raising ``ValueError`` naming the argument.
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 import math
 from abc import ABC, abstractmethod
 from typing import Optional, Sequence, Union
@@ -18,6 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from gbptorch.geometry import sensor_to_world, wrap_angle
+from gbptorch.raycast.base import accepts_poses, as_poses
 from gbptorch.scans import LaserScan
 
 __all__ = ["MeasurementModel", "check_finite_poses", "sample_region_poses", "scan_beams"]
@@ -40,6 +55,7 @@ def sample_region_poses(
     """
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
+    poses = as_poses(poses)
     ext = torch.as_tensor(extent, dtype=poses.dtype, device=poses.device)
     if ext.dim() == 0:
         ext = torch.stack([ext, ext, torch.zeros_like(ext)])
@@ -67,12 +83,34 @@ def check_finite_poses(poses: Tensor) -> None:
         raise ValueError(f"poses must be finite: pose {i} is {poses[i].tolist()}")
 
 
+def _model_device(model) -> Optional[torch.device]:
+    """Where numpy / list poses go: the device of the model's ``sensor_offset`` buffer."""
+    offset = getattr(model, "sensor_offset", None)
+    return offset.device if isinstance(offset, Tensor) else None
+
+
+#: ``accepts_poses`` for model methods: numpy / list poses go to the model's device
+_pose_method = functools.partial(accepts_poses, device=_model_device)
+
+
 class MeasurementModel(nn.Module, ABC):
     """Base class of all range-finder / feature measurement models.
 
     Args:
         sensor_offset: the sensor's pose ``(x, y, theta)`` on the robot (default: at the origin).
+
+    Every public method with a ``poses`` argument, here and in subclasses, takes tensors, numpy
+    arrays and lists (see the module docstring's input policy).
     """
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        for name, attr in list(cls.__dict__.items()):
+            if name.startswith("_") or not inspect.isfunction(attr):
+                continue
+            wrapped = _pose_method(attr)
+            if wrapped is not attr:
+                setattr(cls, name, wrapped)
 
     def __init__(self, sensor_offset: Optional[Sequence[float]] = None) -> None:
         super().__init__()
@@ -81,15 +119,28 @@ class MeasurementModel(nn.Module, ABC):
             raise ValueError(f"sensor_offset must be (x, y, theta), got shape {tuple(offset.shape)}")
         self.register_buffer("sensor_offset", offset)
 
+    @_pose_method
     def sensor_poses(self, poses: Tensor) -> Tensor:
         """World sensor poses ``(P, 3)`` for robot poses ``(P, 3)``."""
         return sensor_to_world(poses, self.sensor_offset.to(poses))
 
     @staticmethod
     def check_inputs(scan: LaserScan, poses: Tensor) -> None:
-        """Shared argument checks (shapes of scan and poses)."""
+        """Shared argument checks: ``poses`` a float32 / float64 ``(P, 3)`` array of finite
+        poses, ``scan`` a valid :class:`LaserScan` (re-validated: its fields may have been
+        edited since it was built) with ranges ``(B,)`` or ``(P, B)``.
+
+        Raises:
+            TypeError: ``scan`` is not a LaserScan, or ``poses`` has an unsupported dtype.
+            ValueError: a shape or value is wrong (the message names the argument).
+        """
         if not isinstance(scan, LaserScan):
             raise TypeError(f"scan must be a LaserScan, got {type(scan).__name__}")
+        try:
+            scan.validate()
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"scan: {exc}") from None
+        poses = as_poses(poses)
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
         check_finite_poses(poses)
@@ -104,6 +155,7 @@ class MeasurementModel(nn.Module, ABC):
     def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:
         """``log p(z | x)`` for robot poses ``(P, 3)`` -> ``(P,)``."""
 
+    @_pose_method
     def region_log_likelihood(
         self,
         scan: LaserScan,

@@ -36,6 +36,7 @@ from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
 from gbptorch.models.base import MeasurementModel, check_finite_poses
+from gbptorch.raycast.base import as_poses
 
 __all__ = ["LandmarkObservation", "LandmarkModel"]
 
@@ -67,6 +68,23 @@ class LandmarkObservation:
         if self.signatures is None:
             self.signatures = torch.zeros_like(self.ranges)
         self.signatures = torch.as_tensor(self.signatures, dtype=self.ranges.dtype, device=self.ranges.device)
+        self.validate()
+
+    def validate(self) -> None:
+        """Check the shapes (run on construction, and again by :class:`LandmarkModel`, since the
+        fields can be reassigned afterwards). Non-finite values are not errors: such
+        observations are ignored (see the module docstring).
+
+        Raises:
+            TypeError: a field is not a tensor, or ``correspondences`` is not integer.
+            ValueError: ``ranges`` is not ``(K,)`` / ``(P, K)``, ``bearings`` or ``signatures``
+                differ from it in shape, or ``correspondences`` is not ``(K,)``.
+        """
+        for name in ("ranges", "bearings", "correspondences", "signatures"):
+            if not isinstance(getattr(self, name), Tensor):
+                raise TypeError(f"{name} must be a tensor, got {type(getattr(self, name)).__name__}")
+        if self.correspondences.is_floating_point() or self.correspondences.is_complex():
+            raise TypeError(f"correspondences must be integer landmark indices, got dtype {self.correspondences.dtype}")
         if self.ranges.dim() not in (1, 2):
             raise ValueError(f"ranges must be (K,) or (P, K), got {tuple(self.ranges.shape)}")
         if self.bearings.shape != self.ranges.shape or self.signatures.shape != self.ranges.shape:
@@ -173,6 +191,11 @@ class LandmarkModel(MeasurementModel):
     def check_inputs(self, obs: LandmarkObservation, poses: Tensor) -> None:  # type: ignore[override]
         if not isinstance(obs, LandmarkObservation):
             raise TypeError(f"obs must be a LandmarkObservation, got {type(obs).__name__}")
+        try:
+            obs.validate()
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"obs: {exc}") from None
+        poses = as_poses(poses)
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
         check_finite_poses(poses)

@@ -1,4 +1,4 @@
-"""The ray-caster interface shared by every implementation.
+"""The ray-caster interface shared by every implementation, and the pose-input policy.
 
 Convention:
     ``cast(poses (P, 3), angles (B,)) -> ranges (P, B)``: ``poses`` are *sensor* poses in the
@@ -8,18 +8,147 @@ Convention:
     are free unless ``unknown_is_occupied``; a ray starting inside an occupied cell returns 0.
     Implementations work on flat rays in the grid frame (:meth:`RayCaster.cast_rays`), so the
     map's origin (including its yaw) is applied exactly once, in :meth:`RayCaster.cast`.
+
+Inputs (:func:`as_poses`, applied by :meth:`RayCaster.cast` of every caster and by every public
+method of a measurement model that takes ``poses``):
+    ``poses`` and ``angles`` may be tensors, numpy arrays or (nested) lists. Float32 and float64
+    are kept (numpy float64 stays float64; Python lists become float32), integer values are
+    converted to float32; bool and complex inputs raise ``TypeError`` naming the argument and
+    its dtype. Casters also take float16 / bfloat16 poses (the cast runs in float32, the ranges
+    come back in the poses' dtype); measurement models reject them (their per-beam arithmetic
+    runs in the poses' dtype, where half precision cannot index a map cell).
+
+Gradients:
+    Casts are not differentiable: the traversals are discrete (integer cell steps, in-place
+    state updates), so :meth:`RayCaster.cast` detaches poses and angles that require gradients
+    and returns ranges without a gradient (the same values as for detached inputs).
 """
 
 from __future__ import annotations
 
+import functools
+import inspect
 from abc import ABC, abstractmethod
+from typing import Any, Callable, Optional
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from gbptorch.maps.grid import OccupancyGrid
 
-__all__ = ["RayCaster"]
+__all__ = ["RayCaster", "as_poses", "accepts_poses"]
+
+_FLOATS = (torch.float32, torch.float64)
+_HALF = (torch.float16, torch.bfloat16)
+
+
+def as_poses(value: Any, name: str = "poses", device: Optional[torch.device] = None,
+             allow_half: bool = False) -> Tensor:
+    """``value`` as a float32 / float64 tensor (see the module docstring's input policy).
+
+    Args:
+        value: a tensor, a numpy array or a (nested) list / tuple of numbers.
+        name: the argument's name, for the error messages.
+        device: where numpy arrays and lists go (tensors stay on their device).
+        allow_half: keep float16 / bfloat16 tensors (casters) instead of rejecting them.
+
+    Float32 / float64 tensors are returned as they are (no copy); numpy arrays and lists are
+    copied (float64 arrays stay float64, lists and float32 arrays become float32); integer
+    values become float32. Only the dtype is checked here: shapes are the caller's business.
+
+    Raises:
+        TypeError: ``value`` is not array-like, or its dtype is bool, complex, float16 or
+            bfloat16 (the latter two unless ``allow_half``); the message names ``name`` and the
+            dtype.
+    """
+    if isinstance(value, Tensor):
+        dt = value.dtype
+        if dt in _FLOATS or (allow_half and dt in _HALF):
+            return value
+        if dt in _HALF:
+            raise TypeError(f"{name} must be float32 or float64, got dtype {dt}: half precision cannot "
+                            f"address map cells (convert with {name}.float())")
+        if dt == torch.bool or dt.is_complex:
+            raise TypeError(f"{name} must be real numbers (float32 or float64), got dtype {dt}")
+        return value.to(torch.float32)  # integer poses
+    is_array = isinstance(value, np.ndarray)
+    if not (is_array or isinstance(value, (list, tuple, int, float, np.number))) or isinstance(value, bool):
+        raise TypeError(f"{name} must be a tensor, a numpy array or a list of numbers, got {type(value).__name__}")
+    if isinstance(value, (list, tuple)) and value and all(isinstance(v, Tensor) for v in value):
+        return as_poses(torch.stack(list(value)), name, device, allow_half)
+    try:
+        arr = np.asarray(value)
+    except ValueError as exc:  # ragged nested lists
+        raise ValueError(f"{name} must be a rectangular array of numbers: {exc}") from None
+    kind = arr.dtype.kind
+    if kind == "f" and arr.dtype.itemsize < 4:
+        if not allow_half:
+            raise TypeError(f"{name} must be float32 or float64, got dtype {arr.dtype}: half precision cannot "
+                            f"address map cells (convert with {name}.astype('float32'))")
+        dtype = torch.float16
+    elif kind == "f":
+        dtype = torch.float64 if (is_array and arr.dtype == np.float64) else torch.float32
+    elif kind in "iu":
+        dtype = torch.float32
+    else:  # bool, complex, strings, objects, dates
+        raise TypeError(f"{name} must be real numbers (float32 or float64), got dtype {arr.dtype}")
+    return torch.tensor(np.ascontiguousarray(arr), dtype=dtype, device=device)
+
+
+def accepts_poses(fn: Callable, device: Optional[Callable[[Any], Optional[torch.device]]] = None,
+                  allow_half: bool = False) -> Callable:
+    """Wrap the method ``fn(self, ..., poses, ...)`` so that its ``poses`` argument (positional
+    or keyword) goes through :func:`as_poses` first; ``device(self)`` gives the device for numpy
+    and list inputs. ``fn`` is returned unchanged when it has no ``poses`` parameter or is
+    wrapped already."""
+    if getattr(fn, "_accepts_poses", False):
+        return fn
+    params = inspect.signature(fn).parameters
+    if "poses" not in params:
+        return fn
+    positional = params["poses"].kind in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    index = list(params).index("poses") if positional else -1  # position in args, counting self
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if 0 <= index < len(args):
+            p = args[index]
+            if not (isinstance(p, Tensor) and p.dtype in _FLOATS):
+                dev = device(args[0]) if device is not None else None
+                args = args[:index] + (as_poses(p, "poses", dev, allow_half),) + args[index + 1:]
+        elif "poses" in kwargs:
+            p = kwargs["poses"]
+            if not (isinstance(p, Tensor) and p.dtype in _FLOATS):
+                dev = device(args[0]) if device is not None and args else None
+                kwargs["poses"] = as_poses(p, "poses", dev, allow_half)
+        return fn(*args, **kwargs)
+
+    wrapper._accepts_poses = True  # type: ignore[attr-defined]
+    return wrapper
+
+
+def _grid_device(caster: "RayCaster") -> Optional[torch.device]:
+    grid = getattr(caster, "grid", None)
+    return getattr(grid, "device", None)
+
+
+def _cast_inputs(fn: Callable) -> Callable:
+    """:meth:`RayCaster.cast` input policy for ``fn(self, poses, angles)``: both through
+    :func:`as_poses` (half-precision poses allowed), angles on the poses' device."""
+    if getattr(fn, "_accepts_poses", False):
+        return fn
+
+    @functools.wraps(fn)
+    def cast(self, poses, angles):
+        if not (isinstance(poses, Tensor) and poses.dtype in _FLOATS):
+            poses = as_poses(poses, "poses", _grid_device(self), allow_half=True)
+        if not (isinstance(angles, Tensor) and angles.is_floating_point()):
+            angles = as_poses(angles, "angles", poses.device, allow_half=True)
+        return fn(self, poses, angles)
+
+    cast._accepts_poses = True  # type: ignore[attr-defined]
+    return cast
 
 
 class RayCaster(ABC):
@@ -29,6 +158,9 @@ class RayCaster(ABC):
         grid: the occupancy grid.
         max_range: maximum range in metres.
         unknown_is_occupied: treat unknown cells as obstacles (default: free, as range_libc).
+
+    A subclass that overrides :meth:`cast` gets the same input policy (numpy / list / integer
+    inputs converted, bool and complex rejected): it is wrapped when the class is created.
     """
 
     def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False) -> None:
@@ -37,6 +169,11 @@ class RayCaster(ABC):
         self.grid = grid
         self.max_range = float(max_range)
         self.unknown_is_occupied = bool(unknown_is_occupied)
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if "cast" in cls.__dict__ and inspect.isfunction(cls.__dict__["cast"]):
+            cls.cast = _cast_inputs(cls.__dict__["cast"])
 
     def obstacle_mask(self) -> Tensor:
         """``(H, W)`` bool: cells that stop a ray."""
@@ -47,15 +184,24 @@ class RayCaster(ABC):
     def cast_rays(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         """Ranges (m) for flat rays ``x, y, theta (N,)`` given in the grid frame (metres)."""
 
+    @_cast_inputs
     def cast(self, poses: Tensor, angles: Tensor) -> Tensor:
-        """Ranges ``(P, B)`` for world sensor poses ``(P, 3)`` and beam angles ``(B,)``."""
+        """Ranges ``(P, B)`` for world sensor poses ``(P, 3)`` and beam angles ``(B,)``.
+
+        The ranges are in the poses' dtype (float32 for integer poses; half-precision poses are
+        cast in float32). Inputs that require gradients are detached: the result carries no
+        gradient (see the module docstring)."""
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
         if angles.dim() != 1:
             raise ValueError(f"angles must be (B,), got {tuple(angles.shape)}")
+        out_dtype = poses.dtype
+        poses, angles = poses.detach(), angles.detach()
+        if poses.dtype in _HALF:
+            poses = poses.to(torch.float32)
         g = self.grid.world_to_grid(poses)
         p, b = poses.shape[0], angles.shape[0]
         x = g[:, 0:1].expand(p, b).reshape(-1)
         y = g[:, 1:2].expand(p, b).reshape(-1)
         th = (g[:, 2:3] + angles.to(g)[None, :]).reshape(-1)
-        return self.cast_rays(x, y, th).reshape(p, b).to(poses.dtype)
+        return self.cast_rays(x, y, th).reshape(p, b).to(out_dtype)

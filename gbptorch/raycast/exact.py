@@ -8,7 +8,9 @@ Convention:
     ray that starts off the map is first advanced to where it enters the map (and returns
     ``max_range`` if it never does). A ray starting inside an obstacle cell returns 0.
     Obstacles are occupied cells (plus unknown cells when ``unknown_is_occupied``). When a ray
-    passes exactly through a cell corner (a tie), the x crossing is taken first.
+    passes exactly through a cell corner (a tie), the x crossing is taken first. The traversal
+    is not differentiable (it steps through integer cells and updates its state in place):
+    inputs that require gradients are detached and the ranges carry no gradient.
 
 Every active ray advances one cell boundary per step, all rays together; finished rays are
 compacted out after each step, so the cost per step falls as rays hit walls. A ray crosses at
@@ -114,7 +116,8 @@ class ExactCaster(RayCaster):
         """Ranges (m) ``(N,)`` for grid-frame rays ``x, y, theta (N,)``."""
         device, dt = x.device, self.dtype
         shape = x.shape
-        x, y, theta = (v.reshape(-1).to(dt) for v in (x, y, theta))
+        # the traversal updates its state in place: it is not differentiable, inputs are detached
+        x, y, theta = (v.detach().reshape(-1).to(dt) for v in (x, y, theta))
         n = x.numel()
         out = torch.full((n,), self.max_range, dtype=dt, device=device)
         if n == 0:
@@ -186,6 +189,7 @@ def traverse_cells(x: Tensor, y: Tensor, theta: Tensor, t_max: Tensor, shape: tu
     """
     dt = x.dtype
     h, w = int(shape[0]), int(shape[1])
+    x, y, theta, t_max = (v.detach() for v in (x, y, theta, t_max))  # in-place state: not differentiable
     px, py = x.reshape(-1) / resolution, y.reshape(-1) / resolution
     theta = theta.reshape(-1).to(dt)
     t_enter, t_exit, ix, iy, tmx0, tmy0, tdx, tdy, stx, sty = _dda_setup(px, py, theta, w, h)

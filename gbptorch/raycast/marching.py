@@ -3,7 +3,9 @@
 Convention:
     As :class:`~gbptorch.raycast.exact.ExactCaster`: grid-frame rays, range to the entry of the
     first obstacle cell clamped to ``max_range``, off-map space free (``max_range`` when a ray
-    leaves the map), 0 when a ray starts inside an obstacle.
+    leaves the map), 0 when a ray starts inside an obstacle. Not differentiable (the march
+    updates its state in place): inputs that require gradients are detached, the ranges carry
+    no gradient.
 
 The step field. The grid's distance field ``D`` is the distance between cell *centres* and the
 nearest obstacle cell centre, so every obstacle cell lies at an integer offset ``(a, b)`` with
@@ -127,7 +129,8 @@ class MarchingCaster(RayCaster):
     def cast_rays(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         """Ranges (m) ``(N,)`` for grid-frame rays ``x, y, theta (N,)``."""
         shape = x.shape
-        x, y, theta = (v.reshape(-1).to(torch.float32) for v in (x, y, theta))
+        # the march updates its state in place: it is not differentiable, inputs are detached
+        x, y, theta = (v.detach().reshape(-1).to(torch.float32) for v in (x, y, theta))
         return self._march(x, y, theta).reshape(shape)
 
     def _initial_state(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
