@@ -3,13 +3,15 @@
 Composes ``conf/config.yaml`` with Hydra, builds the map with ``hydra.utils.instantiate``, runs
 the chosen experiment and writes its results and plots into Hydra's run directory under
 ``outputs/``. In a multirun (``-m``) a failing job is logged to ``error.txt`` in its folder and
-the sweep goes on with the next job.
+the sweep goes on with the next job; at the end the failed jobs are listed on stderr and the
+exit status is 1 (with Hydra's basic launcher, which runs the jobs in this process).
 """
 
 from __future__ import annotations
 
 import inspect
 import logging
+import sys
 import traceback
 from pathlib import Path
 
@@ -23,14 +25,25 @@ from omegaconf import DictConfig, OmegaConf
 log = logging.getLogger("gbptorch")
 
 
+_DTYPES = ("float32", "float64")
+
+# multirun bookkeeping of this process: jobs run and the failed ones (basic launcher)
+_JOBS: list[str] = []
+_FAILED_JOBS: list[str] = []
+
+
 def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
     """Instantiate the map and the experiment from ``cfg`` and run it in ``output_dir``."""
+    # the experiments check their own settings; the device is checked before the map is built
+    from gbptorch.experiments.common import check_device
+
+    check_device(cfg.device)
     output_dir.mkdir(parents=True, exist_ok=True)
     (output_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     grid = instantiate(cfg.map)
     exp_cfg = OmegaConf.to_container(cfg.experiment, resolve=True)
     name = exp_cfg.pop("name")
-    experiment = instantiate(exp_cfg, _partial_=True)
+    experiment = instantiate(exp_cfg, _partial_=True, _convert_="all")  # plain lists and dicts
     sensor = OmegaConf.to_container(cfg.sensor, resolve=True)
     # the model / filter configs go to experiments that take them (simulate does not)
     params = inspect.signature(experiment.func).parameters
@@ -45,19 +58,46 @@ def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
     return results
 
 
+def _job_label(hc) -> str:
+    overrides = " ".join(hc.overrides.task)
+    return f"#{hc.job.num} ({overrides})" if overrides else f"#{hc.job.num}"
+
+
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    torch.set_default_dtype(getattr(torch, cfg.dtype))
-    output_dir = Path(HydraConfig.get().runtime.output_dir)
+    hc = HydraConfig.get()
+    output_dir = Path(hc.runtime.output_dir)
+    multirun = hc.mode == RunMode.MULTIRUN
+    if multirun:
+        _JOBS.append(_job_label(hc))
+        (output_dir / "error.txt").unlink(missing_ok=True)  # from an earlier sweep into this folder
     try:
+        if cfg.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be one of {list(_DTYPES)}, got {cfg.dtype!r}")
+        torch.set_default_dtype(getattr(torch, cfg.dtype))
         run_experiment(cfg, output_dir)
-    except Exception:
-        if HydraConfig.get().mode != RunMode.MULTIRUN:
+    except Exception as exc:
+        if not multirun:
             raise
-        # task wrapper: one failed job must not kill the sweep
+        # task wrapper: one failed job must not kill the sweep; cli() reports it at the end
+        output_dir.mkdir(parents=True, exist_ok=True)
         (output_dir / "error.txt").write_text(traceback.format_exc())
-        log.exception("job failed; continuing the sweep")
+        first = (str(exc).strip().splitlines() or [""])[0]
+        _FAILED_JOBS.append(f"{_job_label(hc)}: {type(exc).__name__}: {first} [{output_dir / 'error.txt'}]")
+        log.exception("job %s failed; continuing the sweep", _job_label(hc))
+
+
+def cli() -> None:
+    """``main()``, then a non-zero exit status when jobs of a multirun failed (listed on stderr)."""
+    _JOBS.clear()
+    _FAILED_JOBS.clear()
+    main()
+    if _FAILED_JOBS:
+        sys.stderr.write(f"{len(_FAILED_JOBS)} of {len(_JOBS)} jobs failed:\n")
+        for line in _FAILED_JOBS:
+            sys.stderr.write(f"  {line}\n")
+        sys.exit(1)
 
 
 if __name__ == "__main__":
-    main()
+    cli()

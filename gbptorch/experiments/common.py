@@ -43,7 +43,8 @@ from gbptorch.sim import ScanSimulator
 __all__ = [
     "Sensor", "build_sensor", "write_json", "to_jsonable", "build_model", "build_filter", "build_motion",
     "make_generator", "derive_seed", "grid_key", "ResultsStore", "write_csv", "mean_ci", "wilson_interval",
-    "model_configs", "filter_fraction_within", "filter_estimate", "progress",
+    "model_configs", "filter_fraction_within", "filter_estimate", "progress", "check_device", "check_int",
+    "check_ints", "check_float", "check_floats", "run_signature", "model_signature",
 ]
 
 log = logging.getLogger("gbptorch")
@@ -99,6 +100,119 @@ def derive_seed(seed: int, *parts: Any) -> int:
 def make_generator(seed: int, *parts: Any, device="cpu") -> torch.Generator:
     """A ``torch.Generator`` seeded with :func:`derive_seed` (CPU draws are moved by callers)."""
     return torch.Generator(device="cpu").manual_seed(derive_seed(seed, *parts))
+
+
+# ------------------------------------------------------------------------------ validation
+def check_device(device: Any) -> torch.device:
+    """``device`` as a ``torch.device``; a ``ValueError`` naming the setting when it is not a
+    device gbptorch runs on (``cpu``, ``cuda[:N]``) or not available on this machine."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"device={device!r} is not a torch device ({exc})") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device={device} requested but torch.cuda.is_available() is False")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"device={device} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    elif dev.type != "cpu":
+        raise ValueError(f"device={device} is not supported: use cpu or cuda[:N]")
+    return dev
+
+
+def _as_int(key: str, value: Any, what: str) -> int:
+    if isinstance(value, bool):
+        raise ValueError(f"{key} must be {what}, got {value!r}")
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        return int(value)
+    if isinstance(value, str):
+        try:
+            return int(value.strip())
+        except ValueError:
+            pass
+    raise ValueError(f"{key} must be {what}, got {value!r}")
+
+
+def check_int(key: str, value: Any, minimum: int = 1, optional: bool = False) -> Optional[int]:
+    """``value`` as an ``int >= minimum`` (``None`` passes when ``optional``); else a
+    ``ValueError`` naming ``key``, e.g. ``experiment.num_poses must be >= 1, got -3``."""
+    if value is None and optional:
+        return None
+    v = _as_int(key, value, f"an integer >= {minimum}" + (" or null" if optional else ""))
+    if v < minimum:
+        raise ValueError(f"{key} must be >= {minimum}, got {value!r}")
+    return v
+
+
+def check_ints(key: str, values: Any, minimum: int = 1) -> list[int]:
+    """A non-empty list of ``int >= minimum`` from one value or a list (``ValueError`` naming ``key``)."""
+    if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        values = [values]
+    values = list(values)
+    if not values:
+        raise ValueError(f"{key} must not be empty")
+    return [check_int(key, v, minimum) for v in values]  # type: ignore[misc]
+
+
+def check_float(key: str, value: Any, low: Optional[float] = None, high: Optional[float] = None,
+                low_open: bool = False, high_open: bool = False, optional: bool = False) -> Optional[float]:
+    """``value`` as a finite float in the interval given by ``low`` / ``high`` (open ends with
+    ``low_open`` / ``high_open``); else a ``ValueError`` naming ``key``."""
+    if value is None and optional:
+        return None
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key} must be a number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{key} must be finite, got {value!r}")
+    if low is not None and (v <= low if low_open else v < low):
+        raise ValueError(f"{key} must be {'>' if low_open else '>='} {low:g}, got {value!r}")
+    if high is not None and (v >= high if high_open else v > high):
+        raise ValueError(f"{key} must be {'<' if high_open else '<='} {high:g}, got {value!r}")
+    return v
+
+
+def check_floats(key: str, values: Any, length: Optional[int] = None, **bounds: Any) -> list[float]:
+    """A list of floats (``length`` of them when given), each checked like :func:`check_float`."""
+    if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+        raise ValueError(f"{key} must be a list of numbers, got {values!r}")
+    values = list(values)
+    if length is not None and len(values) != length:
+        raise ValueError(f"{key} must have {length} entries, got {len(values)}: {values!r}")
+    return [check_float(key, v, **bounds) for v in values]  # type: ignore[misc]
+
+
+# ------------------------------------------------------------------------------ resume signatures
+_NOT_RESULTS = ("grid", "output_dir", "cache_dir", "cache_casts", "_", "models", "model", "model_library")
+
+
+def run_signature(params: Mapping[str, Any], grid: OccupancyGrid, exclude: Iterable[str] = (),
+                  **resolved: Any) -> dict:
+    """The settings an experiment's shared results depend on, for :class:`ResultsStore`.
+
+    ``params`` are the experiment function's arguments (``locals()`` at its start): every
+    argument goes in except the grid (replaced by its name and cell fingerprint), the output
+    folder, cache locations, the model choice (each unit records its own model config,
+    :func:`model_signature`) and ``exclude`` (the lists a unit key already names, such as beam or
+    particle counts). The default torch dtype goes in too; ``resolved`` replaces entries by
+    their resolved values (the filter config actually used, the waypoints of ``auto``)."""
+    skip = set(_NOT_RESULTS) | set(exclude)
+    sig = {k: v for k, v in params.items() if k not in skip}
+    sig.update(resolved)
+    sig["map"] = {"name": grid.name, "fingerprint": grid.fingerprint()}
+    sig["device"] = str(params.get("device", "cpu"))
+    sig["dtype"] = str(torch.get_default_dtype())
+    return to_jsonable(sig)
+
+
+def model_signature(model_cfg: Mapping[str, Any]) -> dict:
+    """The part of a model config a unit's results depend on (all of it but cache locations)."""
+    return to_jsonable({k: v for k, v in dict(model_cfg).items() if k != "cache_dir"})
 
 
 def grid_key(grid: OccupancyGrid) -> str:
@@ -311,7 +425,7 @@ def to_jsonable(obj: Any) -> Any:
         return bool(obj)
     if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
+    if isinstance(obj, Sequence) and not isinstance(obj, (str, bytes)):  # lists, tuples, OmegaConf ListConfig
         return [to_jsonable(v) for v in obj]
     return obj
 
@@ -346,17 +460,24 @@ def write_csv(rows: Iterable[Mapping[str, Any]], path) -> Path:
 
 
 class ResultsStore:
-    """An incrementally written ``results.json``: ``{"config": ..., "units": {key: result}}``.
+    """An incrementally written ``results.json``: ``{"signature": ..., "units": {key: result}}``.
 
     Each finished unit (e.g. one model and beam count) is written at once (atomically); a rerun
-    in the same folder with the same ``config`` signature skips the units already there, so an
-    interrupted run loses at most the unit in progress. A folder whose stored signature differs
-    is not mixed: the old units are dropped (and a warning logged)."""
+    in the same folder skips the units already there, so an interrupted run loses at most the
+    unit in progress. Two levels of settings decide what may be reused:
+
+    - ``signature``: the settings every unit depends on (:func:`run_signature`: map, sensor,
+      filter, seed, device, dtype, the experiment's parameters). A folder whose stored signature
+      differs is not mixed: its old units are dropped (and a warning logged).
+    - the unit signature given to :meth:`has` and :meth:`put` (:func:`model_signature`: the
+      unit's model config): a stored unit computed with another one is dropped and recomputed.
+    """
 
     def __init__(self, path, signature: Mapping[str, Any], header: Optional[Mapping[str, Any]] = None) -> None:
         self.path = Path(path)
         self.signature = to_jsonable(dict(signature))
-        self.data: dict = {"signature": self.signature, **to_jsonable(dict(header or {})), "units": {}}
+        self.data: dict = {"signature": self.signature, **to_jsonable(dict(header or {})), "units": {},
+                           "unit_signatures": {}}
         if self.path.exists():
             try:
                 old = json.loads(self.path.read_text())
@@ -364,11 +485,26 @@ class ResultsStore:
                 old = None
             if old is not None and old.get("signature") == self.signature:
                 self.data["units"] = dict(old.get("units", {}))
+                self.data["unit_signatures"] = dict(old.get("unit_signatures", {}))
             elif old is not None:
                 log.warning("%s was written with other settings; starting afresh", self.path)
 
+    def has(self, key: str, unit_signature: Optional[Mapping[str, Any]] = None) -> bool:
+        """Whether unit ``key`` is stored and was computed with ``unit_signature`` (a stored unit
+        with another unit signature is dropped, so it is recomputed)."""
+        if key not in self.data["units"]:
+            return False
+        want = None if unit_signature is None else to_jsonable(dict(unit_signature))
+        if self.data["unit_signatures"].get(key) == want:
+            return True
+        log.warning("%s: unit %s was computed with other settings; recomputing it", self.path, key)
+        del self.data["units"][key]
+        self.data["unit_signatures"].pop(key, None)
+        return False
+
     def __contains__(self, key: str) -> bool:
-        return key in self.data["units"]
+        """``key in store``: :meth:`has` with no unit signature."""
+        return self.has(key)
 
     def __getitem__(self, key: str):
         return self.data["units"][key]
@@ -377,8 +513,9 @@ class ResultsStore:
     def units(self) -> dict:
         return self.data["units"]
 
-    def put(self, key: str, value: Any) -> None:
+    def put(self, key: str, value: Any, unit_signature: Optional[Mapping[str, Any]] = None) -> None:
         self.data["units"][key] = to_jsonable(value)
+        self.data["unit_signatures"][key] = None if unit_signature is None else to_jsonable(dict(unit_signature))
         self.save()
 
     def update(self, **fields: Any) -> None:

@@ -36,8 +36,9 @@ import matplotlib.pyplot as plt
 import torch
 
 from gbptorch.experiments.common import (
-    progress, ResultsStore, build_filter, build_model, build_sensor, filter_fraction_within, make_generator, model_configs,
-    wilson_interval, write_csv,
+    progress, ResultsStore, build_filter, build_model, build_sensor, check_device, check_float, check_floats, check_int,
+    check_ints, filter_fraction_within, make_generator, model_configs, model_signature, run_signature, wilson_interval,
+    write_csv,
 )
 from gbptorch.experiments.tracking import _DEFAULT_FILTER, resolve_waypoints
 from gbptorch.maps.grid import OccupancyGrid
@@ -96,17 +97,28 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         motion_noise: Sequence[float] = (0.0025, 0.0025, 0.0025, 0.0025), cache_dir: Optional[str] = None,
         **_: Any) -> dict:
     """Run the global-localization study (module docstring); returns the results dict."""
+    params = dict(locals())
+    check_device(device)
+    check_int("experiment.num_beams", num_beams, optional=True)
+    counts = check_ints("experiment.num_particles", num_particles)
+    check_int("experiment.num_trials", num_trials)
+    check_int("experiment.integrations", integrations)
+    check_float("experiment.success_radius", success_radius, low=0.0, low_open=True)
+    check_float("experiment.success_fraction", success_fraction, low=0.0, high=1.0, high_open=True)
+    check_float("experiment.step", step, low=0.0, low_open=True)
+    check_float("experiment.turn_step_deg", turn_step_deg, low=0.0, low_open=True)
+    check_floats("experiment.motion_noise", motion_noise, length=4, low=0.0)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = model_configs(models, model, model_library)
     fcfg = dict(filter or _DEFAULT_FILTER)
-    counts = [int(num_particles)] if isinstance(num_particles, (int, float)) else [int(n) for n in num_particles]
     wps = resolve_waypoints(grid, waypoints)
     s = build_sensor(grid, sensor, device=device, num_beams=num_beams)
-    settings = dict(map=grid.name, sensor=dict(sensor, num_beams=s.num_beams), seed=seed, filter=fcfg,
-                    num_trials=num_trials, integrations=integrations, success_radius=success_radius,
-                    success_fraction=success_fraction, waypoints=wps, step=step, motion_noise=list(motion_noise))
+    settings = run_signature(params, grid, experiment="global_localization", exclude=("num_particles",),
+                             sensor=dict(sensor, num_beams=s.num_beams), num_beams=s.num_beams, filter=fcfg,
+                             waypoints=wps)
+    usigs = {name: model_signature(mcfg) for name, mcfg in mcfgs.items()}
     store = ResultsStore(out / "results.json", settings, header=dict(
         experiment="global_localization", map=grid.name, models=list(mcfgs), num_particles=counts,
         num_beams=s.num_beams))
@@ -117,7 +129,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         m = None
         for n in progress(counts, f"global localization, {name}"):
             key = f"{name}/{n}"
-            if key in store:
+            if store.has(key, usigs[name]):
                 continue
             if m is None:
                 m = build_model(mcfg, grid, s, make_generator(seed, "model", name, s.num_beams), cache_dir=cache_dir)
@@ -133,7 +145,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
             res = dict(model=name, num_particles=n, trials=len(succ), successes=int(sum(succ)),
                        success_rate=sum(succ) / len(succ), ci_low=lo, ci_high=hi, fraction_within=fracs,
                        final_error=errs, seconds=time.perf_counter() - tu)
-            store.put(key, res)
+            store.put(key, res, usigs[name])
             log.info("global %-16s %6d particles: success %d/%d (%.2f) in %.1f s", name, n, res["successes"],
                      res["trials"], res["success_rate"], res["seconds"])
     store.update(total_seconds=time.perf_counter() - t_start)

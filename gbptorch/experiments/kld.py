@@ -66,7 +66,8 @@ import matplotlib.pyplot as plt
 import torch
 
 from gbptorch.experiments.common import (
-    ResultsStore, build_model, build_sensor, canonical_angles, make_generator, mean_ci, model_configs, write_csv,
+    ResultsStore, build_model, build_sensor, canonical_angles, check_device, check_float, check_floats, check_int,
+    check_ints, make_generator, mean_ci, model_configs, model_signature, run_signature, write_csv,
 )
 from gbptorch.geometry import wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
@@ -255,17 +256,32 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         num_true_cells: Optional[int] = 20, test_scans: int = 5, epsilon: float = 1e-10,
         cache_dir: Optional[str] = None, cache_casts: bool = True, **_: Any) -> dict:
     """Run the KL-D study (module docstring); returns the results dict (also on disk)."""
+    params = dict(locals())
+    check_device(device)
+    beams = (check_ints("sensor.num_beams", sensor["num_beams"]) if num_beams is None
+             else check_ints("experiment.num_beams", num_beams))
+    if bounds is not None:
+        bounds = check_floats("experiment.bounds", bounds, length=4)
+        if not (bounds[0] < bounds[1] and bounds[2] < bounds[3]):
+            raise ValueError(f"experiment.bounds must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax, "
+                             f"got {bounds}")
+    check_float("experiment.cell_size", cell_size, low=0.0, low_open=True)
+    check_int("experiment.heading_bins", heading_bins)
+    check_int("experiment.samples", samples)
+    check_int("experiment.oversample", oversample)
+    check_float("experiment.min_free_fraction", min_free_fraction, low=0.0, high=1.0)
+    check_float("experiment.clearance", clearance, low=0.0)
+    check_int("experiment.num_true_cells", num_true_cells, optional=True)
+    check_int("experiment.test_scans", test_scans)
+    check_float("experiment.epsilon", epsilon, low=0.0, high=1.0)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = model_configs(models, model, model_library)
-    beams = [int(sensor["num_beams"])] if num_beams is None else (
-        [int(num_beams)] if isinstance(num_beams, (int, float, str)) else [int(b) for b in num_beams])
-    settings = dict(map=grid.name, sensor={k: v for k, v in sensor.items() if k != "num_beams"}, seed=seed,
-                    bounds=None if bounds is None else [float(v) for v in bounds], cell_size=cell_size,
-                    heading_bins=heading_bins, samples=samples, oversample=oversample,
-                    min_free_fraction=min_free_fraction, clearance=clearance, num_true_cells=num_true_cells,
-                    test_scans=test_scans, epsilon=epsilon)
+    # the beam count is in each unit's key (the casts are shared by every beam count)
+    settings = run_signature(params, grid, experiment="kld", exclude=("num_beams",),
+                             sensor={k: v for k, v in sensor.items() if k != "num_beams"}, bounds=bounds)
+    usigs = {name: model_signature(mcfg) for name, mcfg in mcfgs.items()}
     t0 = time.perf_counter()
     cells = make_cells(grid, bounds, cell_size, heading_bins, samples, make_generator(seed, "kld", "cells"),
                        oversample, min_free_fraction, clearance)
@@ -283,7 +299,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         true_cells=true_idx.tolist(), true_cell_centres=cells.centres[true_idx],
         models=list(mcfgs), num_beams=beams))
     log.info("kld: %d cells (%s), %d true cells x %d scans", c, cells.shape, true_idx.numel(), test_scans)
-    todo = [(name, b) for b in beams for name in mcfgs if f"{name}/{b}" not in store]
+    todo = [(name, b) for b in beams for name in mcfgs if not store.has(f"{name}/{b}", usigs[name])]
     if todo:
         base = build_sensor(grid, sensor, device=device)
         union_b = sorted({b for _, b in todo})
@@ -298,7 +314,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                                          generator=make_generator(seed, "kld", "scans", b))
             for name, mcfg in mcfgs.items():
                 key = f"{name}/{b}"
-                if key in store:
+                if store.has(key, usigs[name]):
                     continue
                 tu = time.perf_counter()
                 m = build_model(mcfg, grid, s, make_generator(seed, "kld", "model", name, b), cache_dir=cache_dir)
@@ -313,7 +329,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                 res = dict(model=name, num_beams=b, kld=mean_ci(kl), neg_log_q_true=mean_ci(nlq),
                            kld_per_true_cell=kl, neg_log_q_true_per_cell=nlq, rank_of_true_cell=rank,
                            top1=sum(r == 0 for r in rank) / len(rank), seconds=time.perf_counter() - tu)
-                store.put(key, res)
+                store.put(key, res, usigs[name])
                 log.info("kld %-16s %3d beams: KL-D %.3f (+- %.3f) in %.1f s", name, b, res["kld"]["mean"],
                          res["kld"]["std"], res["seconds"])
     store.update(total_seconds=time.perf_counter() - t0)

@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from gbptorch.experiments.common import (
-    ResultsStore, build_filter, build_model, build_sensor, make_generator, model_configs, write_csv,
+    ResultsStore, build_filter, build_model, build_sensor, check_device, check_int, check_ints, make_generator,
+    model_configs, model_signature, run_signature, write_csv,
 )
 from gbptorch.experiments.tracking import _DEFAULT_FILTER
 from gbptorch.maps.grid import OccupancyGrid
@@ -74,19 +75,26 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         num_beams: Optional[int] = 31, num_particles: Sequence[int] = (100, 300, 1000, 3000), repeats: int = 3,
         warmup: int = 1, cache_dir: Optional[str] = None, **_: Any) -> dict:
     """Run the timing study (module docstring); returns the results dict (also on disk)."""
+    params = dict(locals())
+    check_device(device)
+    check_int("experiment.num_beams", num_beams, optional=True)
+    counts = check_ints("experiment.num_particles", num_particles)
+    check_int("experiment.repeats", repeats)
+    check_int("experiment.warmup", warmup, minimum=0)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = model_configs(models, model, model_library)
     fcfg = dict(filter or _DEFAULT_FILTER)
     fcfg["ess_threshold"] = 1.0  # resample every iteration: the full cost
-    counts = [int(num_particles)] if isinstance(num_particles, (int, float)) else [int(n) for n in num_particles]
     s = build_sensor(grid, sensor, device=device, num_beams=num_beams)
     machine = dict(platform=platform.platform(), processor=platform.processor(), torch=torch.__version__,
                    threads=torch.get_num_threads(), device=str(device),
                    cuda=torch.cuda.get_device_name(0) if torch.device(device).type == "cuda" else None)
-    settings = dict(map=grid.name, sensor=dict(sensor, num_beams=s.num_beams), seed=seed, filter=fcfg,
-                    repeats=repeats, warmup=warmup, machine=machine)
+    settings = run_signature(params, grid, experiment="timing", exclude=("num_particles",),
+                             sensor=dict(sensor, num_beams=s.num_beams), num_beams=s.num_beams, filter=fcfg,
+                             machine=machine)
+    usigs = {name: model_signature(mcfg) for name, mcfg in mcfgs.items()}
     store = ResultsStore(out / "results.json", settings, header=dict(
         experiment="timing", map=grid.name, models=list(mcfgs), num_particles=counts, num_beams=s.num_beams))
     pose = grid.sample_free_poses(1, generator=make_generator(seed, "timing", "pose"), clearance=0.3)[0]
@@ -94,7 +102,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         m = None
         for n in counts:
             key = f"{name}/{n}"
-            if key in store:
+            if store.has(key, usigs[name]):
                 continue
             if m is None:
                 m = build_model(mcfg, grid, s, make_generator(seed, "model", name, s.num_beams), cache_dir=cache_dir)
@@ -109,7 +117,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                        seconds_simulate=med["simulate"], seconds_predict=med["predict"],
                        all_seconds=[p["total"] for p in parts],
                        likelihoods_per_second=n / med["update"] if med["update"] > 0 else float("inf"))
-            store.put(key, res)
+            store.put(key, res, usigs[name])
             log.info("timing %-16s %7d particles: %.4f s/iteration (%.3g likelihoods/s)", name, n,
                      res["seconds"], res["likelihoods_per_second"])
     slopes = {}

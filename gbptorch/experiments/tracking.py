@@ -40,7 +40,8 @@ import matplotlib.pyplot as plt
 import torch
 
 from gbptorch.experiments.common import (
-    progress, ResultsStore, build_filter, build_model, build_sensor, filter_estimate, make_generator, mean_ci, model_configs,
+    progress, ResultsStore, build_filter, build_model, build_sensor, check_device, check_float, check_floats, check_int,
+    check_ints, filter_estimate, make_generator, mean_ci, model_configs, model_signature, run_signature,
     wilson_interval, write_csv,
 )
 from gbptorch.geometry import wrap_angle
@@ -99,17 +100,30 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         init_std: Sequence[float] = (0.1, 0.1, 0.05), divergence_threshold: float = 1.0,
         cache_dir: Optional[str] = None, **_: Any) -> dict:
     """Run the tracking study (module docstring); returns the results dict (also on disk)."""
+    params = dict(locals())
+    check_device(device)
+    beams = (check_ints("sensor.num_beams", sensor["num_beams"]) if num_beams is None
+             else check_ints("experiment.num_beams", num_beams))
+    check_int("experiment.num_runs", num_runs)
+    check_int("experiment.num_particles", num_particles, optional=True)
+    check_int("experiment.max_steps", max_steps, optional=True)
+    check_float("experiment.step", step, low=0.0, low_open=True)
+    check_float("experiment.turn_step_deg", turn_step_deg, low=0.0, low_open=True)
+    check_floats("experiment.motion_noise", motion_noise, length=4, low=0.0)
+    check_floats("experiment.init_std", init_std, length=3, low=0.0)
+    check_float("experiment.divergence_threshold", divergence_threshold, low=0.0, low_open=True)
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = model_configs(models, model, model_library)
     fcfg = dict(filter or _DEFAULT_FILTER)
-    beams = [int(sensor["num_beams"])] if num_beams is None else (
-        [int(num_beams)] if isinstance(num_beams, (int, float, str)) else [int(b) for b in num_beams])
     wps = resolve_waypoints(grid, waypoints)
-    settings = dict(map=grid.name, sensor={k: v for k, v in sensor.items() if k != "num_beams"}, seed=seed,
-                    filter=fcfg, num_particles=num_particles, waypoints=wps, step=step, turn_step_deg=turn_step_deg,
-                    max_steps=max_steps, motion_noise=list(motion_noise), init_std=list(init_std))
+    # beam count and run index are in each unit's key (a run's odometry depends on the seed and its
+    # index only); the divergence threshold enters only the summary, recomputed every time
+    settings = run_signature(params, grid, experiment="tracking",
+                             exclude=("num_beams", "num_runs", "divergence_threshold"),
+                             sensor={k: v for k, v in sensor.items() if k != "num_beams"}, filter=fcfg, waypoints=wps)
+    usigs = {name: model_signature(mcfg) for name, mcfg in mcfgs.items()}
     store = ResultsStore(out / "results.json", settings,
                          header=dict(experiment="tracking", map=grid.name, models=list(mcfgs), num_beams=beams,
                                      num_runs=num_runs, divergence_threshold=divergence_threshold))
@@ -120,13 +134,13 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         built: dict = {}
         for r in progress(range(num_runs), f"tracking, {b} beams"):
             keys = {name: f"{name}/{b}/{r}" for name in mcfgs}
-            if all(k in store for k in keys.values()):
+            if all(store.has(k, usigs[name]) for name, k in keys.items()):
                 continue
             sim_run = simulate_run(grid, wps, s.simulator, s.angles, step=step, turn_step=math.radians(turn_step_deg),
                                    motion_noise=tuple(motion_noise), generator=make_generator(seed, "run", r),
                                    max_steps=max_steps)
             for name, mcfg in mcfgs.items():
-                if keys[name] in store:
+                if store.has(keys[name], usigs[name]):
                     continue
                 if name not in built:
                     built[name] = build_model(mcfg, grid, s, make_generator(seed, "model", name, b),
@@ -134,7 +148,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                 filt = build_filter(fcfg, built[name], grid, make_generator(seed, "filter", name, b, r), num_particles)
                 pos, head, sec = track(filt, sim_run, init_std)
                 store.put(keys[name], dict(model=name, num_beams=b, run=r, position_error=pos, heading_error=head,
-                                           seconds_per_iteration=sec))
+                                           seconds_per_iteration=sec), usigs[name])
                 log.info("tracking %-16s %3d beams run %d: mean error %.3f m, final %.3f m (%.3f s/it)",
                          name, b, r, sum(pos) / len(pos), pos[-1], sec)
     summary = summarize(store.units, divergence_threshold)
