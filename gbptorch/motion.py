@@ -46,9 +46,38 @@ from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
 
-__all__ = ["OdometryMotionModel", "decompose_odometry", "compose_increment"]
+__all__ = ["OdometryMotionModel", "decompose_odometry", "compose_increment", "check_odometry", "MAX_ODOMETRY"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+
+MAX_ODOMETRY = 1e6
+"""Largest accepted odometry coordinate magnitude (m for x, y; rad for an unwrapped heading):
+beyond it a reading is corrupt (at 1e6 m float32 resolves 6 cm; a 1e30 reading turns every
+particle into garbage without an error)."""
+
+
+def check_odometry(value, name: str, max_abs: float = MAX_ODOMETRY) -> Tensor:
+    """Validate an odometry pose ``(..., 3)`` (tensor, array or sequence) where it enters a
+    filter; returns it as a tensor (as ``torch.as_tensor`` gives it). Raises ``ValueError``
+    naming ``name`` when it is not numeric, not ``(..., 3)``, not finite, or has a coordinate
+    beyond ``max_abs`` (m, rad)."""
+    try:
+        t = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{name} must be an odometry pose (x, y, theta), got {value!r}: {e}") from None
+    if t.dtype == torch.bool or t.is_complex():
+        raise ValueError(f"{name} must be a real (x, y, theta) pose, got dtype {t.dtype}")
+    if t.dim() < 1 or t.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (3,) or (..., 3) (x, y, theta), got {tuple(t.shape)}")
+    t64 = t.to(torch.float64)
+    if not bool(torch.isfinite(t64).all()):
+        raise ValueError(f"{name} must be finite, got {value!r}" if t.numel() <= 12
+                         else f"{name} must be finite: {int((~torch.isfinite(t64)).sum())} non-finite entries")
+    big = float(t64.abs().max()) if t.numel() else 0.0
+    if big > max_abs:
+        raise ValueError(f"{name} has a coordinate of magnitude {big:.3g}, beyond {max_abs:.3g} (m / rad): "
+                         "a corrupt odometry reading?")
+    return t
 
 
 def decompose_odometry(prev: Tensor, now: Tensor, eps: float = 0.01) -> tuple[Tensor, Tensor, Tensor]:

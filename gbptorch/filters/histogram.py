@@ -13,41 +13,86 @@ heading layer ``theta_k`` is shifted by ``trans (cos(theta_k + rot1), sin(theta_
 (circular) heading axis (linear interpolation), and the result is convolved with a separable
 Gaussian kernel whose standard deviations come from the motion model's noise:
 ``sigma_xy^2 = var(trans) + trans^2 var(rot1)`` and ``sigma_theta^2 = var(rot1) + var(rot2)``
-(an isotropic approximation of the sampled model's banana-shaped spread).
+(an isotropic approximation of the sampled model's banana-shaped spread). The kernels are capped
+by the grid, so any motion costs O(C) memory: the x/y kernel is cut at the grid's extent
+(``|offset| <= max(X, Y) - 1`` cells; wider offsets move mass off the grid either way), and the
+heading blur is a wrapped Gaussian folded onto the circle, uniform over headings once its
+standard deviation reaches a full circle (the wrapped normal then differs from uniform by
+``< 1e-8``). When the motion moves all the belief off the grid (or onto occupied cells) the
+filter re-initialises uniformly over free space, warns, and records ``reinitialized`` in
+:attr:`HistogramFilter.last_update`. Odometry must be finite with coordinates within
+:data:`gbptorch.motion.MAX_ODOMETRY` (``ValueError`` naming the argument).
 
 Measurement update: ``log_belief += log p(z | X_c)``, the region log-likelihood of each cell
-``X_c`` (uniform in the cell), from any :class:`~gbptorch.models.MeasurementModel`. With
+``X_c`` (uniform in the cell), from any :class:`~gbptorch.models.MeasurementModel`, normalised in
+float64 by max-subtraction (:func:`gbptorch.filters.resampling.log_normalize`), so the belief
+sums to 1 for any finite log-likelihoods (even around ``-1e30``). As in the particle filter, a
+``-inf`` log-likelihood gives the cell weight 0 and NaN or ``+inf`` ones are invalid: weight 0,
+with a :class:`~gbptorch.filters.particle.NonFiniteLikelihoodWarning` naming their count. With
 ``belief_threshold = t > 0`` only cells with ``belief >= t * max belief`` are evaluated (the
-slides' tip for peaked beliefs); skipped cells get the smallest log-likelihood among the evaluated
-ones, so skipping never promotes a cell.
+slides' tip for peaked beliefs); skipped cells get the smallest finite log-likelihood among the
+evaluated ones, so skipping never promotes a cell. When no evaluated cell has a finite
+log-likelihood the belief is re-initialised uniformly (``last_update["reinitialized"]``).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gbptorch.filters.particle import warn_invalid_log_likelihoods
+from gbptorch.filters.resampling import log_normalize
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.base import MeasurementModel
-from gbptorch.motion import OdometryMotionModel, decompose_odometry
+from gbptorch.motion import OdometryMotionModel, check_odometry, decompose_odometry
 from gbptorch.scans import LaserScan
 
 __all__ = ["HistogramFilter"]
 
 
-def _gaussian_kernel(sigma: float, device, dtype) -> Tensor:
-    """Normalised 1-D Gaussian kernel (in cells); a delta for sigma < 0.05 cells."""
+def _gaussian_kernel(sigma: float, device, dtype, max_half: Optional[int] = None) -> Tensor:
+    """Normalised 1-D Gaussian kernel ``(2 h + 1,)`` (in cells), ``h = ceil(3 sigma)`` capped at
+    ``max_half``; a delta for sigma < 0.05 cells."""
     if sigma < 0.05:
         return torch.ones(1, device=device, dtype=dtype)
-    half = max(1, int(math.ceil(3.0 * sigma)))
-    t = torch.arange(-half, half + 1, device=device, dtype=dtype)
+    half = max(1, int(math.ceil(3.0 * sigma)) if math.isfinite(sigma) else 1 << 62)
+    if max_half is not None:
+        half = max(1, min(half, int(max_half)))
+    t = torch.arange(-half, half + 1, device=device, dtype=torch.float64)
     k = torch.exp(-0.5 * (t / sigma) ** 2)
-    return k / k.sum()
+    return (k / k.sum()).to(dtype)
+
+
+def _circular_blur(p: Tensor, sigma: float) -> Tensor:
+    """Blur ``p (T, ...)`` along its circular first axis with a Gaussian of ``sigma`` bins,
+    wrapped onto the circle (every wrap counted): ``(T, ...)``. Memory O(T * rest) for any
+    sigma: uniform over the circle once ``sigma >= T``."""
+    t = p.shape[0]
+    if sigma < 0.05 or t == 1:
+        return p
+    if not math.isfinite(sigma) or sigma >= t:  # wrapped normal ~ uniform (first harmonic exp(-2 pi^2))
+        return p.mean(dim=0, keepdim=True).expand_as(p).clone()
+    k = _gaussian_kernel(sigma, p.device, torch.float64)  # at most 6 T + 1 taps
+    r = k.numel() // 2
+    if r >= t:  # fold the taps onto offsets [-lo, hi], lo + hi = T - 1 (the kernel is symmetric)
+        lo, hi = t // 2, t - 1 - t // 2
+        offs = torch.arange(-r, r + 1, device=p.device)
+        folded = torch.zeros(t, dtype=torch.float64, device=p.device)
+        folded.index_add_(0, (offs + lo) % t, k)
+        k, left, right = folded, lo, hi
+    else:
+        left = right = r
+    rest = p.shape[1:]
+    q = p.reshape(t, -1).T[:, None, :]  # (N, 1, T)
+    q = F.pad(q, (left, right), mode="circular")
+    out = F.conv1d(q, k.to(p.dtype).view(1, 1, -1))  # symmetric (mod T): correlation == convolution
+    return out[:, 0, :].T.reshape(t, *rest)
 
 
 class HistogramFilter:
@@ -105,14 +150,20 @@ class HistogramFilter:
         t, y, x = torch.meshgrid(self.thetas, self.ys, self.xs, indexing="ij")
         return torch.stack([x, y, t], -1).reshape(-1, 3)
 
-    def _mask_and_normalise(self) -> None:
-        lb = torch.where(self.free[None], self.log_belief, torch.full_like(self.log_belief, -math.inf))
-        total = torch.logsumexp(lb.reshape(-1), 0)
-        if not torch.isfinite(total):
+    def _mask_and_normalise(self, log_belief: Optional[Tensor] = None) -> bool:
+        """Zero the non-free cells and normalise ``log_belief`` (default: the current one; any
+        float dtype, kept as given) in float64 by max-subtraction; store it in the filter's
+        dtype. With no mass left: uniform over free cells, ``last_update["reinitialized"]``,
+        returns ``False``."""
+        lb = self.log_belief if log_belief is None else log_belief
+        lb = torch.where(self.free[None], lb, torch.full_like(lb, -math.inf))
+        norm, total = log_normalize(lb.reshape(-1))
+        if not bool(torch.isfinite(total)):
             self.last_update["reinitialized"] = True
             self.initialize_uniform()
-            return
-        self.log_belief = lb - total
+            return False
+        self.log_belief = norm.reshape(self.log_belief.shape).to(self.xs.dtype)
+        return True
 
     def initialize_uniform(self) -> None:
         """Uniform belief over free cells (global localization)."""
@@ -120,8 +171,22 @@ class HistogramFilter:
         self._mask_and_normalise()
 
     def initialize_gaussian(self, mean: Tensor, std: tuple[float, float, float]) -> None:
-        """Belief ``∝ N(cell; mean, diag(std^2))`` with a wrapped heading difference."""
-        m = torch.as_tensor(mean, dtype=self.xs.dtype, device=self.xs.device)
+        """Belief ``∝ N(cell; mean (3,), diag(std^2))`` with a wrapped heading difference;
+        ``mean`` finite, ``std`` three finite numbers > 0 (m, m, rad), else ``ValueError``."""
+        try:
+            m = torch.as_tensor(mean, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise ValueError(f"mean must be a pose (x, y, theta), got {mean!r}: {e}") from None
+        if m.numel() != 3 or not bool(torch.isfinite(m).all()):
+            raise ValueError(f"mean must be a finite pose (x, y, theta), got {mean!r}")
+        m = m.reshape(3)
+        try:
+            std = tuple(float(v) for v in std)
+        except (TypeError, ValueError):
+            raise ValueError(f"std must be 3 numbers (m, m, rad), got {std!r}") from None
+        if len(std) != 3 or not all(math.isfinite(v) and v > 0 for v in std):
+            raise ValueError(f"std must be 3 finite numbers > 0 (m, m, rad), got {std!r}")
+        m = m.to(dtype=self.xs.dtype, device=self.xs.device)
         dx = (self.xs - m[0]) / std[0]
         dy = (self.ys - m[1]) / std[1]
         dt = wrap_angle(self.thetas - m[2]) / std[2]
@@ -134,10 +199,18 @@ class HistogramFilter:
 
     # ------------------------------------------------------------------ motion update
     def predict(self, odom_prev: Tensor, odom_now: Tensor) -> None:
-        """Shift each heading layer by the odometry translation, shift headings, blur."""
+        """Shift each heading layer by the odometry translation, shift headings, blur.
+
+        ``odom_prev``, ``odom_now``: odometry poses ``(3,)`` in any frame, finite, coordinates
+        within :data:`gbptorch.motion.MAX_ODOMETRY` (``ValueError`` naming the argument). A
+        motion that carries all the belief off the grid re-initialises it uniformly (with a
+        warning and ``last_update["reinitialized"]``)."""
         dt = self.xs.dtype
-        odom_prev = torch.as_tensor(odom_prev, dtype=torch.float64)
-        odom_now = torch.as_tensor(odom_now, dtype=torch.float64)
+        odom_prev = check_odometry(odom_prev, "odom_prev").to(torch.float64)
+        odom_now = check_odometry(odom_now, "odom_now").to(torch.float64)
+        if odom_prev.shape != (3,) or odom_now.shape != (3,):
+            raise ValueError(f"odom_prev and odom_now must be (3,) poses, got {tuple(odom_prev.shape)} "
+                             f"and {tuple(odom_now.shape)}")
         rot1, trans, rot2 = (float(v) for v in decompose_odometry(odom_prev, odom_now, self.motion.eps))
         a1, a2, a3, a4 = self.motion.alphas
         var_rot1 = a1 * rot1 ** 2 + a2 * trans ** 2
@@ -156,35 +229,41 @@ class HistogramFilter:
         sample_grid = torch.stack(torch.broadcast_tensors(gx, gy), dim=-1)  # (T, Y, X, 2)
         p = F.grid_sample(p[:, None], sample_grid, mode="bilinear", padding_mode="zeros",
                           align_corners=True)[:, 0]
+        sxy = math.sqrt(var_trans + trans ** 2 * var_rot1) / self.cell_size
+        sth = math.sqrt(var_rot1 + var_rot2) / self.dtheta
+        self.last_update = {"rot1": rot1, "trans": trans, "rot2": rot2, "sigma_xy_cells": sxy,
+                            "sigma_theta_cells": sth, "reinitialized": False}
+        if not bool((p > 0).any()):
+            warnings.warn(f"HistogramFilter.predict: the motion (trans {trans:.3g} m) carried all the belief off "
+                          f"the grid; re-initialised uniformly over free space", RuntimeWarning, stacklevel=2)
+            self.last_update["reinitialized"] = True
+            self.initialize_uniform()
+            return
         # 2) rotate: heading layer k moves to k + (rot1 + rot2) / dtheta (circular, linear interp.)
         shift = (rot1 + rot2) / self.dtheta
         lo = math.floor(shift)
         frac = shift - lo
         p = (1 - frac) * torch.roll(p, lo, 0) + frac * torch.roll(p, lo + 1, 0)
-        # 3) blur with the motion noise (separable Gaussian; circular in heading)
-        sxy = math.sqrt(var_trans + trans ** 2 * var_rot1) / self.cell_size
-        sth = math.sqrt(var_rot1 + var_rot2) / self.dtheta
-        kxy = _gaussian_kernel(sxy, p.device, dt)
-        kth = _gaussian_kernel(sth, p.device, dt)
+        # 3) blur with the motion noise (separable Gaussian, cut at the grid's extent: offsets
+        #    beyond it move mass off the grid anyway; circular in heading, capped at a full circle)
+        kxy = _gaussian_kernel(sxy, p.device, dt, max_half=max(nx, ny) - 1)
         if kxy.numel() > 1:
             r = kxy.numel() // 2
             q = p.reshape(t * ny, 1, nx)
             p = F.conv1d(F.pad(q, (r, r)), kxy.view(1, 1, -1)).reshape(t, ny, nx)
             q = p.permute(0, 2, 1).reshape(t * nx, 1, ny)
             p = F.conv1d(F.pad(q, (r, r)), kxy.view(1, 1, -1)).reshape(t, nx, ny).permute(0, 2, 1)
-        if kth.numel() > 1:
-            r = kth.numel() // 2
-            q = p.permute(1, 2, 0).reshape(ny * nx, 1, t)
-            q = F.pad(q, (r, r), mode="circular") if r < t else q.repeat(1, 1, 3)[..., t - r:2 * t + r]
-            p = F.conv1d(q, kth.view(1, 1, -1)).reshape(ny, nx, t).permute(2, 0, 1)
-        self.last_update = {"rot1": rot1, "trans": trans, "rot2": rot2, "sigma_xy_cells": sxy,
-                            "sigma_theta_cells": sth}
-        self.log_belief = torch.log(p.clamp(min=0).contiguous())
-        self._mask_and_normalise()
+        p = _circular_blur(p, sth)
+        self.last_update["kernel_taps_xy"] = int(kxy.numel())
+        if not self._mask_and_normalise(torch.log(p.clamp(min=0).contiguous())):
+            warnings.warn("HistogramFilter.predict: no belief left on free cells after the motion; re-initialised "
+                          "uniformly over free space", RuntimeWarning, stacklevel=2)
 
     # ------------------------------------------------------------------ measurement update
     def update(self, scan: LaserScan) -> Tensor:
-        """Add ``log p(z | X_c)`` for every (non-negligible, free) cell; returns ``(T, Y, X)`` log-likelihoods."""
+        """Add ``log p(z | X_c)`` for every (non-negligible, free) cell and renormalise; returns the
+        ``(T, Y, X)`` log-likelihoods used (skipped cells: the smallest finite one; NaN, ``+inf``
+        and ``-inf`` cells: ``-inf``, weight 0, the first two with a warning)."""
         flat = self.log_belief.reshape(-1)
         active = torch.isfinite(flat)
         if self.belief_threshold > 0:
@@ -195,18 +274,19 @@ class HistogramFilter:
         parts = [self.model.region_log_likelihood(scan, poses[i:i + self.chunk_size], extent, self.samples,
                                                   generator=self.generator, region="uniform")
                  for i in range(0, poses.shape[0], self.chunk_size)]
-        ll_active = torch.cat(parts).to(flat.dtype)
-        if not bool(torch.isfinite(ll_active).any()):
+        ll_active = torch.cat(parts).to(torch.float64) if parts else flat.new_empty(0, dtype=torch.float64)
+        warn_invalid_log_likelihoods(ll_active, "cells")
+        finite = torch.isfinite(ll_active)
+        if not bool(finite.any()):
             self.last_update = {"evaluated_cells": int(idx.numel()), "reinitialized": True}
             self.initialize_uniform()
             return torch.zeros_like(self.log_belief)
-        floor = ll_active[torch.isfinite(ll_active)].min()
-        ll = torch.full_like(flat, float(floor))
-        ll[idx] = torch.nan_to_num(ll_active, nan=float(floor), neginf=float(floor))
-        self.log_belief = (flat + ll).reshape(self.log_belief.shape)
+        floor = float(ll_active[finite].min())
+        ll = torch.full(flat.shape, floor, dtype=torch.float64, device=flat.device)  # skipped cells
+        ll[idx] = torch.where(finite, ll_active, torch.full_like(ll_active, -math.inf))  # NaN, +-inf: weight 0
         self.last_update = {"evaluated_cells": int(idx.numel()), "reinitialized": False}
-        self._mask_and_normalise()
-        return ll.reshape(self.log_belief.shape)
+        self._mask_and_normalise((flat.to(torch.float64) + ll).reshape(self.log_belief.shape))
+        return ll.to(flat.dtype).reshape(self.log_belief.shape)
 
     # ------------------------------------------------------------------ estimate
     def estimate(self) -> tuple[Tensor, Tensor]:

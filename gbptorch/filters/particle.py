@@ -4,13 +4,21 @@ augmented-MCL random injection (Table 8.3) and KLD-adaptive particle counts (Fox
 Convention:
     ``particles (P, 3)`` robot poses in the map frame, ``log_weights (P,)`` normalised
     (``logsumexp == 0``). ``predict(odom_prev, odom_now)`` samples the motion model;
-    ``update(scan)`` adds ``model.log_likelihood(scan, particles)`` and normalises with
-    logsumexp, then resamples when the effective sample size drops below
-    ``ess_threshold * P`` (always, when KLD sampling or injection is active). Nothing ever
-    becomes NaN: NaN or ``+inf`` log-likelihoods count as ``-inf``; when no particle keeps a
+    ``update(scan)`` adds ``model.log_likelihood(scan, particles)`` and normalises in float64
+    by max-subtraction (:func:`gbptorch.filters.resampling.log_normalize`: the weights sum to 1
+    and the ESS lies in ``[1, P]`` for any finite log-likelihoods, even around ``-1e30``), then
+    resamples when the effective sample size drops below ``ess_threshold * P`` (always, when KLD
+    sampling or injection is active). Nothing ever becomes NaN: NaN or ``+inf``
+    log-likelihoods are invalid and count as ``-inf`` (weight 0, as in the histogram filter),
+    with a :class:`NonFiniteLikelihoodWarning` naming their count; when no particle keeps a
     finite weight the filter re-initialises (uniformly over the free space of ``grid`` when it
     has one, else it keeps the particles with uniform weights) and reports it in
     :attr:`ParticleFilter.last_update` and :attr:`ParticleFilter.num_reinitializations`.
+
+Inputs are checked where they enter, with a ``ValueError`` naming the argument: odometry
+(finite, coordinates within :data:`gbptorch.motion.MAX_ODOMETRY`), ``initialize_gaussian``'s
+``mean`` (finite) and ``cov`` (finite, symmetric positive semi-definite), particles (finite)
+and the KLD settings.
 
 Augmented MCL: ``w_avg`` is the weighted mean likelihood of the scan (the filter's marginal
 likelihood ``p(z_t | z_{1:t-1})``); ``w_slow += alpha_slow (w_avg - w_slow)`` and likewise
@@ -31,18 +39,55 @@ count of first occurrences.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import operator
+import warnings
+from dataclasses import dataclass, fields
 from typing import Optional, Sequence
 
 import torch
 from torch import Tensor
 
-from gbptorch.filters.resampling import effective_sample_size, normalize_log_weights, resample
+from gbptorch.filters.resampling import effective_sample_size, log_normalize, normalize_log_weights, resample
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
-from gbptorch.motion import OdometryMotionModel
+from gbptorch.motion import OdometryMotionModel, check_odometry
 
-__all__ = ["ParticleFilter", "UpdateInfo", "kld_bound"]
+__all__ = ["ParticleFilter", "UpdateInfo", "kld_bound", "NonFiniteLikelihoodWarning"]
+
+
+class NonFiniteLikelihoodWarning(RuntimeWarning):
+    """A measurement model returned NaN or ``+inf`` log-likelihoods; the filters treat them as
+    invalid (weight 0). ``warnings.simplefilter("error", NonFiniteLikelihoodWarning)`` makes it
+    an error."""
+
+
+def warn_invalid_log_likelihoods(ll: Tensor, what: str = "poses") -> None:
+    """Warn (:class:`NonFiniteLikelihoodWarning`) when ``ll`` holds NaN or ``+inf`` entries,
+    naming their counts; they get weight 0 in both filters."""
+    n_pos = int(torch.isposinf(ll).sum())
+    n_nan = int(torch.isnan(ll).sum())
+    if n_pos or n_nan:
+        parts = [f"{n_pos} +inf"] if n_pos else []
+        parts += [f"{n_nan} NaN"] if n_nan else []
+        warnings.warn(f"the measurement model returned {' and '.join(parts)} log-likelihoods for {ll.numel()} "
+                      f"{what}; they are invalid and get weight 0", NonFiniteLikelihoodWarning, stacklevel=3)
+
+
+def _check_poses(value, name: str, dtype: torch.dtype, device) -> Tensor:
+    """``value`` as finite poses ``(P >= 1, 3)`` of ``dtype`` on ``device``, else ``ValueError``."""
+    try:
+        t = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{name} must be poses (P, 3), got {type(value).__name__}: {e}") from None
+    if t.dim() != 2 or t.shape[-1] != 3 or t.shape[0] < 1:
+        raise ValueError(f"{name} must be (P >= 1, 3), got {tuple(t.shape)}")
+    if t.dtype == torch.bool or t.is_complex():
+        raise ValueError(f"{name} must be real poses, got dtype {t.dtype}")
+    t = t.to(device=device, dtype=dtype)
+    bad = ~torch.isfinite(t)
+    if bool(bad.any()):
+        raise ValueError(f"{name} must be finite: {int(bad.any(-1).sum())} of {t.shape[0]} poses hold NaN or inf")
+    return t
 
 
 def kld_bound(k: Tensor, epsilon: float, z: float) -> Tensor:
@@ -80,6 +125,59 @@ class _KLD:
     bin_size: Sequence[float] = (0.5, 0.5, math.radians(10.0))
     min_particles: int = 100
     max_particles: int = 10000
+
+    @classmethod
+    def from_config(cls, kld: dict, num_particles: int) -> "_KLD":
+        """Validated settings (``ValueError`` naming the parameter); ``max_particles`` defaults
+        to ``num_particles``."""
+        try:
+            cfg = dict(kld)
+        except (TypeError, ValueError):
+            raise ValueError(f"kld must be a dict of {sorted(f.name for f in fields(cls))}, got {kld!r}") from None
+        unknown = sorted(set(cfg) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown kld settings {unknown}; choose from {sorted(f.name for f in fields(cls))}")
+
+        def real(key, default):
+            v = cfg.get(key, default)
+            try:
+                return float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"kld {key} must be a number, got {v!r}") from None
+
+        epsilon = real("epsilon", cls.epsilon)
+        if not (math.isfinite(epsilon) and epsilon > 0):
+            raise ValueError(f"kld epsilon (the KL divergence bound) must be finite and > 0, got {epsilon}")
+        z = real("z", cls.z)
+        if not (math.isfinite(z) and z > 0):
+            raise ValueError(f"kld z (the upper 1 - delta normal quantile, e.g. 2.33) must be finite and > 0, got {z}")
+        bs = cfg.get("bin_size", cls.bin_size)
+        try:
+            bin_size = tuple(float(b) for b in bs)
+        except (TypeError, ValueError):
+            raise ValueError(f"kld bin_size must be 3 numbers (x m, y m, theta rad), got {bs!r}") from None
+        if len(bin_size) != 3 or not all(math.isfinite(b) and b > 0 for b in bin_size):
+            raise ValueError(f"kld bin_size must be 3 finite numbers > 0 (x m, y m, theta rad), got {bs!r}")
+        counts = {}
+        for key, default in (("min_particles", cls.min_particles), ("max_particles", num_particles)):
+            v = cfg.get(key, default)
+            try:
+                counts[key] = operator.index(v)
+            except TypeError:
+                if not (isinstance(v, float) and v.is_integer()):
+                    raise ValueError(f"kld {key} must be an integer, got {v!r}") from None
+                counts[key] = int(v)
+            if isinstance(v, bool):
+                raise ValueError(f"kld {key} must be an integer, got {v!r}")
+        lo, hi = counts["min_particles"], counts["max_particles"]
+        if hi < 1:
+            raise ValueError(f"kld max_particles must be >= 1, got {hi}")
+        if not 1 <= lo <= hi:
+            src_lo = "" if "min_particles" in cfg else " (the default)"
+            src_hi = "" if "max_particles" in cfg else " (default: num_particles)"
+            raise ValueError(f"kld needs 1 <= min_particles <= max_particles, got min_particles={lo}{src_lo}, "
+                             f"max_particles={hi}{src_hi}")
+        return cls(epsilon, z, bin_size, lo, hi)
 
 
 class ParticleFilter:
@@ -164,28 +262,35 @@ class ParticleFilter:
             self.augmented: Optional[tuple[float, float]] = (a_slow, a_fast)
         else:
             self.augmented = None
-        self.kld: Optional[_KLD] = None
-        if kld is not None:
-            cfg = dict(kld)
-            cfg.setdefault("max_particles", num_particles)
-            self.kld = _KLD(**cfg)
-            if not (1 <= self.kld.min_particles <= self.kld.max_particles):
-                raise ValueError(f"kld needs 1 <= min_particles <= max_particles, got {kld}")
-            if self.kld.epsilon <= 0:
-                raise ValueError(f"kld epsilon must be > 0, got {self.kld.epsilon}")
+        self.kld: Optional[_KLD] = _KLD.from_config(kld, num_particles) if kld is not None else None
         self.num_particles_init = int(num_particles)
         self.log_w_slow: Optional[float] = None
         self.log_w_fast: Optional[float] = None
         self.num_reinitializations = 0
         self.num_updates = 0
         self.last_update = UpdateInfo()
-        self.particles = torch.zeros(num_particles, 3, dtype=dtype, device=self.device)
+        self._particles = torch.zeros(num_particles, 3, dtype=dtype, device=self.device)
         self.log_weights = torch.full((num_particles,), -math.log(num_particles), dtype=dtype, device=self.device)
 
     # ------------------------------------------------------------------ state
     @property
+    def particles(self) -> Tensor:
+        """``(P, 3)`` particle poses in the map frame. Setting checks them (``(P >= 1, 3)``,
+        finite: ``ValueError`` naming ``particles``), converts to the filter's dtype and device
+        and wraps the headings; a new count ``P`` resets the weights to uniform."""
+        return self._particles
+
+    @particles.setter
+    def particles(self, value) -> None:
+        p = _check_poses(value, "particles", self.dtype, self.device).clone()
+        p[:, 2] = wrap_angle(p[:, 2])
+        self._particles = p
+        if self.log_weights.shape != (p.shape[0],):
+            self._reset_weights()
+
+    @property
     def num_particles(self) -> int:
-        return int(self.particles.shape[0])
+        return int(self._particles.shape[0])
 
     @property
     def weights(self) -> Tensor:
@@ -193,7 +298,7 @@ class ParticleFilter:
         return torch.exp(self.log_weights)
 
     def ess(self) -> float:
-        """Effective sample size ``1 / sum w^2``."""
+        """Effective sample size ``1 / sum w^2``, in ``[1, P]``."""
         return float(effective_sample_size(self.log_weights))
 
     def _rand(self, shape, dtype=None) -> Tensor:
@@ -206,12 +311,16 @@ class ParticleFilter:
 
     # ------------------------------------------------------------------ initialisation
     def initialize(self, particles: Tensor, log_weights: Optional[Tensor] = None) -> None:
-        """Set the particles ``(P, 3)`` (and optional log-weights ``(P,)``, normalised here)."""
-        if particles.dim() != 2 or particles.shape[-1] != 3 or particles.shape[0] < 1:
-            raise ValueError(f"particles must be (P >= 1, 3), got {tuple(particles.shape)}")
-        p = particles.to(device=self.device, dtype=self.dtype).clone()
+        """Set the particles ``(P, 3)`` (finite; headings wrapped) and optional log-weights
+        ``(P,)`` (normalised here; NaN / ``+inf`` count as ``-inf``)."""
+        p = _check_poses(particles, "particles", self.dtype, self.device).clone()
         p[:, 2] = wrap_angle(p[:, 2])
-        self.particles = p
+        if log_weights is not None:
+            log_weights = torch.as_tensor(log_weights)
+            if log_weights.shape != (p.shape[0],):
+                raise ValueError(f"log_weights must be ({p.shape[0]},) like the particles, "
+                                 f"got {tuple(log_weights.shape)}")
+        self._particles = p
         if log_weights is None:
             self._reset_weights()
         else:
@@ -219,13 +328,42 @@ class ParticleFilter:
         self.log_w_slow = self.log_w_fast = None
 
     def initialize_gaussian(self, mean, cov, num_particles: Optional[int] = None) -> None:
-        """Particles ``~ N(mean (3,), cov (3, 3))`` (heading wrapped)."""
+        """Particles ``~ N(mean (3,), cov (3, 3))`` (heading wrapped); ``cov`` may also be the
+        ``(3,)`` variances. ``mean`` must be finite and ``cov`` finite, symmetric and positive
+        semi-definite (``ValueError`` naming the argument otherwise)."""
         n = num_particles or self.num_particles_init
-        mean = torch.as_tensor(mean, dtype=torch.float64).reshape(3).cpu()
-        cov = torch.as_tensor(cov, dtype=torch.float64).cpu()
-        if cov.dim() == 1:
+        try:
+            mean = torch.as_tensor(mean, dtype=torch.float64).cpu()
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise ValueError(f"mean must be a pose (x, y, theta), got {mean!r}: {e}") from None
+        if mean.numel() != 3:
+            raise ValueError(f"mean must be a pose (x, y, theta) of 3 numbers, got shape {tuple(mean.shape)}")
+        mean = mean.reshape(3)
+        if not bool(torch.isfinite(mean).all()):
+            raise ValueError(f"mean must be finite, got {mean.tolist()}")
+        try:
+            cov = torch.as_tensor(cov, dtype=torch.float64).cpu()
+        except (TypeError, ValueError, RuntimeError) as e:
+            raise ValueError(f"cov must be a (3, 3) covariance or (3,) variances, got {cov!r}: {e}") from None
+        if cov.shape == (3,):
+            if not bool((cov >= 0).all()):  # also False for NaN
+                raise ValueError(f"cov as (3,) variances must be finite and >= 0, got {cov.tolist()}")
             cov = torch.diag(cov)
-        chol = torch.linalg.cholesky(cov + 1e-12 * torch.eye(3, dtype=torch.float64))
+        if cov.shape != (3, 3):
+            raise ValueError(f"cov must be a (3, 3) covariance or (3,) variances, got shape {tuple(cov.shape)}")
+        if not bool(torch.isfinite(cov).all()):
+            raise ValueError(f"cov must be finite, got {cov.tolist()}")
+        scale = float(cov.abs().max())
+        if float((cov - cov.T).abs().max()) > 1e-6 * scale:  # float32 rounding passes
+            raise ValueError(f"cov must be symmetric, got {cov.tolist()}")
+        cov = 0.5 * (cov + cov.T)
+        eig = torch.linalg.eigvalsh(cov)
+        if float(eig.min()) < -1e-9 * max(scale, 1e-300):
+            raise ValueError(f"cov must be positive semi-definite, its eigenvalues are {eig.tolist()}")
+        chol, info = torch.linalg.cholesky_ex(cov + 1e-12 * torch.eye(3, dtype=torch.float64))
+        if int(info) != 0:  # semi-definite up to rounding: a factor from the clamped spectrum
+            lam, vec = torch.linalg.eigh(cov)
+            chol = vec * lam.clamp(min=0).sqrt()
         dev = self.generator.device if self.generator is not None else self.device
         z = torch.randn(n, 3, generator=self.generator, device=dev, dtype=torch.float64).cpu()
         self.initialize(mean[None] + z @ chol.T)
@@ -241,8 +379,14 @@ class ParticleFilter:
 
     # ------------------------------------------------------------------ filtering
     def predict(self, odom_prev: Tensor, odom_now: Tensor) -> None:
-        """Motion update: sample ``x_t ~ p(x_t | x_{t-1}, u_t)`` for every particle."""
-        self.particles = self.motion.sample(self.particles, odom_prev, odom_now, self.generator)
+        """Motion update: sample ``x_t ~ p(x_t | x_{t-1}, u_t)`` for every particle.
+
+        ``odom_prev``, ``odom_now``: odometry poses ``(3,)`` (or ``(P, 3)``), any frame; they must
+        be finite with coordinates within :data:`gbptorch.motion.MAX_ODOMETRY` (``ValueError``
+        naming the argument)."""
+        odom_prev = check_odometry(odom_prev, "odom_prev")
+        odom_now = check_odometry(odom_now, "odom_now")
+        self._particles = self.motion.sample(self._particles, odom_prev, odom_now, self.generator)
 
     def update(self, scan, resample_if_needed: bool = True) -> UpdateInfo:
         """Measurement update with ``scan`` (one scan, ``ranges (B,)``); returns (and stores in
@@ -250,19 +394,20 @@ class ParticleFilter:
         self.num_updates += 1
         info = UpdateInfo(step=self.num_updates)
         with torch.no_grad():  # the filter never differentiates through the model
-            ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=self.dtype)
+            ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=torch.float64)
         if ll.shape != (self.num_particles,):
             raise ValueError(f"model.log_likelihood returned shape {tuple(ll.shape)}, expected ({self.num_particles},)")
         bad = ~torch.isfinite(ll)
         info.nonfinite = int(bad.sum())
+        if info.nonfinite:
+            warn_invalid_log_likelihoods(ll, "particles")
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
         if self.map_prior is not None:
             state = self.grid.state_at(self.particles[:, :2])
             off = state == CellState.OCCUPIED if self.map_prior == "occupied" else state != CellState.FREE
             info.off_free = int(off.sum())
             ll = torch.where(off, torch.full_like(ll, -math.inf), ll)
-        lw = self.log_weights + ll
-        total = torch.logsumexp(lw.to(torch.float64), dim=0)
+        lw, total = log_normalize(self.log_weights.to(torch.float64) + ll)  # float64, max-subtracted
         if not bool(torch.isfinite(total)):
             info.reinitialized = True
             self.num_reinitializations += 1
@@ -276,8 +421,8 @@ class ParticleFilter:
             self.last_update = info
             return info
         info.log_marginal = float(total)
-        self.log_weights = (lw - total).to(self.dtype)
-        info.ess = float(torch.exp(-torch.logsumexp(2.0 * self.log_weights, dim=0)))
+        self.log_weights = lw.to(self.dtype)
+        info.ess = min(max(float(torch.exp(-torch.logsumexp(2.0 * lw, dim=0))), 1.0), float(self.num_particles))
         if self.augmented is not None:
             a_slow, a_fast = self.augmented
             lwa = float(total)
@@ -336,7 +481,7 @@ class ParticleFilter:
             idx = self._kld_indices()
         else:
             idx = resample(self.log_weights, self.resampling, self.num_particles, self.generator)
-        particles = self.particles[idx.to(self.device)]
+        particles = self._particles[idx.to(self.device)]
         injected = 0
         p_inj = self.inject_probability()
         if p_inj > 0:
@@ -347,7 +492,7 @@ class ParticleFilter:
                                                   dtype=self.dtype).to(self.device)
                 particles = particles.clone()
                 particles[mask] = new
-        self.particles = particles
+        self._particles = particles
         self._reset_weights()
         return injected
 

@@ -1,12 +1,14 @@
 """Resampling schemes for particle filters, from log-weights.
 
 Convention:
-    Every scheme takes ``log_weights (P,)`` (unnormalised, ``-inf`` allowed for dead particles;
-    at least one must be finite) and returns ``indices (n,)`` (long) of the selected particles,
-    ``n = P`` by default. Each selects particle ``i`` ``n w_i`` times in expectation
-    (unbiased). The weights' cumulative sum is formed in float64 (float32 loses the last
-    particles' mass at P = 10^5) and searched with :func:`torch.searchsorted`: O(P + n log P)
-    work, fully vectorised. Randomness comes from ``generator``.
+    Every scheme takes ``log_weights (P,)`` (unnormalised, ``-inf`` allowed for dead particles,
+    NaN and ``+inf`` count as ``-inf``, no finite entry means uniform weights) and returns
+    ``indices (n,)`` (long) of the selected particles, ``n = P`` by default. Each selects
+    particle ``i`` ``n w_i`` times in expectation (unbiased). Weights are normalised in float64
+    by max-subtraction (:func:`log_normalize`: exact at log-weights of ``-1e30``) and their
+    cumulative sum is formed in float64 (float32 loses the last particles' mass at P = 10^5) and
+    searched with :func:`torch.searchsorted`: O(P + n log P) work, fully vectorised. Randomness
+    comes from ``generator``.
 
 Schemes (Douc, Cappé, Moulines 2005, "Comparison of resampling schemes for particle filtering"):
 
@@ -25,27 +27,51 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-__all__ = ["normalize_log_weights", "effective_sample_size", "systematic", "stratified", "multinomial",
+__all__ = ["log_normalize", "normalize_log_weights", "effective_sample_size", "systematic", "stratified", "multinomial",
            "resample", "SCHEMES"]
 
 
+def log_normalize(log_weights: Tensor) -> tuple[Tensor, Tensor]:
+    """Normalise ``log_weights (..., P)`` along the last axis in float64, by max-subtraction.
+
+    Returns ``(log_w (..., P) float64, log_total (...) float64)`` with ``logsumexp(log_w) == 0``
+    and ``log_total = logsumexp(log_weights)``. NaN and ``+inf`` entries count as ``-inf``
+    (invalid: weight 0). Where no entry is finite, ``log_total`` is ``-inf`` and ``log_w`` is
+    uniform (never NaN).
+
+    Why not ``log_weights - logsumexp(log_weights)``: at log-weights around ``-1e7`` (a long scan)
+    float32 keeps 1 unit of absolute precision, and even in float64 ``-1e30 + log P`` rounds back
+    to ``-1e30``, so the difference of two huge numbers makes the weights sum to anything. Here
+    the maximum is subtracted first (exact for the entries that carry weight), the log-sum of the
+    shifted weights lies in ``[0, log P]``, and nothing large is ever subtracted again.
+    """
+    lw = log_weights.to(torch.float64)
+    lw = torch.where(torch.isnan(lw) | torch.isposinf(lw), torch.full_like(lw, -math.inf), lw)
+    if lw.shape[-1] == 0:
+        return lw, torch.full(lw.shape[:-1], -math.inf, dtype=lw.dtype, device=lw.device)
+    m = lw.max(dim=-1, keepdim=True).values
+    finite = torch.isfinite(m)
+    shifted = lw - torch.where(finite, m, torch.zeros_like(m))  # max entry exactly 0
+    lse = torch.logsumexp(shifted, dim=-1, keepdim=True)  # in [0, log P] where finite
+    out = torch.where(finite, shifted - lse, torch.full_like(shifted, -math.log(lw.shape[-1])))
+    total = torch.where(finite, m + lse, torch.full_like(m, -math.inf)).squeeze(-1)
+    return out, total
+
+
 def normalize_log_weights(log_weights: Tensor) -> Tensor:
-    """``log_weights - logsumexp(log_weights)``; an all ``-inf`` input gives uniform weights
-    (never NaN). NaN entries count as ``-inf``."""
-    lw = torch.where(torch.isnan(log_weights), torch.full_like(log_weights, -math.inf), log_weights)
-    if bool(torch.isposinf(lw).any()):  # +inf dominates: uniform over the +inf entries
-        lw = torch.where(torch.isposinf(lw), torch.zeros_like(lw), torch.full_like(lw, -math.inf))
-    total = torch.logsumexp(lw, dim=-1, keepdim=True)
-    if not bool(torch.isfinite(total).all()):
-        return torch.full_like(lw, -math.log(lw.shape[-1]))
-    return lw - total
+    """``log_weights - logsumexp(log_weights)`` (same dtype as the input), computed in float64 by
+    max-subtraction (:func:`log_normalize`), so the weights sum to 1 for any finite inputs, even
+    at ``-1e30``. NaN and ``+inf`` entries count as ``-inf`` (weight 0: a model that returns
+    ``+inf`` is broken, and one such particle must not take all the mass); an input with no
+    finite entry gives uniform weights (never NaN)."""
+    return log_normalize(log_weights)[0].to(log_weights.dtype)
 
 
 def effective_sample_size(log_weights: Tensor) -> Tensor:
-    """Kish's effective sample size ``1 / sum w_i^2`` of the normalised weights (scalar tensor,
-    in ``[1, P]``)."""
-    lw = normalize_log_weights(log_weights)
-    return torch.exp(-torch.logsumexp(2.0 * lw, dim=-1))
+    """Kish's effective sample size ``1 / sum w_i^2`` of the normalised weights (float64 scalar
+    tensor, clamped to ``[1, P]`` against rounding)."""
+    lw, _ = log_normalize(log_weights)
+    return torch.exp(-torch.logsumexp(2.0 * lw, dim=-1)).clamp(min=1.0, max=float(max(lw.shape[-1], 1)))
 
 
 def _cdf(log_weights: Tensor) -> Tensor:
