@@ -12,7 +12,10 @@ Usage::
 
     .venv/bin/python benchmarks/intel_tracking.py                    # 10 seeds, 61 and 180 beams (~25 min)
     .venv/bin/python benchmarks/intel_tracking.py --seeds 0 1 --beams 61 --models lf gbp
-    options: --particles N, --threads N (default 2), --json PATH, --cache-dir DIR, --map-prior MODE
+    .venv/bin/python benchmarks/intel_tracking.py --split val --models gbp gbp_score --seeds 0 1 2 --beams 61
+    options: --particles N, --threads N (default 2), --json PATH, --cache-dir DIR, --map-prior MODE,
+             --split eval|val (val: map from the scans 0 mod 4, track the scans 2 mod 4: for choosing
+             settings without looking at the evaluation scans)
 
 Needs the shared data sets (``$GBPTORCH_DATASETS`` or ``../shared/datasets``). The log has 180
 beams: "all beams" is 180 (the issue's 181).
@@ -28,7 +31,30 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import machine_info, markdown_table, set_threads, write_json  # noqa: E402
-from gbptorch.experiments.real_log import MODELS, build_model, intel_setup, summarize, track_errors  # noqa: E402
+from gbptorch.experiments.real_log import MODELS, SPLITS, build_model, intel_setup, summarize, track_errors  # noqa: E402
+
+
+def map_check(setup) -> list[dict]:
+    """How well maps built with the default settings and with INTEL_MAP_SETTINGS predict the odd
+    scans: the share of hits whose exact cast is more than 0.5 m *beyond* the reading (a wall
+    the map has carved open) and the median of reading - cast."""
+    from gbptorch.data.datasets import INTEL_MAP_SETTINGS
+    from gbptorch.mapping import build_map
+    from gbptorch.raycast import make_caster
+
+    sc, gt = setup.scans, setup.truth
+    odd, even = setup.track_index, setup.map_index
+    hit = sc.is_hit[odd]
+    rows = []
+    for label, kw in (("defaults (carve max range, l_free log(0.4/0.6))", {}),
+                      (f"INTEL_MAP_SETTINGS {INTEL_MAP_SETTINGS}", INTEL_MAP_SETTINGS)):
+        grid = setup.grid if kw else build_map(sc[even], gt[even], name="intel-even-default").grid
+        cast = make_caster("exact", grid, float(sc.range_max)).cast(gt[odd].float(), sc.angles)
+        d = (sc.ranges[odd] - cast)[hit]
+        rows.append(dict(map=label, hits=int(d.numel()), cast_beyond_reading_over_0_5m=float((d < -0.5).float().mean()),
+                         within_0_1m=float((d.abs() < 0.1).float().mean()), median_reading_minus_cast_m=float(d.median())))
+        print(f"map check, {label}: {rows[-1]}", flush=True)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -39,19 +65,25 @@ def main(argv=None) -> int:
     ap.add_argument("--particles", type=int, default=500)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--map-prior", default=None, choices=[None, "occupied", "not_free"])
+    ap.add_argument("--split", default="eval", choices=SPLITS,
+                    help="eval: map from the even scans, track the odd ones; val: map 0 mod 4, track 2 mod 4")
     ap.add_argument("--cache-dir", default="outputs/cache")
-    ap.add_argument("--json", default=str(Path(__file__).resolve().parent / "results" / "intel_tracking.json"))
+    ap.add_argument("--json", default=None, help="default benchmarks/results/intel_tracking[_val].json")
     args = ap.parse_args(argv)
+    if args.json is None:
+        name = "intel_tracking.json" if args.split == "eval" else "intel_tracking_val.json"
+        args.json = str(Path(__file__).resolve().parent / "results" / name)
     set_threads(args.threads)
     setup = intel_setup()
     h, w = setup.grid.shape
     print(f"maps built in {setup.map_seconds:.1f} s: evaluation {w} x {h} cells from {len(setup.map_index)} scans, "
-          f"tracking {len(setup.track_index)} odd scans", flush=True)
+          f"tracking {len(setup.track_index)} odd scans; split {args.split}", flush=True)
+    map_rows = map_check(setup) if args.split == "eval" else []
     rows, fitted = [], {}
     for beams in args.beams:
         for name in args.models:
             t0 = time.perf_counter()
-            model = build_model(setup, name, beams, cache_dir=args.cache_dir)
+            model = build_model(setup, name, beams, cache_dir=args.cache_dir, split=args.split)
             if name.startswith("gbp"):
                 fitted[f"{name}/{beams}"] = {k: v for k, v in model.hyperparameters().items()
                                              if k in ("outlier_probability", "range_offset")}
@@ -59,14 +91,14 @@ def main(argv=None) -> int:
                       flush=True)
             runs = []
             for seed in args.seeds:
-                r = track_errors(setup, model, beams, seed, args.particles, map_prior=args.map_prior)
+                r = track_errors(setup, model, beams, seed, args.particles, map_prior=args.map_prior, split=args.split)
                 runs.append(r)
                 print(f"  {name} B={beams} seed {seed}: median {float(r['pos'].median()):.3f} m, worst after 20 "
                       f"steps {float(r['pos'][20:].max()):.2f} m, {r['ms_per_step']:.1f} ms/step", flush=True)
             s = summarize(runs)
             rows.append(dict(model=name, beams=beams, **s))
     print()
-    print(f"Intel log, {args.particles} particles, seeds {args.seeds}, map prior {args.map_prior}, "
+    print(f"Intel log, split {args.split}, {args.particles} particles, seeds {args.seeds}, map prior {args.map_prior}, "
           f"{args.threads} threads")
     print()
     table = [dict(model=r["model"], beams=r["beams"], median_m=r["median"],
@@ -74,7 +106,11 @@ def main(argv=None) -> int:
                   heading_median_deg=r["heading_median_deg"], seeds_over_1m=f"{r['runs_over_1m']}/{r['runs']}",
                   worst_after_20_m=max(r["worst_after_convergence"]), ms_per_step=r["ms_per_step"]) for r in rows]
     print(markdown_table(table))
-    out = dict(benchmark="intel_tracking", machine=machine_info(), particles=args.particles, seeds=args.seeds,
+    if map_rows:
+        print("\nRe-cast check: the odd scans' hits against exact casts from their corrected poses on the "
+              "map from the even scans (d = reading - cast)\n")
+        print(markdown_table(map_rows))
+    out = dict(map_check=map_rows, benchmark="intel_tracking", machine=machine_info(), split=args.split, particles=args.particles, seeds=args.seeds,
                map_prior=args.map_prior, fitted=fitted, rows=rows)
     print(f"\nwrote {write_json(out, args.json)}")
     return 0

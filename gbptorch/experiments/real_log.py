@@ -14,10 +14,12 @@ Protocol (issue 7's real-log acceptance; docs/real_data.md):
   :func:`~gbptorch.models.gbp_fit.fit_gbp`), on the validation map, and then used with the
   evaluation map.
 
-Example:
-    >>> from gbptorch.experiments.real_log import track_errors
-    >>> # setup = intel_setup(); model = build_model(setup, "lf", 61)
-    >>> # err = track_errors(setup, model, 61, seed=0)   # doctest: +SKIP
+Example (needs the shared data sets; about 10 s)::
+
+    setup = intel_setup()
+    model = build_model(setup, "gbp", 61, cache_dir="outputs/cache")
+    run = track_errors(setup, model, 61, seed=0)      # run["pos"]: (455,) position errors, m
+    summary = summarize([run])
 """
 
 from __future__ import annotations
@@ -46,9 +48,10 @@ from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.motion import OdometryMotionModel
 from gbptorch.scans import LaserScan
 
-__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS"]
+__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS", "SPLITS"]
 
-MODELS = ("lf", "beam", "gbp", "gbp_paper")
+MODELS = ("lf", "beam", "gbp", "gbp_paper", "gbp_score")
+SPLITS = ("eval", "val")
 
 #: The GBP for the Intel log (chosen on the validation split, docs/real_data.md): pose noise with
 #: a 0.01 rad heading spread (0.02 blurs distant structure into bimodal casts), two scans behind
@@ -103,31 +106,42 @@ def _gbp(setup: IntelSetup, grid: OccupancyGrid, cache_dir, **kw):
     return GBPModel(caster, moment_table=table, **cfg)
 
 
+def _split(setup: IntelSetup, split: str) -> tuple[OccupancyGrid, Tensor]:
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    return (setup.grid, setup.track_index) if split == "eval" else (setup.val_grid, setup.val_index)
+
+
 def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[str] = None,
-                fit_scans: int = 3, history: Optional[list] = None):
-    """The model ``name`` for the evaluation map:
+                fit_scans: int = 3, history: Optional[list] = None, split: str = "eval"):
+    """The model ``name`` for the evaluation map (``split="eval"``) or the validation map
+    (``"val"``, to choose settings without seeing an odd scan):
 
     * ``"lf"``: likelihood field, ``sigma_hit = 0.1``, ``z_hit 0.9 / z_rand 0.1``, 2 m cap;
     * ``"beam"``: beam mixture, lookup-table caster, ``sigma_hit = 0.1``;
     * ``"gbp"``: :data:`INTEL_GBP` with the outlier rate and range offset fitted on every
       ``fit_scans``-th validation scan (EM and refinement, twice);
-    * ``"gbp_paper"``: the paper's model (no outlier term), range offset fitted the same way.
+    * ``"gbp_paper"``: the paper's model (no outlier term), range offset fitted the same way;
+    * ``"gbp_score"``: ``"gbp"`` with max-range readings scored as ``range_max`` instead of
+      dropped (the evidence for the default, docs/real_data.md).
     """
     from gbptorch.models import BeamModel, LikelihoodFieldModel
     from gbptorch.models.gbp_fit import _refine_on_scans, fit_outlier_probability
     from gbptorch.raycast import make_caster
 
+    grid, _ = _split(setup, split)
     if name == "lf":
-        return LikelihoodFieldModel(setup.grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
+        return LikelihoodFieldModel(grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
     if name == "beam":
-        return BeamModel(make_caster("lut", setup.grid, float(setup.scans.range_max), cache_dir=cache_dir),
+        return BeamModel(make_caster("lut", grid, float(setup.scans.range_max), cache_dir=cache_dir),
                          sigma_hit=0.1)
-    if name not in ("gbp", "gbp_paper"):
+    if name not in ("gbp", "gbp_paper", "gbp_score"):
         raise ValueError(f"unknown model {name!r}; choose from {MODELS}")
     key = (name, beams, fit_scans)
     if key not in setup.cache:
-        robust = name == "gbp"
-        val = _gbp(setup, setup.val_grid, cache_dir, outlier_probability=0.05 if robust else 0.0)
+        robust = name != "gbp_paper"
+        extra = dict(max_range_readings="score") if name == "gbp_score" else {}
+        val = _gbp(setup, setup.val_grid, cache_dir, outlier_probability=0.05 if robust else 0.0, **extra)
         sub = setup.scans.subsample(beams)
         idx = setup.val_index[::fit_scans]
         sc, ps = sub[idx], setup.truth[idx].float()
@@ -137,17 +151,20 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
             _refine_on_scans(val, sc, ps, history, 40)
         hp = val.hyperparameters()
         setup.cache[key] = {k: hp[k] for k in ("outlier_probability", "range_offset")}
-    return _gbp(setup, setup.grid, cache_dir, **setup.cache[key])
+        setup.cache[key].update(extra)
+    return _gbp(setup, grid, cache_dir, **setup.cache[key])
 
 
 def track_errors(setup: IntelSetup, model, beams: int, seed: int, particles: int = 500,
-                 map_prior: Optional[str] = None) -> dict[str, Any]:
-    """Track the odd scans with ``particles`` particles; returns per-step position and heading
-    errors (``(T,)`` float64 tensors), the seconds per step and the re-initialisation count."""
+                 map_prior: Optional[str] = None, split: str = "eval") -> dict[str, Any]:
+    """Track the odd scans (``split="eval"``; the scans ``2 mod 4`` on the validation map with
+    ``"val"``) with ``particles`` particles; returns per-step position and heading errors
+    (``(T,)`` float64 tensors), the seconds per step and the re-initialisation count."""
+    grid, index = _split(setup, split)
     sub = setup.scans.subsample(beams)
     pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), particles,
-                        generator=torch.Generator().manual_seed(seed), grid=setup.grid, map_prior=map_prior)
-    idx = [int(i) for i in setup.track_index]
+                        generator=torch.Generator().manual_seed(seed), grid=grid, map_prior=map_prior)
+    idx = [int(i) for i in index]
     pf.initialize_gaussian(setup.truth[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
     t0 = time.perf_counter()
     est = pf.run(setup.odometry, sub, idx)
