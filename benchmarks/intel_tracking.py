@@ -12,7 +12,7 @@ Usage::
 
     .venv/bin/python benchmarks/intel_tracking.py                    # 10 seeds, 61 and 180 beams (~25 min)
     .venv/bin/python benchmarks/intel_tracking.py --seeds 0 1 --beams 61 --models lf gbp
-    .venv/bin/python benchmarks/intel_tracking.py --split val --models gbp gbp_score --seeds 0 1 2 --beams 61
+    .venv/bin/python benchmarks/intel_tracking.py --split val --models gbp gbp_drop --seeds 0 1 2 --beams 61
     options: --particles N, --threads N (default 2), --json PATH, --cache-dir DIR, --map-prior MODE,
              --split eval|val (val: map from the scans 0 mod 4, track the scans 2 mod 4: for choosing
              settings without looking at the evaluation scans)

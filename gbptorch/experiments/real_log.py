@@ -50,15 +50,17 @@ from gbptorch.scans import LaserScan
 
 __all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS", "SPLITS"]
 
-MODELS = ("lf", "beam", "gbp", "gbp_paper", "gbp_score")
+MODELS = ("lf", "beam", "gbp", "gbp_paper", "gbp_drop")
 SPLITS = ("eval", "val")
 
 #: The GBP for the Intel log (chosen on the validation split, docs/real_data.md): pose noise with
 #: a 0.01 rad heading spread (0.02 blurs distant structure into bimodal casts), two scans behind
-#: each local model (a predictive variance 1.5 v), max-range readings dropped (the paper),
-#: moment tables, the sequential outlier mixture with the rate and the range offset fitted on
-#: validation scans.
-INTEL_GBP = dict(sigma_x=(0.05, 0.05, 0.01), samples=2, max_range_readings="drop", moments="table")
+#: each local model (a predictive variance 1.5 v), max-range readings scored as range_max (the
+#: class default; on the validation split it beats dropping them, the paper's choice: the EM
+#: then learns a higher outlier rate, 0.04-0.05 instead of 0.01-0.02, and fewer runs lose
+#: track), moment tables, the sequential outlier mixture with the rate and the range offset
+#: fitted on validation scans.
+INTEL_GBP = dict(sigma_x=(0.05, 0.05, 0.01), samples=2, max_range_readings="score", moments="table")
 
 
 @dataclass
@@ -119,14 +121,17 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
 
     * ``"lf"``: likelihood field, ``sigma_hit = 0.1``, ``z_hit 0.9 / z_rand 0.1``, 2 m cap;
     * ``"beam"``: beam mixture, lookup-table caster, ``sigma_hit = 0.1``;
-    * ``"gbp"``: :data:`INTEL_GBP` with the outlier rate and range offset fitted on every
-      ``fit_scans``-th validation scan (EM and refinement, twice);
-    * ``"gbp_paper"``: the paper's model (no outlier term), range offset fitted the same way;
-    * ``"gbp_score"``: ``"gbp"`` with max-range readings scored as ``range_max`` instead of
-      dropped (the evidence for the default, docs/real_data.md).
+    * ``"gbp"``: :data:`INTEL_GBP` fitted by :func:`~gbptorch.models.gbp_fit.fit_gbp` on the
+      validation map and every ``fit_scans``-th validation scan: the GP hyper-parameters on 16
+      casts around each scan's corrected pose, then the outlier rate (EM) and the range offset
+      on the scans themselves;
+    * ``"gbp_paper"``: the paper's model (no outlier term, max-range readings dropped), range
+      offset fitted the same way;
+    * ``"gbp_drop"``: ``"gbp"`` with max-range readings dropped instead of scored as
+      ``range_max`` (the paper's choice; the evidence for the default, docs/real_data.md).
     """
     from gbptorch.models import BeamModel, LikelihoodFieldModel
-    from gbptorch.models.gbp_fit import _refine_on_scans, fit_outlier_probability
+    from gbptorch.models.gbp_fit import fit_gbp
     from gbptorch.raycast import make_caster
 
     grid, _ = _split(setup, split)
@@ -135,23 +140,27 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
     if name == "beam":
         return BeamModel(make_caster("lut", grid, float(setup.scans.range_max), cache_dir=cache_dir),
                          sigma_hit=0.1)
-    if name not in ("gbp", "gbp_paper", "gbp_score"):
+    if name not in ("gbp", "gbp_paper", "gbp_drop"):
         raise ValueError(f"unknown model {name!r}; choose from {MODELS}")
     key = (name, beams, fit_scans)
     if key not in setup.cache:
         robust = name != "gbp_paper"
-        extra = dict(max_range_readings="score") if name == "gbp_score" else {}
-        val = _gbp(setup, setup.val_grid, cache_dir, outlier_probability=0.05 if robust else 0.0, **extra)
+        # the paper's model scores valid beams only; gbp_drop: the robust model the same way
+        extra = dict(max_range_readings="drop") if name in ("gbp_drop", "gbp_paper") else {}
+        cfg = dict(INTEL_GBP)
+        cfg.update(extra)
+        sigma_x, samples = cfg.pop("sigma_x"), cfg.pop("samples")
         sub = setup.scans.subsample(beams)
         idx = setup.val_index[::fit_scans]
-        sc, ps = sub[idx], setup.truth[idx].float()
-        for _ in range(2):
-            if robust:
-                fit_outlier_probability(val, sc, ps, history=history)
-            _refine_on_scans(val, sc, ps, history, 40)
-        hp = val.hyperparameters()
-        setup.cache[key] = {k: hp[k] for k in ("outlier_probability", "range_offset")}
-        setup.cache[key].update(extra)
+        caster = make_caster("lut", setup.val_grid, float(setup.scans.range_max), cache_dir=cache_dir)
+        # GP hyper-parameters from 16 casts around each validation pose, then (real scans at
+        # their corrected poses) the outlier rate by EM and the range offset, twice
+        fitted = fit_gbp(setup.val_grid, caster, sub.angles, samples=16, sigma_x=sigma_x, scans=sub[idx],
+                         poses=setup.truth[idx].float(), learn_outliers=robust, history=history,
+                         outlier_probability=0.05 if robust else 0.0,
+                         moment_table=dict(region="free", cache_dir=cache_dir), **cfg)
+        hp = fitted.hyperparameters()
+        setup.cache[key] = dict(hp, samples=samples, **extra)
     return _gbp(setup, grid, cache_dir, **setup.cache[key])
 
 
