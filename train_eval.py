@@ -5,6 +5,10 @@ the chosen experiment and writes its results and plots into Hydra's run director
 ``outputs/``. In a multirun (``-m``) a failing job is logged to ``error.txt`` in its folder and
 the sweep goes on with the next job; at the end the failed jobs are listed on stderr and the
 exit status is 1 (with Hydra's basic launcher, which runs the jobs in this process).
+
+Each job first sets torch's (and Numba's) CPU thread count from the config's ``threads`` key
+(``auto``: 1 per job under a parallel launcher, else the cores available; see
+``gbptorch/threads.py``) and logs the choice, e.g. ``torch threads: 2 (auto: 2 cores available)``.
 """
 
 from __future__ import annotations
@@ -72,6 +76,10 @@ def main(cfg: DictConfig) -> None:
         _JOBS.append(_job_label(hc))
         (output_dir / "error.txt").unlink(missing_ok=True)  # from an earlier sweep into this folder
     try:
+        # thread count first: a wrong one makes every step 10-50x slower (logs what it chose)
+        from gbptorch.threads import set_threads
+
+        set_threads(cfg.threads)
         if cfg.dtype not in _DTYPES:
             raise ValueError(f"dtype must be one of {list(_DTYPES)}, got {cfg.dtype!r}")
         torch.set_default_dtype(getattr(torch, cfg.dtype))

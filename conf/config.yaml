@@ -19,6 +19,13 @@ defaults:
 seed: 0          # every random number in a run comes from generators seeded with this
 device: cpu      # "cuda" runs the same code on the GPU
 dtype: float32   # maps, ray casting and filters
+# CPU threads of torch (and Numba) per job, set at the start of each job and logged
+# ("torch threads: 2 (auto: 2 cores available)"). auto: 1 per job when a parallel launcher runs the
+# sweep (hydra/launcher=joblib, or GBPTORCH_PARALLEL_JOBS>1 for sweeps run by other tools), else
+# the cores this process may use (affinity mask, cgroup quota, SLURM_CPUS_PER_TASK, OMP_NUM_THREADS).
+# An integer >= 1 is used as given. Oversubscribed cores make filter steps 10-50x slower
+# (gbptorch/threads.py).
+threads: auto
 
 hydra:
   run:
