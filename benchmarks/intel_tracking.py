@@ -13,6 +13,7 @@ Usage::
     .venv/bin/python benchmarks/intel_tracking.py                    # 10 seeds, 61 and 180 beams (~25 min)
     .venv/bin/python benchmarks/intel_tracking.py --seeds 0 1 --beams 61 --models lf gbp
     .venv/bin/python benchmarks/intel_tracking.py --split val --models gbp gbp_drop --seeds 0 1 2 --beams 61
+    .venv/bin/python benchmarks/intel_tracking.py --trace gbp:61:3:405:420   # where a run loses track
     options: --particles N, --threads N (default 2), --json PATH, --cache-dir DIR, --map-prior MODE,
              --split eval|val (val: map from the scans 0 mod 4, track the scans 2 mod 4: for choosing
              settings without looking at the evaluation scans)
@@ -57,6 +58,45 @@ def map_check(setup) -> list[dict]:
     return rows
 
 
+def trace(setup, model_name: str, beams: int, seed: int, start: int, end: int, cache_dir: str) -> list[dict]:
+    """Run ``model_name`` on the evaluation split and, for the steps ``start..end``, compare the
+    log-likelihood of the true pose and of the filter's estimate under that model and under the
+    likelihood field: which poses does each model prefer where the filter loses track?"""
+    import math
+
+    import torch
+
+    from gbptorch.data.datasets import INTEL_INIT_STD, INTEL_MOTION_NOISE
+    from gbptorch.filters import ParticleFilter
+    from gbptorch.geometry import wrap_angle
+    from gbptorch.motion import OdometryMotionModel
+
+    model = build_model(setup, model_name, beams, cache_dir=cache_dir)
+    lf = build_model(setup, "lf", beams)
+    sub = setup.scans.subsample(beams)
+    pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), 500,
+                        generator=torch.Generator().manual_seed(seed), grid=setup.grid)
+    idx = [int(i) for i in setup.track_index]
+    gt = setup.truth
+    pf.initialize_gaussian(gt[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
+    rows, prev = [], None
+    for k, t in enumerate(idx[: end + 1]):
+        if prev is not None:
+            pf.predict(setup.odometry[prev].float(), setup.odometry[t].float())
+        pf.update(sub[t])
+        prev = t
+        if k >= start:
+            est, _ = pf.estimate()
+            both = torch.stack([gt[t].float(), est.float()])
+            lm, ll = model.log_likelihood(sub[t], both), lf.log_likelihood(sub[t], both)
+            rows.append(dict(step=k, scan=t, error_m=float(torch.linalg.vector_norm(est[:2].double() - gt[t, :2])),
+                             heading_error_deg=math.degrees(float(wrap_angle(est[2] - gt[t, 2]))),
+                             truth_minus_estimate_model=float(lm[0] - lm[1]),
+                             truth_minus_estimate_lf=float(ll[0] - ll[1]),
+                             truth=[round(x, 2) for x in gt[t].tolist()]))
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", nargs="+", default=["lf", "beam", "gbp", "gbp_paper"], choices=MODELS)
@@ -69,7 +109,15 @@ def main(argv=None) -> int:
                     help="eval: map from the even scans, track the odd ones; val: map 0 mod 4, track 2 mod 4")
     ap.add_argument("--cache-dir", default="outputs/cache")
     ap.add_argument("--json", default=None, help="default benchmarks/results/intel_tracking[_val].json")
+    ap.add_argument("--trace", default=None, metavar="MODEL:BEAMS:SEED:START:END",
+                    help="only trace one run: log p(z | truth) - log p(z | estimate) per step, e.g. gbp:61:3:405:420")
     args = ap.parse_args(argv)
+    if args.trace:
+        set_threads(args.threads)
+        name, b, seed, start, end = args.trace.split(":")
+        rows = trace(intel_setup(), name, int(b), int(seed), int(start), int(end), args.cache_dir)
+        print(markdown_table(rows))
+        return 0
     if args.json is None:
         name = "intel_tracking.json" if args.split == "eval" else "intel_tracking_val.json"
         args.json = str(Path(__file__).resolve().parent / "results" / name)

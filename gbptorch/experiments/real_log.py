@@ -56,10 +56,9 @@ SPLITS = ("eval", "val")
 #: The GBP for the Intel log (chosen on the validation split, docs/real_data.md): pose noise with
 #: a 0.01 rad heading spread (0.02 blurs distant structure into bimodal casts), two scans behind
 #: each local model (a predictive variance 1.5 v), max-range readings scored as range_max (the
-#: class default; on the validation split it beats dropping them, the paper's choice: the EM
-#: then learns a higher outlier rate, 0.04-0.05 instead of 0.01-0.02, and fewer runs lose
-#: track), moment tables, the sequential outlier mixture with the rate and the range offset
-#: fitted on validation scans.
+#: class default; it ties with dropping them, the paper's choice, on the validation split, and
+#: keeps them in the outlier EM), moment tables, the sequential outlier mixture with the rate and
+#: the range offset fitted on validation scans.
 INTEL_GBP = dict(sigma_x=(0.05, 0.05, 0.01), samples=2, max_range_readings="score", moments="table")
 
 
