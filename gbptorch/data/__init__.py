@@ -1,4 +1,5 @@
-"""Data: CARMEN logs and the shared reference data sets."""
+"""Data: CARMEN logs, ROS bags (:mod:`gbptorch.data.rosbag`, needs ``pip install gbptorch[ros]``)
+and the shared reference data sets."""
 
 from gbptorch.data.carmen import (
     INTEL_MAX_RANGE,
@@ -7,7 +8,11 @@ from gbptorch.data.carmen import (
     OdometryRecords,
     RawLaserRecords,
     flaser_angles,
+    interpolate_poses,
+    odometry_restarts,
+    raw_odometry_from_corrected,
     read_carmen,
+    rebuild_raw_odometry,
     to_laser_scan,
 )
 from gbptorch.data.datasets import (
@@ -18,6 +23,7 @@ from gbptorch.data.datasets import (
     read_intel,
     shared_datasets_dir,
 )
+from gbptorch.data.rosbag import RosbagLog, read_rosbag  # imports rosbags only when a bag is read
 
 __all__ = [
     "INTEL_MAX_RANGE",
@@ -28,6 +34,12 @@ __all__ = [
     "flaser_angles",
     "read_carmen",
     "to_laser_scan",
+    "interpolate_poses",
+    "odometry_restarts",
+    "rebuild_raw_odometry",
+    "raw_odometry_from_corrected",
+    "RosbagLog",
+    "read_rosbag",
     "RawOdometry",
     "dataset_path",
     "intel_log",

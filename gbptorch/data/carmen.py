@@ -69,6 +69,10 @@ __all__ = [
     "flaser_angles",
     "to_laser_scan",
     "INTEL_MAX_RANGE",
+    "interpolate_poses",
+    "odometry_restarts",
+    "rebuild_raw_odometry",
+    "raw_odometry_from_corrected",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -106,6 +110,9 @@ class LaserRecords:
             written, 0 included), else ``None``.
         line_numbers: ``(T,)`` 1-based line numbers in the file.
         path: the file the records were read from (``None`` when built by hand).
+        range_min: the sensor's min range (m) where the source states one (ROS ``LaserScan``,
+            see :mod:`gbptorch.data.rosbag`); :func:`to_laser_scan` uses it when no
+            ``range_min`` is passed. CARMEN records state none (``None``: 0).
     """
 
     ranges: Tensor
@@ -117,6 +124,7 @@ class LaserRecords:
     max_range: Optional[float] = None
     line_numbers: Optional[Tensor] = None
     path: Optional[str] = None
+    range_min: Optional[float] = None
 
     def __len__(self) -> int:
         return int(self.ranges.shape[0])
@@ -129,12 +137,14 @@ class LaserRecords:
 @dataclass
 class OdometryRecords:
     """ODOM records: ``poses (T, 3)``, ``velocities (T, 3)`` (tv, rv, accel), ``timestamps (T,)``
-    (ipc) and ``logger_timestamps (T,)``, all float64."""
+    (ipc) and ``logger_timestamps (T,)``, all float64; ``line_numbers (T,)``: 1-based line
+    numbers in the file (``None`` when built by hand or read from a ROS bag)."""
 
     poses: Tensor
     velocities: Tensor
     timestamps: Tensor
     logger_timestamps: Tensor
+    line_numbers: Optional[Tensor] = None
 
     def __len__(self) -> int:
         return int(self.poses.shape[0])
@@ -304,7 +314,7 @@ def read_carmen(path: PathLike) -> CarmenLog:
     if not path.is_file():
         raise FileNotFoundError(f"CARMEN log not found: {path}")
     fl: dict[str, list] = {k: [] for k in ("r", "lp", "op", "ts", "lts", "ln")}
-    od: dict[str, list] = {k: [] for k in ("p", "v", "ts", "lts")}
+    od: dict[str, list] = {k: [] for k in ("p", "v", "ts", "lts", "ln")}
     rl: dict[str, list] = {k: [] for k in ("h", "r", "lp", "op", "ts", "lts", "ln")}
     rw: dict[str, list] = {k: [] for k in ("h", "r", "ts", "lts", "ln")}
     params: dict[str, str] = {}
@@ -324,7 +334,7 @@ def read_carmen(path: PathLike) -> CarmenLog:
                         fl[k].append(v)
                 elif kind == "ODOM":
                     p, v, ts, lts = _parse_odom(tok)
-                    for k, x in zip(("p", "v", "ts", "lts"), (p, v, ts, lts)):
+                    for k, x in zip(("p", "v", "ts", "lts", "ln"), (p, v, ts, lts, lineno)):
                         od[k].append(x)
                 elif kind == "ROBOTLASER1":
                     h, r, lp, op, ts, lts = _parse_robotlaser(tok)
@@ -356,7 +366,8 @@ def read_carmen(path: PathLike) -> CarmenLog:
         log.flaser = LaserRecords(ranges, _poses(fl["lp"]), _poses(fl["op"]), f64(fl["ts"]), f64(fl["lts"]),
                                   flaser_angles(ranges.shape[1]), None, torch.tensor(fl["ln"]), str(path))
     if od["p"]:
-        log.odom = OdometryRecords(_poses(od["p"]), f64(od["v"]).reshape(-1, 3), f64(od["ts"]), f64(od["lts"]))
+        log.odom = OdometryRecords(_poses(od["p"]), f64(od["v"]).reshape(-1, 3), f64(od["ts"]), f64(od["lts"]),
+                                   torch.tensor(od["ln"]))
     if rl["r"]:
         ranges = _ranges(rl["r"], "ROBOTLASER1", path, rl["ln"])
         angles, max_range = _angles_from(rl["h"], ranges.shape[1], "ROBOTLASER1", path, rl["ln"])
@@ -373,7 +384,7 @@ def read_carmen(path: PathLike) -> CarmenLog:
 def to_laser_scan(
     records: Union[LaserRecords, RawLaserRecords, CarmenLog],
     range_max: Optional[float] = None,
-    range_min: float = 0.0,
+    range_min: Optional[float] = None,
     angles: Optional[Tensor] = None,
 ) -> LaserScan:
     """Laser records -> :class:`~gbptorch.scans.LaserScan` with ``ranges (T, B)``.
@@ -386,7 +397,8 @@ def to_laser_scan(
             ``range_max = INTEL_MAX_RANGE`` (81.8). Default: the max range the records state
             (ROBOTLASER1 / RAWLASER1), or :data:`INTEL_MAX_RANGE` for records that state none
             (FLASER). A smaller value (e.g. 40 m) treats long returns as max range.
-        range_min: readings below it are invalid (too close). CARMEN logs write 0 for no
+        range_min: readings below it are invalid (too close). Default: the records'
+            ``range_min`` (ROS bags state it), else ``0.0``. CARMEN logs write 0 for no
             return on some lasers; with the default ``0.0`` such zeros stay valid hits, pass e.g.
             ``0.01`` to mask them out.
         angles: ``(B,)`` beam angles overriding the records' (see :func:`flaser_angles`).
@@ -413,8 +425,249 @@ def to_laser_scan(
             where = f"{records.path or '<records>'}" + (f":{int(lines[0])}" if lines is not None and len(lines) else "")
             raise ValueError(f"{where}: the {kind} records state max_range {stated}, not a positive range; "
                              f"pass the sensor's range_max to to_laser_scan explicitly")
+    if range_min is None:
+        stated_min = getattr(records, "range_min", None)
+        range_min = 0.0 if stated_min is None else float(stated_min)
     a = records.angles if angles is None else torch.as_tensor(angles, dtype=torch.float32)
     try:
         return LaserScan(records.ranges, a, range_min=range_min, range_max=float(range_max))
     except ValueError as exc:  # e.g. a header whose resolution gives non-increasing angles
         raise ValueError(f"{getattr(records, 'path', None) or '<records>'}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- raw odometry
+_OUTSIDE = ("drop", "error", "clamp")
+
+
+def interpolate_poses(times: Tensor, poses: Tensor, query: Tensor, outside: str = "error",
+                      what: str = "poses") -> tuple[Tensor, Tensor]:
+    """Poses at ``query`` times from a time series: linear in ``x, y``, shortest arc in ``theta``.
+
+    Args:
+        times: ``(N,)`` sample times (s), non-decreasing (equal times allowed: the later sample
+            of a tie is used from that time on).
+        poses: ``(N, 3)`` ``(x, y, theta)`` at ``times``.
+        query: ``(T,)`` times (s) to interpolate at.
+        outside: query times before ``times[0]`` or after ``times[-1]``: ``"error"`` raises
+            ``ValueError``, ``"clamp"`` holds the end pose, ``"drop"`` leaves them out of the
+            result (see the returned mask).
+        what: the series' name in error messages.
+
+    Returns:
+        ``(poses (T', 3) float64 with theta wrapped to [-pi, pi), inside (T,) bool)``: ``inside``
+        marks the query times within ``[times[0], times[-1]]``; ``T' = T`` unless ``outside`` is
+        ``"drop"``, then ``T' = inside.sum()``.
+
+    Example:
+        >>> t = torch.tensor([0.0, 1.0])
+        >>> p = torch.tensor([[0.0, 0.0, 3.0], [1.0, 2.0, -3.0]], dtype=torch.float64)
+        >>> out, inside = interpolate_poses(t, p, torch.tensor([0.5]))
+        >>> [round(v, 4) for v in out[0].tolist()]  # heading across +-pi, not through 0
+        [0.5, 1.0, -3.1416]
+    """
+    if outside not in _OUTSIDE:
+        raise ValueError(f"outside must be one of {_OUTSIDE}, got {outside!r}")
+    t = torch.as_tensor(times, dtype=torch.float64).reshape(-1)
+    p = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
+    q = torch.as_tensor(query, dtype=torch.float64).reshape(-1)
+    if t.numel() == 0 or t.numel() != p.shape[0]:
+        raise ValueError(f"{what}: need N >= 1 times and (N, 3) poses, got {tuple(t.shape)} and {tuple(p.shape)}")
+    if t.numel() > 1 and bool((t[1:] < t[:-1]).any()):
+        raise ValueError(f"{what}: sample times must be non-decreasing")
+    if not (bool(torch.isfinite(t).all()) and bool(torch.isfinite(p).all()) and bool(torch.isfinite(q).all())):
+        raise ValueError(f"{what}: times, poses and query times must be finite")
+    inside = (q >= t[0]) & (q <= t[-1])
+    if outside == "error" and not bool(inside.all()):
+        bad = int((~inside).sum())
+        raise ValueError(f"{what}: {bad} of {q.numel()} query times lie outside the samples' time span "
+                         f"[{float(t[0]):.6f}, {float(t[-1]):.6f}] s (first {float(q[~inside][0]):.6f} s); "
+                         f"pass outside='drop' to leave them out or 'clamp' to hold the end poses")
+    if outside == "drop":
+        q = q[inside]
+    qc = q.clamp(float(t[0]), float(t[-1]))
+    n = t.numel()
+    if n == 1:
+        out = p.expand(q.numel(), 3).clone()
+    else:
+        i = (torch.searchsorted(t, qc, right=True) - 1).clamp(0, n - 2)
+        t0, t1 = t[i], t[i + 1]
+        dt = t1 - t0
+        a = torch.where(dt > 0, (qc - t0) / torch.where(dt > 0, dt, torch.ones_like(dt)), torch.ones_like(dt))
+        a = a.clamp(0.0, 1.0)
+        p0, p1 = p[i], p[i + 1]
+        xy = p0[:, :2] + a[:, None] * (p1[:, :2] - p0[:, :2])
+        th = p0[:, 2] + a * wrap_angle(p1[:, 2] - p0[:, 2])
+        out = torch.cat([xy, th[:, None]], dim=1)
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out, inside
+
+
+def _laser_lines(log: CarmenLog) -> tuple[list[int], Tensor, Tensor]:
+    """Line numbers, robot (odometry) poses and ipc timestamps of all laser records with poses
+    (FLASER and ROBOTLASER1), in file order."""
+    recs = [r for r in (log.flaser, log.robotlaser) if r is not None]
+    if not recs:
+        return [], torch.zeros(0, 3, dtype=torch.float64), torch.zeros(0, dtype=torch.float64)
+    for r in recs:
+        if r.line_numbers is None:
+            raise ValueError(f"{log.path}: laser records without line numbers (read the log with read_carmen)")
+    lines = torch.cat([r.line_numbers for r in recs])
+    poses = torch.cat([r.odom_poses for r in recs])
+    ts = torch.cat([r.timestamps for r in recs])
+    order = torch.argsort(lines)
+    return lines[order].tolist(), poses[order], ts[order]
+
+
+def odometry_restarts(log: CarmenLog, tol: float = 1e-6) -> Tensor:
+    """``(N,)`` bool over ``log.odom``: the ODOM records that restart odometry at a corrected pose.
+
+    A corrected CARMEN log (e.g. the Radish Intel log) writes, after each laser record, an ODOM
+    record holding the laser record's (corrected) robot pose, and continues the following ODOM
+    records from there with the raw odometry increments. A record counts as a restart when it is
+    the first ODOM record after a FLASER/ROBOTLASER1 record in the file and its pose equals that
+    record's robot pose (``odom_x odom_y odom_theta`` / ``robot_*``) within ``tol`` (m, rad).
+
+    Raises:
+        ValueError: the log has no ODOM records, or records without line numbers.
+    """
+    odom = log.odom
+    if odom is None or len(odom) == 0:
+        raise ValueError(f"{log.path}: no ODOM records")
+    if odom.line_numbers is None:
+        raise ValueError(f"{log.path}: ODOM records without line numbers (read the log with read_carmen)")
+    lines, lposes, _ = _laser_lines(log)
+    restart = torch.zeros(len(odom), dtype=torch.bool)
+    if not lines:
+        return restart
+    olines = odom.line_numbers.tolist()
+    j = -1  # index of the last laser record before the current ODOM record
+    prev_line = -1
+    for k, ln in enumerate(olines):
+        while j + 1 < len(lines) and lines[j + 1] < ln:
+            j += 1
+        if j >= 0 and lines[j] > prev_line:  # first ODOM after laser record j
+            d = odom.poses[k] - lposes[j]
+            if abs(float(d[0])) <= tol and abs(float(d[1])) <= tol and abs(float(wrap_angle(d[2:3])[0])) <= tol:
+                restart[k] = True
+        prev_line = ln
+    return restart
+
+
+def rebuild_raw_odometry(log: CarmenLog, tol: float = 1e-6) -> OdometryRecords:
+    """Continuous raw odometry from the ODOM records of a corrected CARMEN log.
+
+    Frames: the result is in the raw odometry frame of the log's first ODOM record (the ODOM
+    records before the first restart are raw odometry and are kept as they are). Each later
+    record is the previous continuous pose composed with the increment between consecutive ODOM
+    records, ``inverse(odom[k-1]) o odom[k]`` (in the robot frame of ``odom[k-1]``); at a restart
+    (:func:`odometry_restarts`) the increment is zero (the jump there is the correction, not
+    motion). A log without restarts (a raw log) comes back unchanged up to rounding.
+
+    Returns:
+        :class:`OdometryRecords` with ``poses (N, 3)`` float64 (theta wrapped to ``[-pi, pi)``),
+        the records' velocities, line numbers and logger timestamps, and ``timestamps (N,)``: the
+        records' ipc timestamps, except at restarts (written with timestamp 0 in the Intel log),
+        which get the timestamp of the laser record whose pose they restart from.
+    """
+    odom = log.odom
+    restart = odometry_restarts(log, tol)
+    p = odom.poses.tolist()
+    out = [list(p[0])]
+    ts = odom.timestamps.clone()
+    if bool(restart.any()):
+        lines, _, lts = _laser_lines(log)
+        lines_t = torch.tensor(lines)
+        idx = torch.searchsorted(lines_t, odom.line_numbers[restart]) - 1
+        ts[restart] = lts[idx]
+    rs = restart.tolist()
+    x, y, th = p[0]
+    for k in range(1, len(p)):
+        if not rs[k]:
+            px, py, pth = p[k - 1]
+            cx, cy, cth = p[k]
+            c, s = math.cos(pth), math.sin(pth)
+            dx, dy = cx - px, cy - py
+            lx, ly = c * dx + s * dy, -s * dx + c * dy  # increment in the frame of odom[k-1]
+            dth = cth - pth
+            c2, s2 = math.cos(th), math.sin(th)
+            x, y, th = x + c2 * lx - s2 * ly, y + s2 * lx + c2 * ly, th + dth
+        out.append([x, y, th])
+    poses = _poses(out)
+    return OdometryRecords(poses, odom.velocities.clone(), ts, odom.logger_timestamps.clone(),
+                           None if odom.line_numbers is None else odom.line_numbers.clone())
+
+
+def raw_odometry_from_corrected(log: Union[CarmenLog, PathLike], laser: str = "flaser",
+                                outside: str = "error", tol: float = 1e-6):
+    """Raw odometry at the laser records' times, rebuilt from a corrected log's ODOM records.
+
+    Corrected CARMEN logs overwrite the poses of their laser records with the corrected (SLAM)
+    poses and restart ODOM at each of them; this undoes the restarts
+    (:func:`rebuild_raw_odometry`) and interpolates the continuous odometry at the laser
+    records' ipc timestamps, between the ODOM records just before and just after each laser
+    record in the file (linear in x, y, shortest arc in theta; the fraction clamped to
+    ``[0, 1]``). The file's order is used, not a search over sorted timestamps: the Intel log's
+    ODOM timestamps jitter out of order by up to 0.6 s, and a time search mixes records (the
+    ODOM record written just before each laser record carries the laser record's timestamp, so
+    there the result is that record's pose exactly).
+
+    Args:
+        log: a :class:`CarmenLog` from :func:`read_carmen`, or the path of a log.
+        laser: ``"flaser"`` or ``"robotlaser"``: the records to interpolate at.
+        outside: laser records before the first or after the last ODOM record in the file
+            (and not at that record's timestamp): ``"error"``, ``"drop"`` (left out of the
+            result; ``flaser_index`` says which remain) or ``"clamp"`` (the end pose).
+        tol: pose tolerance (m, rad) of the restart detection.
+
+    Returns:
+        :class:`gbptorch.data.datasets.RawOdometry` (as :func:`~gbptorch.data.datasets.intel_raw_odometry`):
+        ``flaser_index (T,)`` the laser records' indices, ``logger_timestamps (T,)`` theirs,
+        ``poses (T, 3)`` float64 raw odometry in the frame of the log's first ODOM record.
+
+    Raises:
+        ValueError: no ODOM or no such laser records (naming the file), or laser records outside
+            the ODOM time span with ``outside="error"``.
+    """
+    from gbptorch.data.datasets import RawOdometry
+
+    if not isinstance(log, CarmenLog):
+        log = read_carmen(log)
+    if outside not in _OUTSIDE:
+        raise ValueError(f"outside must be one of {_OUTSIDE}, got {outside!r}")
+    if laser not in ("flaser", "robotlaser"):
+        raise ValueError(f"laser must be 'flaser' or 'robotlaser', got {laser!r}")
+    recs = getattr(log, laser)
+    if recs is None or len(recs) == 0:
+        raise ValueError(f"{log.path}: no {'FLASER' if laser == 'flaser' else 'ROBOTLASER1'} records")
+    raw = rebuild_raw_odometry(log, tol)
+    n = len(raw)
+    if recs.line_numbers is None:
+        raise ValueError(f"{log.path}: laser records without line numbers (read the log with read_carmen)")
+    # the ODOM records just before (k) and after (k + 1) each laser record in the file
+    k = torch.searchsorted(raw.line_numbers, recs.line_numbers) - 1
+    t = recs.timestamps
+    kb, ka = k.clamp(0, n - 1), (k + 1).clamp(0, n - 1)
+    tb, ta = raw.timestamps[kb], raw.timestamps[ka]
+    both = (k >= 0) & (k + 1 <= n - 1)
+    # with one neighbour only (before the first / after the last ODOM record), the laser record is
+    # covered only when it has that record's timestamp
+    inside = both | ((k < 0) & (t == ta)) | ((k + 1 > n - 1) & (t == tb))
+    kb = torch.where(k < 0, ka, kb)
+    ka = torch.where(k + 1 > n - 1, kb, ka)
+    tb, ta = raw.timestamps[kb], raw.timestamps[ka]
+    dt = ta - tb
+    a = torch.where(dt > 0, (t - tb) / torch.where(dt > 0, dt, torch.ones_like(dt)), torch.zeros_like(dt)).clamp(0, 1)
+    p0, p1 = raw.poses[kb], raw.poses[ka]
+    poses = torch.cat([p0[:, :2] + a[:, None] * (p1[:, :2] - p0[:, :2]),
+                       (p0[:, 2] + a * wrap_angle(p1[:, 2] - p0[:, 2]))[:, None]], dim=1)
+    poses[:, 2] = wrap_angle(poses[:, 2])
+    if outside == "error" and not bool(inside.all()):
+        bad = int((~inside).sum())
+        first = int(recs.line_numbers[~inside][0])
+        raise ValueError(f"{log.path}:{first}: {bad} laser record(s) lie before the first or after the last ODOM "
+                         f"record; pass outside='drop' to leave them out or 'clamp' to hold the end poses")
+    index = torch.arange(len(recs))
+    lts = recs.logger_timestamps
+    if outside == "drop":
+        index, lts, poses = index[inside], lts[inside], poses[inside]
+    return RawOdometry(index, lts.clone(), poses)
