@@ -146,7 +146,7 @@ def _room_filter(alphas=(0.01,) * 4, heading_bins=36, cell_size=0.25, width=6.0,
 @pytest.mark.parametrize("base", HUGE)
 def test_histogram_belief_sums_to_one_at_huge_log_likelihoods(base, dtype):
     hf = _room_filter(heading_bins=8, cell_size=0.5)
-    hf.initialize_gaussian(torch.tensor([2.0, 2.0, 0.5]), (1.0, 1.0, 1.0))
+    hf.initialize_gaussian(torch.tensor([2.0, 2.0, 0.5]), std=(1.0, 1.0, 1.0))
     prior = hf.log_belief.reshape(-1).clone()
 
     def f(poses):  # a smooth bump in x, y, theta, 6 nats deep, on top of `base`
@@ -177,7 +177,7 @@ def test_histogram_predict_moderate_motions(alphas, step):
     actual input size"); they now wrap onto the circle, conserve mass and move the mean."""
     hf = _room_filter(alphas, heading_bins=36, width=20.0, height=10.0)
     start = torch.tensor([3.0, 5.0, 0.0])
-    hf.initialize_gaussian(start, (0.2, 0.2, 0.1))
+    hf.initialize_gaussian(start, std=(0.2, 0.2, 0.1))
     hf.predict(torch.zeros(3), torch.tensor([step, 0.0, 0.0]))
     _check_belief(hf)
     assert not hf.last_update["reinitialized"]
@@ -195,7 +195,7 @@ def test_histogram_heading_blur_is_the_wrapped_normal(sigma_bins):
     sigma = sigma_bins * 2 * math.pi / t  # rad
     hf = _room_filter((sigma ** 2 / rot2 ** 2, 0.0, 0.0, 0.0), heading_bins=t, cell_size=0.5)
     k0 = 5
-    hf.initialize_gaussian(torch.tensor([3.25, 2.25, float(hf.thetas[k0])]), (0.1, 0.1, 0.01))
+    hf.initialize_gaussian(torch.tensor([3.25, 2.25, float(hf.thetas[k0])]), std=(0.1, 0.1, 0.01))
     hf.predict(torch.zeros(3), torch.tensor([0.0, 0.0, rot2]))
     marginal = _check_belief(hf).double().sum((1, 2))
     d = torch.arange(t, dtype=torch.float64) - (k0 + 2)  # bins from the new mode
@@ -210,7 +210,7 @@ def test_histogram_predict_blur_wider_than_the_grid_is_capped():
     """A blur of 4e6 cells (alpha3 = 1e12) tried to build a 2.4e7-tap kernel and a 55 GB padded
     array; the kernel is now cut at the grid, and the belief becomes ~uniform in x, y."""
     hf = _room_filter((0.01, 0.01, 1e12, 0.01), heading_bins=36)
-    hf.initialize_gaussian(torch.tensor([2.0, 2.0, 0.0]), (0.2, 0.2, 0.1))
+    hf.initialize_gaussian(torch.tensor([2.0, 2.0, 0.0]), std=(0.2, 0.2, 0.1))
     hf.predict(torch.zeros(3), torch.tensor([1.0, 0.0, 0.0]))
     p = _check_belief(hf)
     _, ny, nx = p.shape
@@ -224,7 +224,7 @@ def test_histogram_predict_jump_off_the_grid_reinitialises(jump):
     """A 10 km jump tried to allocate tens of GB; a motion that carries all the belief off the
     grid now re-initialises uniformly over free space, with a warning."""
     hf = _room_filter()
-    hf.initialize_gaussian(torch.tensor([2.0, 2.0, 0.0]), (0.2, 0.2, 0.1))
+    hf.initialize_gaussian(torch.tensor([2.0, 2.0, 0.0]), std=(0.2, 0.2, 0.1))
     with pytest.warns(RuntimeWarning, match="off the grid"):
         hf.predict(torch.zeros(3), torch.tensor([jump, 0.0, 0.0]))
     p = _check_belief(hf)
@@ -250,7 +250,7 @@ def test_histogram_and_particle_filter_agree_on_invalid_log_likelihoods():
     0. Both now give NaN and +inf weight 0 (with a warning naming the count): with particles on
     the cell centres and the histogram's prior, the posteriors are equal."""
     hf = _room_filter(heading_bins=4, cell_size=0.5)
-    hf.initialize_gaussian(torch.tensor([2.5, 2.0, 1.0]), (1.5, 1.0, 2.0))
+    hf.initialize_gaussian(torch.tensor([2.5, 2.0, 1.0]), std=(1.5, 1.0, 2.0))
     hf.model = _TableModel(_special)
     poses = hf.cell_poses()
     ll = _special(poses)
@@ -278,7 +278,7 @@ def test_all_invalid_log_likelihoods_reinitialise_both_filters_and_warn(value):
         return torch.full((poses.shape[0],), value, dtype=poses.dtype)
 
     hf = _room_filter(heading_bins=4, cell_size=0.5)
-    hf.initialize_gaussian(torch.tensor([2.5, 2.0, 1.0]), (0.3, 0.3, 0.3))
+    hf.initialize_gaussian(torch.tensor([2.5, 2.0, 1.0]), std=(0.3, 0.3, 0.3))
     hf.model = _TableModel(f)
     with pytest.warns(RuntimeWarning, match="invalid"):
         hf.update(None)

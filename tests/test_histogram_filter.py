@@ -37,7 +37,7 @@ def test_motion_update_moves_the_mode_by_the_odometry():
     grid = asymmetric_room()
     hf = make_filter(grid, cell_size=0.1, heading_bins=16)
     start = torch.tensor([2.05, 2.05, float(hf.thetas[4])])  # a cell centre, heading bin 4
-    hf.initialize_gaussian(start, (0.05, 0.05, 0.05))
+    hf.initialize_gaussian(start, std=(0.05, 0.05, 0.05))
     mean0, _ = hf.estimate()
     # drive 1 m along the current heading, then turn by one heading bin
     odom_prev = torch.tensor([0.0, 0.0, 0.0])
@@ -54,7 +54,7 @@ def test_motion_update_moves_the_mode_by_the_odometry():
 def test_pure_rotation_keeps_position_and_free_cells_only():
     grid = asymmetric_room()
     hf = make_filter(grid, cell_size=0.2, heading_bins=12)
-    hf.initialize_gaussian(torch.tensor([3.0, 2.0, 0.0]), (0.2, 0.2, 0.3))
+    hf.initialize_gaussian(torch.tensor([3.0, 2.0, 0.0]), std=(0.2, 0.2, 0.3))
     before, _ = hf.estimate()
     hf.predict(torch.zeros(3), torch.tensor([0.0, 0.0, math.pi / 2]))
     after, _ = hf.estimate()
@@ -92,9 +92,9 @@ def test_belief_threshold_skips_cells_but_keeps_the_answer():
     true_pose = torch.tensor([[4.3, 1.3, 2.0]])
     scan = ScanSimulator(caster, sigma_hit=0.02).simulate(true_pose, angles, torch.Generator().manual_seed(1))[0]
     full = make_filter(grid, cell_size=0.2, heading_bins=24, samples=4)
-    full.initialize_gaussian(true_pose[0], (0.3, 0.3, 0.3))
+    full.initialize_gaussian(true_pose[0], std=(0.3, 0.3, 0.3))
     fast = make_filter(grid, cell_size=0.2, heading_bins=24, samples=4, belief_threshold=1e-3)
-    fast.initialize_gaussian(true_pose[0], (0.3, 0.3, 0.3))
+    fast.initialize_gaussian(true_pose[0], std=(0.3, 0.3, 0.3))
     full.update(scan)
     fast.update(scan)
     assert fast.last_update["evaluated_cells"] < 0.5 * full.last_update["evaluated_cells"]

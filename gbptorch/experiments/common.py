@@ -369,13 +369,9 @@ def filter_estimate(filt) -> torch.Tensor:
 
 
 def filter_fraction_within(filt, pose: torch.Tensor, radius: float) -> float:
-    """Probability mass within ``radius`` m of ``pose`` (particle weights or histogram cells)."""
-    if hasattr(filt, "fraction_within"):
-        return float(filt.fraction_within(pose, radius))
-    cells = filt.cell_poses()
-    p = filt.probabilities().reshape(-1)
-    d = torch.linalg.vector_norm(cells[:, :2] - pose[:2].to(cells), dim=-1)
-    return float((p * (d <= radius).to(p.dtype)).sum())
+    """Probability mass within ``radius`` m of ``pose`` (:class:`~gbptorch.filters.Filter`'s
+    ``fraction_within``: particle weights, histogram cells or a Gaussian's mass)."""
+    return float(filt.fraction_within(pose, radius))
 
 
 # ------------------------------------------------------------------------------ statistics

@@ -4,7 +4,7 @@
 Each trial starts the robot at a random point of the waypoint path (the office tour by
 default; :func:`gbptorch.experiments.tracking.resolve_waypoints`) and follows it for
 ``integrations`` steps (noisy odometry, simulated scans). The filter (``conf/filter``, default the
-particle filter) starts uniform over the free space of the map (``initialize_global``) and
+particle filter) starts uniform over the free space of the map (``initialize_uniform``) and
 integrates the ``K = integrations`` scans (predict with odometry between them). Success: more
 than ``success_fraction`` (0.95) of the probability mass (particle weights) lies within
 ``success_radius`` (0.3 m) of the true position after the K-th update. Reported per model and
@@ -74,10 +74,7 @@ def make_trials(grid, sensor, waypoints, num_trials: int, integrations: int, ste
 def localize(filt, trial: Mapping[str, Any], radius: float) -> tuple[float, float]:
     """Global localization over one trial; returns (mass within ``radius`` of the truth at the
     end, final position error of the estimate)."""
-    if hasattr(filt, "initialize_global"):
-        filt.initialize_global()
-    else:
-        filt.initialize_uniform()
+    filt.initialize_uniform()  # the Filter protocol: uniform over the free space of the map
     true, odom, scans = trial["true"], trial["odometry"], trial["scans"]
     for t in range(true.shape[0]):
         if t > 0:

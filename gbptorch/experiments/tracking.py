@@ -75,10 +75,7 @@ def track(filt, sim_run, init_std: Sequence[float]) -> tuple[list, list, float]:
     seconds per iteration."""
     true = sim_run.true_poses
     std = torch.as_tensor(init_std, dtype=torch.float64)
-    if hasattr(filt, "initialize_gaussian") and hasattr(filt, "num_particles"):
-        filt.initialize_gaussian(true[0].double(), torch.diag(std ** 2))
-    else:
-        filt.initialize_gaussian(true[0], tuple(float(v) for v in std))
+    filt.initialize_gaussian(true[0].double(), torch.diag(std ** 2))  # the Filter protocol
     pos, head = [], []
     t0 = time.perf_counter()
     for t in range(len(sim_run)):

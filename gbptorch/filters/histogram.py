@@ -46,6 +46,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from gbptorch.filters.particle import warn_invalid_log_likelihoods
+from gbptorch.filters.protocol import UpdateInfo, check_mean_cov
 from gbptorch.filters.resampling import log_normalize
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
@@ -138,6 +139,8 @@ class HistogramFilter:
             raise ValueError("no histogram cell centre lies in free space; use a smaller cell_size")
         self.log_belief = torch.empty(heading_bins, ny, nx, device=dev, dtype=dtype)
         self.last_update: dict = {}
+        self.last_log_likelihood: Optional[Tensor] = None
+        self.num_updates = 0
         self.initialize_uniform()
 
     # ------------------------------------------------------------------ state
@@ -150,47 +153,54 @@ class HistogramFilter:
         t, y, x = torch.meshgrid(self.thetas, self.ys, self.xs, indexing="ij")
         return torch.stack([x, y, t], -1).reshape(-1, 3)
 
-    def _mask_and_normalise(self, log_belief: Optional[Tensor] = None) -> bool:
+    def _mask_and_normalise(self, log_belief: Optional[Tensor] = None) -> float:
         """Zero the non-free cells and normalise ``log_belief`` (default: the current one; any
         float dtype, kept as given) in float64 by max-subtraction; store it in the filter's
-        dtype. With no mass left: uniform over free cells, ``last_update["reinitialized"]``,
-        returns ``False``."""
+        dtype. Returns the log of the mass before normalising (``-inf``: no mass was left, the
+        belief is now uniform over free cells and ``last_update["reinitialized"]`` is set)."""
         lb = self.log_belief if log_belief is None else log_belief
         lb = torch.where(self.free[None], lb, torch.full_like(lb, -math.inf))
         norm, total = log_normalize(lb.reshape(-1))
         if not bool(torch.isfinite(total)):
             self.last_update["reinitialized"] = True
             self.initialize_uniform()
-            return False
+            return -math.inf
         self.log_belief = norm.reshape(self.log_belief.shape).to(self.xs.dtype)
-        return True
+        return float(total)
 
     def initialize_uniform(self) -> None:
         """Uniform belief over free cells (global localization)."""
         self.log_belief = torch.zeros_like(self.log_belief)
         self._mask_and_normalise()
 
-    def initialize_gaussian(self, mean: Tensor, std: tuple[float, float, float]) -> None:
-        """Belief ``∝ N(cell; mean (3,), diag(std^2))`` with a wrapped heading difference;
-        ``mean`` finite, ``std`` three finite numbers > 0 (m, m, rad), else ``ValueError``."""
-        try:
-            m = torch.as_tensor(mean, dtype=torch.float64)
-        except (TypeError, ValueError, RuntimeError) as e:
-            raise ValueError(f"mean must be a pose (x, y, theta), got {mean!r}: {e}") from None
-        if m.numel() != 3 or not bool(torch.isfinite(m).all()):
-            raise ValueError(f"mean must be a finite pose (x, y, theta), got {mean!r}")
-        m = m.reshape(3)
-        try:
-            std = tuple(float(v) for v in std)
-        except (TypeError, ValueError):
-            raise ValueError(f"std must be 3 numbers (m, m, rad), got {std!r}") from None
-        if len(std) != 3 or not all(math.isfinite(v) and v > 0 for v in std):
-            raise ValueError(f"std must be 3 finite numbers > 0 (m, m, rad), got {std!r}")
-        m = m.to(dtype=self.xs.dtype, device=self.xs.device)
-        dx = (self.xs - m[0]) / std[0]
-        dy = (self.ys - m[1]) / std[1]
-        dt = wrap_angle(self.thetas - m[2]) / std[2]
-        self.log_belief = -0.5 * (dt[:, None, None] ** 2 + dy[None, :, None] ** 2 + dx[None, None, :] ** 2)
+    def initialize_gaussian(self, mean, cov=None, *, std=None) -> None:
+        """Belief ``∝ N(cell; mean (3,), cov)`` at the cell centres, with a wrapped heading
+        difference, as :meth:`ParticleFilter.initialize_gaussian`: ``cov`` a ``(3, 3)``
+        covariance or the ``(3,)`` variances (finite, symmetric, positive semi-definite).
+        ``std=(sx, sy, stheta)`` (keyword; three finite numbers > 0, m, m, rad) gives
+        ``cov = diag(std^2)`` instead. A singular ``cov`` is regularised by ``1e-9`` of its
+        largest entry (the belief then lies on the cells nearest its support). ``ValueError``
+        naming the argument for bad inputs."""
+        if (cov is None) == (std is None):
+            raise ValueError("initialize_gaussian needs exactly one of cov (3, 3) / (3,) variances, or std=")
+        if std is not None:
+            try:
+                std = tuple(float(v) for v in std)
+            except (TypeError, ValueError):
+                raise ValueError(f"std must be 3 numbers (m, m, rad), got {std!r}") from None
+            if len(std) != 3 or not all(math.isfinite(v) and v > 0 for v in std):
+                raise ValueError(f"std must be 3 finite numbers > 0 (m, m, rad), got {std!r}")
+            cov = torch.diag(torch.tensor(std, dtype=torch.float64) ** 2)
+        m, c = check_mean_cov(mean, cov)
+        scale = float(c.abs().max())
+        c = c + max(1e-9 * scale, 1e-300) * torch.eye(3, dtype=torch.float64)
+        prec = torch.linalg.inv(c).to(device=self.xs.device)
+        m = m.to(device=self.xs.device)
+        dx = self.xs.double() - m[0]
+        dy = self.ys.double() - m[1]
+        dt = wrap_angle(self.thetas.double() - m[2])
+        d = torch.stack(torch.broadcast_tensors(dx[None, None, :], dy[None, :, None], dt[:, None, None]), -1)
+        self.log_belief = (-0.5 * torch.einsum("...i,ij,...j->...", d, prec, d)).to(self.xs.dtype)
         self._mask_and_normalise()
 
     def probabilities(self) -> Tensor:
@@ -255,15 +265,19 @@ class HistogramFilter:
             p = F.conv1d(F.pad(q, (r, r)), kxy.view(1, 1, -1)).reshape(t, nx, ny).permute(0, 2, 1)
         p = _circular_blur(p, sth)
         self.last_update["kernel_taps_xy"] = int(kxy.numel())
-        if not self._mask_and_normalise(torch.log(p.clamp(min=0).contiguous())):
+        if not math.isfinite(self._mask_and_normalise(torch.log(p.clamp(min=0).contiguous()))):
             warnings.warn("HistogramFilter.predict: no belief left on free cells after the motion; re-initialised "
                           "uniformly over free space", RuntimeWarning, stacklevel=2)
 
     # ------------------------------------------------------------------ measurement update
-    def update(self, scan: LaserScan) -> Tensor:
-        """Add ``log p(z | X_c)`` for every (non-negligible, free) cell and renormalise; returns the
-        ``(T, Y, X)`` log-likelihoods used (skipped cells: the smallest finite one; NaN, ``+inf``
-        and ``-inf`` cells: ``-inf``, weight 0, the first two with a warning)."""
+    def update(self, scan: LaserScan) -> UpdateInfo:
+        """Add ``log p(z | X_c)`` for every (non-negligible, free) cell and renormalise; returns an
+        :class:`~gbptorch.filters.UpdateInfo` (``log_marginal``: ``log sum_c b_c p(z | X_c)``,
+        ``evaluated_cells``, ``reinitialized``, ``nonfinite``). The ``(T, Y, X)`` log-likelihoods
+        used (skipped cells: the smallest finite one; NaN, ``+inf`` and ``-inf`` cells: ``-inf``,
+        weight 0, the first two with a warning) are kept in :attr:`last_log_likelihood`, and
+        ``last_update`` (a dict) records ``evaluated_cells`` and ``reinitialized``."""
+        self.num_updates += 1
         flat = self.log_belief.reshape(-1)
         active = torch.isfinite(flat)
         if self.belief_threshold > 0:
@@ -277,16 +291,41 @@ class HistogramFilter:
         ll_active = torch.cat(parts).to(torch.float64) if parts else flat.new_empty(0, dtype=torch.float64)
         warn_invalid_log_likelihoods(ll_active, "cells")
         finite = torch.isfinite(ll_active)
+        info = UpdateInfo(step=self.num_updates, evaluated_cells=int(idx.numel()),
+                          nonfinite=int((torch.isnan(ll_active) | torch.isposinf(ll_active)).sum()))
         if not bool(finite.any()):
             self.last_update = {"evaluated_cells": int(idx.numel()), "reinitialized": True}
             self.initialize_uniform()
-            return torch.zeros_like(self.log_belief)
+            self.last_log_likelihood = torch.zeros_like(self.log_belief)
+            info.reinitialized = True
+            return info
         floor = float(ll_active[finite].min())
         ll = torch.full(flat.shape, floor, dtype=torch.float64, device=flat.device)  # skipped cells
         ll[idx] = torch.where(finite, ll_active, torch.full_like(ll_active, -math.inf))  # NaN, +-inf: weight 0
         self.last_update = {"evaluated_cells": int(idx.numel()), "reinitialized": False}
-        self._mask_and_normalise((flat.to(torch.float64) + ll).reshape(self.log_belief.shape))
-        return ll.to(flat.dtype).reshape(self.log_belief.shape)
+        total = self._mask_and_normalise((flat.to(torch.float64) + ll).reshape(self.log_belief.shape))
+        info.reinitialized = bool(self.last_update["reinitialized"])
+        info.log_marginal = total if math.isfinite(total) else None
+        self.last_log_likelihood = ll.to(flat.dtype).reshape(self.log_belief.shape)
+        return info
+
+    def step(self, odom_prev: Tensor, odom_now: Tensor, scan: LaserScan) -> UpdateInfo:
+        """``predict`` then ``update``."""
+        self.predict(odom_prev, odom_now)
+        return self.update(scan)
+
+    def run(self, odometry: Tensor, scans, index=None) -> Tensor:
+        """Filter along a log from the current belief, as :meth:`ParticleFilter.run`: update with
+        scan ``index[0]``, then for each next index predict with the odometry between the two
+        indices and update. Returns the ``(len(index), 3)`` float64 estimates."""
+        steps = range(len(odometry)) if index is None else [int(i) for i in index]
+        est = []
+        for k, i in enumerate(steps):
+            if k:
+                self.predict(odometry[steps[k - 1]], odometry[i])
+            self.update(scans[i])
+            est.append(self.estimate()[0].to(torch.float64))
+        return torch.stack(est)
 
     # ------------------------------------------------------------------ estimate
     def estimate(self) -> tuple[Tensor, Tensor]:
@@ -299,6 +338,14 @@ class HistogramFilter:
         d = torch.stack([poses[:, 0] - mx, poses[:, 1] - my, wrap_angle(poses[:, 2] - mt)], -1)
         cov = (w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0)
         return torch.stack([mx, my, mt]), cov
+
+    def fraction_within(self, pose: Tensor, radius: float) -> float:
+        """Belief mass of the cells whose centre lies within ``radius`` m of ``pose``."""
+        cells = self.cell_poses()
+        p = self.probabilities().reshape(-1)
+        pose = torch.as_tensor(pose).to(cells)
+        d = torch.linalg.vector_norm(cells[:, :2] - pose[:2], dim=-1)
+        return float((p * (d <= radius).to(p.dtype)).sum())
 
     def mode(self) -> Tensor:
         """The most probable cell's centre pose ``(3,)``."""

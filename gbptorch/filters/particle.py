@@ -47,6 +47,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
+from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, psd_factor
 from gbptorch.filters.resampling import effective_sample_size, log_normalize, normalize_log_weights, resample
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
@@ -100,22 +101,6 @@ def kld_bound(k: Tensor, epsilon: float, z: float) -> Tensor:
     a = 2.0 / (9.0 * km1)
     n = km1 / (2.0 * epsilon) * (1.0 - a + torch.sqrt(a) * z) ** 3
     return torch.where(k > 1, n, torch.ones_like(n))
-
-
-@dataclass
-class UpdateInfo:
-    """What the last :meth:`ParticleFilter.update` did."""
-
-    step: int = 0
-    ess: float = float("nan")  # effective sample size after the measurement update, before resampling
-    log_marginal: float = float("nan")  # log w_avg = log sum_i w_i p(z | x_i)
-    nonfinite: int = 0  # particles whose log-likelihood was NaN/inf
-    reinitialized: bool = False
-    resampled: bool = False
-    injected: int = 0
-    inject_probability: float = 0.0
-    num_particles: int = 0
-    off_free: int = 0  # particles given weight 0 by the map prior (``map_prior``)
 
 
 @dataclass
@@ -332,38 +317,8 @@ class ParticleFilter:
         ``(3,)`` variances. ``mean`` must be finite and ``cov`` finite, symmetric and positive
         semi-definite (``ValueError`` naming the argument otherwise)."""
         n = num_particles or self.num_particles_init
-        try:
-            mean = torch.as_tensor(mean, dtype=torch.float64).cpu()
-        except (TypeError, ValueError, RuntimeError) as e:
-            raise ValueError(f"mean must be a pose (x, y, theta), got {mean!r}: {e}") from None
-        if mean.numel() != 3:
-            raise ValueError(f"mean must be a pose (x, y, theta) of 3 numbers, got shape {tuple(mean.shape)}")
-        mean = mean.reshape(3)
-        if not bool(torch.isfinite(mean).all()):
-            raise ValueError(f"mean must be finite, got {mean.tolist()}")
-        try:
-            cov = torch.as_tensor(cov, dtype=torch.float64).cpu()
-        except (TypeError, ValueError, RuntimeError) as e:
-            raise ValueError(f"cov must be a (3, 3) covariance or (3,) variances, got {cov!r}: {e}") from None
-        if cov.shape == (3,):
-            if not bool((cov >= 0).all()):  # also False for NaN
-                raise ValueError(f"cov as (3,) variances must be finite and >= 0, got {cov.tolist()}")
-            cov = torch.diag(cov)
-        if cov.shape != (3, 3):
-            raise ValueError(f"cov must be a (3, 3) covariance or (3,) variances, got shape {tuple(cov.shape)}")
-        if not bool(torch.isfinite(cov).all()):
-            raise ValueError(f"cov must be finite, got {cov.tolist()}")
-        scale = float(cov.abs().max())
-        if float((cov - cov.T).abs().max()) > 1e-6 * scale:  # float32 rounding passes
-            raise ValueError(f"cov must be symmetric, got {cov.tolist()}")
-        cov = 0.5 * (cov + cov.T)
-        eig = torch.linalg.eigvalsh(cov)
-        if float(eig.min()) < -1e-9 * max(scale, 1e-300):
-            raise ValueError(f"cov must be positive semi-definite, its eigenvalues are {eig.tolist()}")
-        chol, info = torch.linalg.cholesky_ex(cov + 1e-12 * torch.eye(3, dtype=torch.float64))
-        if int(info) != 0:  # semi-definite up to rounding: a factor from the clamped spectrum
-            lam, vec = torch.linalg.eigh(cov)
-            chol = vec * lam.clamp(min=0).sqrt()
+        mean, cov = check_mean_cov(mean, cov)
+        chol = psd_factor(cov)
         dev = self.generator.device if self.generator is not None else self.device
         z = torch.randn(n, 3, generator=self.generator, device=dev, dtype=torch.float64).cpu()
         self.initialize(mean[None] + z @ chol.T)
@@ -376,6 +331,12 @@ class ParticleFilter:
         n = num_particles or self.num_particles_init
         self.initialize(grid.sample_free_poses(n, generator=self.generator, clearance=self.clearance,
                                                dtype=self.dtype).to(self.device))
+
+    def initialize_uniform(self) -> None:
+        """The :class:`~gbptorch.filters.Filter` protocol's uniform belief: particles uniform
+        over the free space of the filter's grid (:meth:`initialize_global`; ``ValueError``
+        without a grid)."""
+        self.initialize_global()
 
     # ------------------------------------------------------------------ filtering
     def predict(self, odom_prev: Tensor, odom_now: Tensor) -> None:
