@@ -287,3 +287,45 @@ def test_run_equals_manual_loop(office_run61):
     got = make().run(run.odometry, run.scans, idx)
     assert got.shape == (4, 3) and got.dtype == torch.float64
     torch.testing.assert_close(got, torch.stack(manual))
+
+
+@pytest.mark.parametrize("prior", ["occupied", "not_free"])
+def test_map_prior_zero_weight_and_ruled_out_particles_are_not_scored(prior):
+    """Particles in cells the map prior rules out get weight 0 and never reach the model."""
+    from gbptorch.maps.grid import CellState
+
+    grid = office()
+    seen = []
+
+    class Recording(MeasurementModel):
+        def log_likelihood(self, scan, poses):
+            seen.append(poses.clone())
+            return -poses[:, 0].to(torch.float64)  # any finite score
+
+    pf = ParticleFilter(Recording(), OdometryMotionModel(), 400, generator=_gen(), grid=grid, map_prior=prior)
+    pf.initialize_global()
+    # half the particles on random cells of every kind (walls, unknown border, free)
+    g = _gen(1)
+    h, w = grid.shape
+    rows, cols = torch.randint(0, h, (200,), generator=g), torch.randint(0, w, (200,), generator=g)
+    xy = grid.cell_to_world(rows, cols)
+    parts = pf.particles.clone()
+    parts[:200, :2] = xy.to(parts)
+    pf.particles = parts
+    state = grid.state_at(pf.particles[:, :2])
+    ruled_out = state == CellState.OCCUPIED if prior == "occupied" else state != CellState.FREE
+    assert int(ruled_out.sum()) > 10
+    from gbptorch.scans import LaserScan
+
+    scan = LaserScan(torch.full((8,), 2.0), beam_angles(8), 0.05, 10.0)
+    info = pf.update(scan, resample_if_needed=False)
+    assert len(seen) == 1 and seen[0].shape[0] == int((~ruled_out).sum())
+    assert bool((grid.state_at(seen[0][:, :2]) != CellState.OCCUPIED).all())
+    assert info.off_free == int(ruled_out.sum())
+    w_ = pf.weights
+    assert float(w_[ruled_out].abs().max()) == 0.0
+    assert float(w_.sum()) == pytest.approx(1.0, abs=1e-6)
+    # the scored particles keep the model's relative weights
+    lw = -pf.particles[~ruled_out, 0].double()
+    ref = torch.softmax(lw, 0)
+    assert torch.allclose(w_[~ruled_out].double(), ref, atol=1e-6)

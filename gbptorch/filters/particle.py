@@ -182,7 +182,9 @@ class ParticleFilter:
         clearance: free-space samples keep this distance (m) from obstacles.
         map_prior: ``None`` (default) or ``"occupied"`` / ``"not_free"``: particles whose cell is
             occupied (or, with ``"not_free"``, occupied, unknown or off the map) get weight 0 in
-            every update: the map says the robot cannot be there. Needs ``grid``. Cast-based
+            every update and are not passed to the model at all: the map says the robot cannot
+            be there (and a model may be slow exactly there, e.g. the GBP's moment-table
+            fallback for cells its table does not cover). Needs ``grid``. Cast-based
             models score a pose inside a wall from casts that start in the wall (range 0) and
             a few that leave it: a broad, uninformative local model, which can outscore the
             truth where the truth is poorly explained (measured on the Intel log,
@@ -354,20 +356,36 @@ class ParticleFilter:
         :attr:`last_update`) an :class:`UpdateInfo`."""
         self.num_updates += 1
         info = UpdateInfo(step=self.num_updates)
+        off = None
+        if self.map_prior is not None:
+            # particles the map prior rules out get weight 0 and are not scored at all (a
+            # model may be expensive exactly there: cells its tables do not cover)
+            state = self.grid.state_at(self.particles[:, :2])
+            off = state == CellState.OCCUPIED if self.map_prior == "occupied" else state != CellState.FREE
+            info.off_free = int(off.sum())
         with torch.no_grad():  # the filter never differentiates through the model
-            ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=torch.float64)
-        if ll.shape != (self.num_particles,):
-            raise ValueError(f"model.log_likelihood returned shape {tuple(ll.shape)}, expected ({self.num_particles},)")
-        bad = ~torch.isfinite(ll)
+            if off is None:
+                ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=torch.float64)
+                expected = self.num_particles
+            else:
+                on = ~off
+                expected = int(on.sum())
+                ll_on = (self.model.log_likelihood(scan, self.particles[on]) if expected
+                         else torch.zeros(0, device=self.device))
+                ll_on = ll_on.to(device=self.device, dtype=torch.float64)
+        if (ll if off is None else ll_on).shape != (expected,):
+            got = (ll if off is None else ll_on).shape
+            raise ValueError(f"model.log_likelihood returned shape {tuple(got)}, expected ({expected},)")
+        if off is not None:
+            ll = torch.full((self.num_particles,), -math.inf, dtype=torch.float64, device=self.device)
+            ll[~off] = ll_on
+            bad = ~torch.isfinite(ll) & ~off
+        else:
+            bad = ~torch.isfinite(ll)
         info.nonfinite = int(bad.sum())
         if info.nonfinite:
             warn_invalid_log_likelihoods(ll, "particles")
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
-        if self.map_prior is not None:
-            state = self.grid.state_at(self.particles[:, :2])
-            off = state == CellState.OCCUPIED if self.map_prior == "occupied" else state != CellState.FREE
-            info.off_free = int(off.sum())
-            ll = torch.where(off, torch.full_like(ll, -math.inf), ll)
         lw, total = log_normalize(self.log_weights.to(torch.float64) + ll)  # float64, max-subtracted
         if not bool(torch.isfinite(total)):
             info.reinitialized = True
