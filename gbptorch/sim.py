@@ -38,12 +38,11 @@ import torch
 from torch import Tensor
 
 from gbptorch.geometry import sensor_to_world, wrap_angle
-from gbptorch.maps.grid import CellState, OccupancyGrid
+from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.motion import OdometryMotionModel
 from gbptorch.scans import LaserScan
 
-__all__ = ["People", "ScanSimulator", "ray_circle_ranges", "Trajectory", "SimulatedRun",
-           "simulate_run", "office_run", "poses_collision_free"]
+__all__ = ["People", "ScanSimulator", "ray_circle_ranges", "Trajectory", "SimulatedRun", "simulate_run"]
 
 
 # ---------------------------------------------------------------------------------- people
@@ -355,27 +354,3 @@ def simulate_run(grid: Optional[OccupancyGrid], waypoints, simulator: ScanSimula
         people_t = people.at(torch.arange(t_len, dtype=torch.float32))
     scans = simulator.simulate(true, angles, generator, sensor_offset=sensor_offset, people=people_t)
     return SimulatedRun(true, odom, scans, grid, torch.as_tensor(waypoints), tuple(motion.alphas))
-
-
-def office_run(resolution: float = 0.05, seed: int = 0, num_beams: int = 61, fov: float = math.pi,
-               range_max: float = 10.0, caster: str = "exact", step: float = 0.25,
-               motion_noise: Sequence[float] = (0.0025, 0.0025, 0.0025, 0.0025),
-               max_steps: Optional[int] = None, **noise) -> SimulatedRun:
-    """A run through :func:`gbptorch.maps.synthetic.office` along its ``office_waypoints()``;
-    ``noise`` goes to :class:`ScanSimulator` (sigma_hit, p_short, ...)."""
-    from gbptorch.maps import synthetic
-    from gbptorch.raycast import make_caster
-    from gbptorch.scans import beam_angles
-
-    grid = synthetic.office(resolution=resolution, seed=seed)
-    waypoints = synthetic.office_waypoints(seed=seed)
-    sim = ScanSimulator(make_caster(caster, grid, range_max), **noise)
-    angles = beam_angles(num_beams, fov)
-    gen = torch.Generator().manual_seed(seed)
-    return simulate_run(grid, waypoints, sim, angles, step=step, motion_noise=motion_noise,
-                        generator=gen, max_steps=max_steps)
-
-
-def poses_collision_free(grid: OccupancyGrid, poses: Tensor) -> Tensor:
-    """``(T,)`` bool: the pose's cell is not occupied."""
-    return grid.state_at(poses[:, :2]) != CellState.OCCUPIED

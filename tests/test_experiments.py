@@ -157,7 +157,10 @@ def test_tracking_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path):
     assert set(rows) == {"likelihood_field", "beam"}
     assert len(rows["likelihood_field"]["curve_mean"]) == 12
     assert rows["likelihood_field"]["mean_error"] < 0.3
-    assert 0.0 <= rows["beam"]["divergence_rate"] <= 1.0
+    # the divergence rate is the share of runs that end more than divergence_threshold (1 m) off
+    finals = [u["position_error"][-1] for u in res["units"].values() if u["model"] == "beam"]
+    assert len(finals) == 2 and rows["beam"]["runs"] == 2
+    assert rows["beam"]["divergence_rate"] == sum(f > 1.0 for f in finals) / 2
     assert (tmp_path / "tracking.png").exists() and (tmp_path / "tracking.csv").exists()
 
 
@@ -180,8 +183,10 @@ def test_global_localization_end_to_end(room, sensor_cfg, library, particle_cfg,
                                   num_trials=3, waypoints=WAYPOINTS, integrations=3)
     assert set(res["units"]) == {"likelihood_field/40", "likelihood_field/120", "beam/40", "beam/120"}
     for u in res["units"].values():
-        assert 0.0 <= u["success_rate"] <= 1.0 and u["ci_low"] <= u["success_rate"] <= u["ci_high"]
         assert u["trials"] == 3 and all(0.0 <= f <= 1.0 + 1e-6 for f in u["fraction_within"])
+        # a success is a trial that ends with more than success_fraction (0.95) of the mass within reach
+        assert u["successes"] == sum(f > 0.95 for f in u["fraction_within"])
+        assert u["success_rate"] == u["successes"] / 3 and u["ci_low"] <= u["success_rate"] <= u["ci_high"]
     assert (tmp_path / "global_localization.png").exists()
 
 
@@ -189,7 +194,9 @@ def test_timing_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path):
     res = timing.run(room, sensor_cfg, tmp_path, models=["likelihood_field", "gbp"], model_library=library,
                      filter=particle_cfg, num_beams=8, num_particles=[10, 40], repeats=1, warmup=0)
     assert set(res["units"]) == {"likelihood_field/10", "likelihood_field/40", "gbp/10", "gbp/40"}
-    assert all(u["seconds"] > 0 for u in res["units"].values())
+    for u in res["units"].values():  # repeats=1: the unit's time is its one iteration, split in its parts
+        assert u["all_seconds"] == [u["seconds"]]
+        assert u["seconds"] == pytest.approx(u["seconds_simulate"] + u["seconds_predict"] + u["seconds_update"])
     assert set(res["loglog_slope"]) == {"likelihood_field", "gbp"}
     assert (tmp_path / "timing.csv").read_text().startswith("model,")
 

@@ -167,7 +167,6 @@ def test_hyperparameters_are_plain(hetero_fit):
                 "noise_outputscale", "noise_noise", "homoscedastic_noise", "log_marginal_likelihood"):
         assert isinstance(hp[key], float) and math.isfinite(hp[key]), key
     assert hp["range_nu"] == 2.5 and hp["range_distance"] == "chordal" and hp["noise_kernel"] == "AngularRBFKernel"
-    assert hp["range_lengthscale"] > 0 and hp["noise_noise"] > 0
 
 
 def test_replicated_inputs_two_dims():

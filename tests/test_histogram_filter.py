@@ -38,7 +38,7 @@ def test_motion_update_moves_the_mode_by_the_odometry():
     hf = make_filter(grid, cell_size=0.1, heading_bins=16)
     start = torch.tensor([2.05, 2.05, float(hf.thetas[4])])  # a cell centre, heading bin 4
     hf.initialize_gaussian(start, std=(0.05, 0.05, 0.05))
-    mean0, _ = hf.estimate()
+    mean0, cov0 = hf.estimate()
     # drive 1 m along the current heading, then turn by one heading bin
     odom_prev = torch.tensor([0.0, 0.0, 0.0])
     odom_now = torch.tensor([1.0, 0.0, hf.dtheta])
@@ -48,7 +48,7 @@ def test_motion_update_moves_the_mode_by_the_odometry():
     assert torch.allclose(mean1[:2], expected, atol=0.05)
     assert abs(float(mean1[2] - (mean0[2] + hf.dtheta))) < 0.05
     assert torch.isclose(hf.probabilities().sum(), torch.tensor(1.0), atol=1e-5)
-    assert float(cov1[0, 0]) > 0 and float(cov1[2, 2]) > 0
+    assert float(cov1[0, 0]) > float(cov0[0, 0]) and float(cov1[2, 2]) > float(cov0[2, 2])  # motion noise spreads it
 
 
 def test_pure_rotation_keeps_position_and_free_cells_only():
@@ -82,7 +82,8 @@ def test_global_localization_in_asymmetric_room():
     assert float(mass[near].sum()) > 0.9
     assert torch.linalg.norm(mean[:2] - true_pose[0, :2]) < 0.25
     assert abs(float(torch.atan2(torch.sin(mean[2] - 2.0), torch.cos(mean[2] - 2.0)))) < 0.3
-    assert hf.last_update["evaluated_cells"] > 0
+    # no belief threshold: every free cell, at every heading, is scored
+    assert hf.last_update["evaluated_cells"] == int(hf.free.sum()) * 24
 
 
 def test_belief_threshold_skips_cells_but_keeps_the_answer():

@@ -214,6 +214,60 @@ def test_truncated_and_unreadable_images(tmp_path):
         load_map(tmp_path / "t.yaml")
 
 
+@pytest.mark.parametrize("data,match", [
+    (b"", "empty image file"),
+    (b"P7\n4 3\n255\n" + bytes(12), r"not an image format.*P7"),  # wrong magic
+    (b"XY\n4 3\n255\n" + bytes(12), r"not an image format.*XY"),
+    (b"P5\n4 3\n255\n" + bytes(11), "truncated"),  # one byte short
+    (b"P5\n4 3\n65535\n" + bytes(23), "truncated"),  # 16-bit, one byte short
+    (b"P2\n4 3\n255\n" + b"0 " * 11, "truncated"),  # ASCII, one pixel short
+    (b"P5\n4 3", "truncated"),  # header without maxval
+    (b"P5\n4 3\n0\n" + bytes(12), "malformed.*maxval"),
+    (b"P5\n4 3\n70000\n" + bytes(24), "malformed.*maxval"),
+    (b"P2\n2 1\n255\n1 x\n", "malformed"),  # non-integer ASCII pixel
+    (b"P2\n2 1\n10\n1 11\n", "malformed"),  # ASCII pixel above maxval
+])
+def test_bad_pgm_errors_name_the_file(tmp_path, data, match):
+    y = _map(tmp_path)
+    (tmp_path / "m.pgm").write_bytes(data)
+    with pytest.raises(ValueError, match=rf"m\.pgm: .*{match}"):
+        load_map(y)
+    with pytest.raises(ValueError, match=rf"m\.pgm: .*{match}"):
+        read_image(tmp_path / "m.pgm")
+
+
+def test_pgm_maxval_is_the_headers_not_the_pixels(tmp_path):
+    # 16-bit file whose pixels are all <= 255: dark, so occupied (not read as 8-bit free pixels)
+    dark = np.array([[0, 200, 255]], dtype=np.uint16)
+    grid = load_map(_map(tmp_path, img=dark, maxval=65535))
+    assert grid.states[0].tolist() == [CellState.OCCUPIED] * 3
+    img, maxval, _ = read_image(tmp_path / "m.pgm")
+    assert maxval == 65535 and img[0].tolist() == [0.0, 200.0, 255.0]
+    # a maxval other than 255 / 65535 is rescaled: 1000 at maxval 1000 is white, 300 (p = 0.7) occupied
+    for bits16 in (False, True):
+        maxval = 1000 if bits16 else 100
+        row = np.array([[maxval, int(0.3 * maxval), int(0.5 * maxval), int(0.9 * maxval)]])
+        grid = load_map(_map(tmp_path, img=row, maxval=maxval))
+        assert grid.states[0].tolist() == [CellState.FREE, CellState.OCCUPIED, CellState.UNKNOWN, CellState.FREE]
+
+
+def test_ppm_colour_and_pbm(tmp_path):
+    # P6: mean of R, G, B; P4 (bitmap): 1 bits are black (occupied), 0 bits white (free)
+    (tmp_path / "m.pgm").write_bytes(b"P6\n2 1\n255\n" + bytes([0, 30, 60, 254, 254, 254]))
+    (tmp_path / "m.yaml").write_text(_yaml_text(dict(GOOD_META, image="m.pgm")))
+    assert load_map(tmp_path / "m.yaml").states[0].tolist() == [CellState.OCCUPIED, CellState.FREE]
+    (tmp_path / "m.pgm").write_bytes(b"P4\n3 1\n" + bytes([0b10100000]))
+    assert load_map(tmp_path / "m.yaml").states[0].tolist() == [CellState.OCCUPIED, CellState.FREE,
+                                                                CellState.OCCUPIED]
+
+
+def test_saved_pgm_is_binary_p5(tmp_path):
+    states = torch.tensor([[0, 1], [2, 0]], dtype=torch.uint8)  # row 0 at the bottom
+    save_map(OccupancyGrid(states, 0.1), tmp_path / "s.yaml")
+    data = (tmp_path / "s.pgm").read_bytes()
+    assert data.startswith(b"P5") and data.endswith(bytes([205, 254, 254, 0]))  # top row first
+
+
 # ------------------------------------------------------------------ the real maps
 def test_willow(shared_file):
     grid = load_map(shared_file("maps", "willow-full-0.05.yaml"))

@@ -5,6 +5,7 @@ import torch
 
 from gbptorch.models import BeamModel, fit_beam_model, sample_beam_ranges
 from gbptorch.models.beam import beam_component_log_densities, beam_log_density
+from gbptorch.raycast import make_caster
 from gbptorch.scans import LaserScan, beam_angles
 from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, simulate_scan, small_test_grid, torch_threads
 
@@ -174,12 +175,8 @@ def test_bad_parameters():
 
 
 def test_with_project_exact_caster():
-    raycast = pytest.importorskip("gbptorch.raycast")
     grid = small_test_grid()
-    try:
-        caster = raycast.make_caster("exact", grid, 5.0)
-    except Exception as exc:  # pragma: no cover - caster under development
-        pytest.skip(f"exact caster unavailable: {exc}")
+    caster = make_caster("exact", grid, 5.0)
     model = BeamModel(caster, sigma_hit=0.05)
     ref = BeamModel(BruteForceCaster(grid, 5.0), sigma_hit=0.05)
     true = torch.tensor([1.1, 1.0, 0.4])

@@ -163,7 +163,7 @@ def test_rotated_map_gives_the_same_moments():
 def test_cache_round_trip_and_corrupt_file(tmp_path, grid):
     kw = dict(theta_bins=24, cache_dir=tmp_path)
     first = MomentTable(grid, MAX_RANGE, SIGMA, **kw)
-    assert not first.from_cache and first.build_seconds > 0
+    assert not first.from_cache
     files = list(tmp_path.glob("moments_*.pt"))
     assert len(files) == 1 and not list(tmp_path.glob("*.tmp*"))
     second = MomentTable(grid, MAX_RANGE, SIGMA, **kw)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from gbptorch.maps.grid import CellState, OccupancyGrid
+from gbptorch.maps.synthetic import cluttered, office
 from gbptorch.raycast import CASTERS, ExactCaster, RayCaster, make_caster
 
 REF = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "maps" / "raycast_reference_queries.npz"
@@ -17,7 +18,7 @@ needs_ref = pytest.mark.skipif(not REF.exists(), reason=f"reference queries not 
 
 # name -> constructor kwargs used in the tests (small LUT: coarse but fast to build)
 CASTER_KW = {"exact": {}, "marching": {}, "lut": {"theta_bins": 72}}
-NAMES = [n for n in ("exact", "marching", "lut") if n in CASTERS]
+NAMES = list(CASTERS)  # exact, marching, lut
 # |error| vs the closed form (m) in the room tests: exact / marching are exact up to float32 and
 # the marching's 1e-3-cell crossing nudge; the LUT is tested separately against the exact caster
 ROOM_TOL = {"exact": 2e-4, "marching": 5e-4}
@@ -80,8 +81,8 @@ def load_reference(prefix: str):
 def test_make_caster_names():
     grid = room_grid()
     for name in NAMES:
-        c = make_caster(name, grid, 5.0, **CASTER_KW[name])
-        assert isinstance(c, RayCaster)
+        c = make_caster(name.upper(), grid, 5.0, **CASTER_KW[name])  # names are case-insensitive
+        assert type(c) is CASTERS[name] and c.max_range == 5.0
     with pytest.raises(ValueError, match="unknown ray caster"):
         make_caster("nope", grid, 5.0)
     with pytest.raises(ValueError):
@@ -223,20 +224,12 @@ def _errors(caster, exact, grid, n, seed=0):
 
 
 def _synthetic_maps():
-    try:
-        from gbptorch.maps.synthetic import cluttered, office
-    except ImportError:  # pragma: no cover - the synthetic module is optional here
-        return [random_rects_grid(0), random_rects_grid(1)]
     return [cluttered(seed=0), office(resolution=0.1, seed=0), random_rects_grid(0)]
 
 
-@pytest.mark.skipif("marching" not in CASTERS, reason="no MarchingCaster")
 @pytest.mark.parametrize("which", [0, 1, 2])
 def test_marching_matches_exact_on_synthetic_maps(which):
-    maps = _synthetic_maps()
-    if which >= len(maps):
-        pytest.skip("map not available")
-    grid = maps[which]
+    grid = _synthetic_maps()[which]
     exact, march = ExactCaster(grid, 10.0), make_caster("marching", grid, 10.0)
     err = _errors(march, exact, grid, 20000, seed=which)
     # measured: median 0, max ~2e-6 m (float32 rounding; the marcher finishes with exact crossings)
@@ -246,14 +239,9 @@ def test_marching_matches_exact_on_synthetic_maps(which):
 
 
 def _lut_test_map() -> OccupancyGrid:
-    try:
-        from gbptorch.maps.synthetic import office
-    except ImportError:  # pragma: no cover
-        return random_rects_grid(0, res=0.1)
     return office(resolution=0.1, seed=0)
 
 
-@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
 def test_lut_matches_exact_within_discretisation():
     grid = _lut_test_map()
     exact = ExactCaster(grid, 10.0)
@@ -271,7 +259,6 @@ def test_lut_matches_exact_within_discretisation():
     assert np.median(err_c) < 0.7 * np.median(err)
 
 
-@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
 def test_lut_special_cells_and_pose_beam_path():
     grid = room_grid()
     lut = make_caster("lut", grid, 10.0, theta_bins=180)
@@ -295,7 +282,6 @@ def test_lut_special_cells_and_pose_beam_path():
         assert (c.cast(poses, angles) - RayCaster.cast(c, poses, angles)).abs().max() < 1e-3
 
 
-@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
 def test_lut_disk_cache(tmp_path):
     grid = room_grid()
     a = make_caster("lut", grid, 6.0, theta_bins=36, cache_dir=tmp_path)
@@ -307,7 +293,6 @@ def test_lut_disk_cache(tmp_path):
 
 
 @needs_ref
-@pytest.mark.skipif("marching" not in CASTERS, reason="no MarchingCaster")
 @pytest.mark.parametrize("prefix", ["", "willow_"])
 def test_marching_matches_reference_on_real_maps(prefix):
     """Measured (px): Stata median 5e-6, p99 2.6e-4, max 7.8e-4; Willow p99 1.4e-4, max 5.1e-4."""
@@ -321,7 +306,6 @@ def test_marching_matches_reference_on_real_maps(prefix):
 
 @needs_ref
 @pytest.mark.slow
-@pytest.mark.skipif("lut" not in CASTERS, reason="no LookupTableCaster")
 @pytest.mark.parametrize("prefix", ["", "willow_"])
 def test_lut_on_real_maps(prefix):
     """108-bin LUT vs the reference traversal, and vs range_libc's 108-bin giant lookup table on

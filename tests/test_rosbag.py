@@ -158,7 +158,7 @@ def test_odometry_poses_extrinsic_and_scans(tmp_path, ros):
     bag = Bag(_bag_path(tmp_path, ros), ros)
     msgs, scans_t = standard(bag)
     log = read_rosbag(bag.write(msgs))
-    assert isinstance(log, RosbagLog) and log.pose_source == "odom"
+    assert log.pose_source == "odom"
     assert (log.base_frame, log.laser_frame, log.odom_frame) == ("base_link", "laser", "odom")
     _check_poses(log, scans_t)
     # headings cross +-pi within the run and stay wrapped

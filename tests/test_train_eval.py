@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
@@ -27,13 +28,16 @@ def hydra_conf():
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         yield
     GlobalHydra.instance().clear()
+    HydraConfig.instance().cfg = None  # no job config left behind for later tests
 
 
 @pytest.mark.parametrize("group", ["map", "sensor", "model", "filter", "experiment"])
 def test_every_option_composes(hydra_conf, group):
     for option in group_options(group):
         cfg = compose(config_name="config", overrides=[f"{group}={option}"], return_hydra_config=True)
-        assert cfg[group] is not None
+        assert cfg.hydra.runtime.choices[group] == option
+        HydraConfig.instance().set_config(cfg)  # as inside a job: ${hydra:...} interpolations resolve
+        OmegaConf.to_container(cfg[group], resolve=True)  # every interpolation in the group resolves
         if group == "experiment":
             assert "_target_" in cfg.experiment and cfg.experiment.name
         if group in ("model", "filter"):

@@ -30,12 +30,12 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
 import torch
+from PIL import Image, UnidentifiedImageError
 
 from gbptorch.maps.grid import CellState, OccupancyGrid
 
@@ -51,102 +51,66 @@ _UNKNOWN_PIXEL = 205
 
 
 # ---------------------------------------------------------------------------- images
-def _read_pnm(path: Path) -> tuple[np.ndarray, int]:
-    """Read a P2/P5 (grey) or P3/P6 (colour) netpbm file -> ``(array, maxval)``; the array is
-    ``(H, W)`` or ``(H, W, 3)``, row 0 at the top."""
-    data = path.read_bytes()
-    magic = data[:2]
-    if magic not in (b"P2", b"P5", b"P3", b"P6"):
-        raise ValueError(f"{path}: not a PGM/PPM file (magic {magic!r})")
-    channels = 3 if magic in (b"P3", b"P6") else 1
-    # header: magic, width, height, maxval, separated by whitespace, '#' comments allowed
-    pos = 2
-    tokens: list[int] = []
-    n = len(data)
-    while len(tokens) < 3:
-        while pos < n and data[pos:pos + 1].isspace():
-            pos += 1
-        if pos < n and data[pos:pos + 1] == b"#":
-            while pos < n and data[pos:pos + 1] not in (b"\n", b"\r"):
-                pos += 1
-            continue
-        start = pos
-        while pos < n and not data[pos:pos + 1].isspace() and data[pos:pos + 1] != b"#":
-            pos += 1
-        if start == pos:
-            raise ValueError(f"{path}: truncated PGM header")
-        tok = data[start:pos]
-        if not tok.isdigit():
-            raise ValueError(f"{path}: malformed PGM header field {tok!r}")
-        tokens.append(int(tok))
-    width, height, maxval = tokens
-    if width <= 0 or height <= 0:
-        raise ValueError(f"{path}: PGM size must be positive, got {width} x {height}")
-    if not 0 < maxval < 65536:
-        raise ValueError(f"{path}: PGM maxval must be in 1..65535, got {maxval}")
-    count = width * height * channels
-    shape = (height, width) if channels == 1 else (height, width, 3)
-    if magic in (b"P5", b"P6"):
-        pos += 1  # exactly one whitespace byte after maxval
-        dtype = np.dtype(">u2") if maxval > 255 else np.dtype("u1")
-        raw = data[pos:pos + count * dtype.itemsize]
-        if len(raw) < count * dtype.itemsize:
-            raise ValueError(f"{path}: truncated image data ({len(raw)} of {count * dtype.itemsize} bytes)")
-        arr = np.frombuffer(raw, dtype=dtype).reshape(shape)
-    else:
-        body = re.sub(rb"#[^\n\r]*", b" ", data[pos:])
-        try:
-            vals = np.array(body.split(), dtype=np.int64)
-        except ValueError as exc:
-            raise ValueError(f"{path}: non-integer pixel in ASCII PGM") from exc
-        if vals.size < count:
-            raise ValueError(f"{path}: truncated image data ({vals.size} of {count} pixels)")
-        arr = vals[:count].reshape(shape)
-    if int(arr.max(initial=0)) > maxval:
-        raise ValueError(f"{path}: pixel value above maxval {maxval}")
-    return arr.astype(np.int64), maxval
+# Pillow modes read as they are; any other mode is converted to RGBA first
+_DIRECT_MODES = ("L", "LA", "RGB", "RGBA", "I;16", "I;16B", "I;16L", "I", "F")
+
+
+def _image_error(path: Path, exc: Exception) -> str:
+    """What was wrong with an image Pillow could not read, in words."""
+    if path.stat().st_size == 0:
+        return "empty image file"
+    if isinstance(exc, UnidentifiedImageError):
+        with open(path, "rb") as fh:
+            magic = fh.read(2)
+        return f"not an image format Pillow reads (starts with {magic!r})"
+    msg = str(exc)
+    if any(k in msg for k in ("truncated", "not enough image data", "EOF")):
+        return f"truncated image ({msg})"
+    return f"malformed image ({msg})"
 
 
 def read_image(path: PathLike) -> tuple[np.ndarray, int, np.ndarray | None]:
-    """Read a map image -> ``(grey (H, W) float64, maxval, alpha (H, W) float64 in [0, 1] or
-    None)``; row 0 is the top of the image; colour images are averaged over R, G, B."""
+    """Read a map image (any format Pillow reads: PGM/PPM/PBM, PNG, ...) -> ``(grey (H, W)
+    float64, maxval, alpha (H, W) float64 in [0, 1] or None)``; row 0 is the top of the image;
+    colour images are averaged over R, G, B.
+
+    Pillow rescales a netpbm file's pixels to the full range of its mode (as map_server's
+    SDL_image does), so an 8-bit PGM reads with ``maxval`` 255 and a 16-bit one (``maxval``
+    above 255 in the header) with ``maxval`` 65535, whatever maxval the header names.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        ValueError: an empty, truncated, malformed or unrecognised image (the message names it).
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"map image not found: {path}")
-    with open(path, "rb") as fh:
-        head = fh.read(2)
     alpha = None
-    if head in (b"P2", b"P5", b"P3", b"P6"):
-        arr, maxval = _read_pnm(path)
-    else:
-        from PIL import Image, UnidentifiedImageError
-
-        try:
-            with Image.open(path) as img:
-                img.load()
+    try:
+        with Image.open(path) as img:
+            img.load()
+            fmt, mode = img.format, img.mode
+            if mode == "P":
+                img = img.convert("RGBA" if "transparency" in img.info else "RGB")
                 mode = img.mode
-                if mode == "P":
-                    img = img.convert("RGBA" if "transparency" in img.info else "RGB")
-                    mode = img.mode
-                elif mode == "1":
-                    img = img.convert("L")
-                    mode = "L"
-                elif mode not in ("L", "LA", "RGB", "RGBA", "I;16", "I;16B", "I;16L", "I", "F"):
-                    img = img.convert("RGBA")
-                    mode = "RGBA"
-                arr = np.array(img)
-        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
-            raise ValueError(f"{path}: unreadable or truncated image ({exc})") from exc
-        if mode.startswith("I;16"):
-            maxval = 65535
-        elif mode in ("I", "F"):
-            maxval = 65535 if float(arr.max(initial=0)) > 255 else 255
-        else:
-            maxval = 255
-        if arr.ndim == 3:
-            if mode in ("LA", "RGBA"):
-                alpha = arr[..., -1].astype(np.float64) / 255.0
-                arr = arr[..., :-1]
+            elif mode == "1":
+                img = img.convert("L")
+                mode = "L"
+            elif mode not in _DIRECT_MODES:
+                img = img.convert("RGBA")
+                mode = "RGBA"
+            arr = np.array(img)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ValueError(f"{path}: {_image_error(path, exc)}") from exc
+    if mode.startswith("I;16") or (mode == "I" and fmt == "PPM"):
+        maxval = 65535  # a 16-bit PGM comes as mode I, rescaled to 0 .. 65535
+    elif mode in ("I", "F"):
+        maxval = 65535 if float(arr.max(initial=0)) > 255 else 255
+    else:
+        maxval = 255
+    if arr.ndim == 3 and mode in ("LA", "RGBA"):
+        alpha = arr[..., -1].astype(np.float64) / 255.0
+        arr = arr[..., :-1]
     arr = np.asarray(arr, dtype=np.float64)
     if arr.ndim == 3:
         arr = arr.mean(axis=-1)
@@ -295,15 +259,7 @@ def save_map(grid: OccupancyGrid, yaml_path: PathLike, image_format: str = "pgm"
     img[states == int(CellState.FREE)] = _FREE_PIXEL
     img[states == int(CellState.OCCUPIED)] = _OCCUPIED_PIXEL
     img = img[::-1].copy()  # row 0 at the top in the file
-    h, w = img.shape
-    if fmt == "pgm":
-        with open(image_path, "wb") as fh:
-            fh.write(f"P5\n# gbptorch map {grid.name}\n{w} {h}\n255\n".encode("ascii"))
-            fh.write(img.tobytes())
-    else:
-        from PIL import Image
-
-        Image.fromarray(img).save(image_path)
+    Image.fromarray(img).save(image_path, format="PPM" if fmt == "pgm" else "PNG")
     x, y, yaw = grid.origin
     yaml_path.write_text(
         f"image: {image_path.name}\n"
