@@ -426,7 +426,7 @@ class ParticleFilter:
         self.predict(odom_prev, odom_now)
         return self.update(scan)
 
-    def run(self, odometry: Tensor, scans, index=None) -> Tensor:
+    def run(self, odometry: Tensor, scans, index=None, return_info: bool = False):
         """Filter along a log from the current state: update with scan ``index[0]``, then for each
         next index predict with the odometry between the two indices and update.
 
@@ -434,18 +434,27 @@ class ParticleFilter:
             odometry: ``(T, 3)`` odometry poses (any frame), one per scan.
             scans: ``T`` scans, indexable (a ``LaserScan`` with ranges ``(T, B)``).
             index: the time steps to use, increasing (default: all ``T``).
+            return_info: also return the per-step diagnostics.
 
         Returns:
-            ``(len(index), 3)`` float64 pose estimates after each update.
+            ``(len(index), 3)`` float64 pose estimates after each update; with
+            ``return_info=True`` the pair ``(estimates, infos)``, ``infos`` the list of the
+            :class:`UpdateInfo` of each update (ESS, re-initialisation, resampling, ...; the
+            last one is :attr:`last_update`).
+
+        Example:
+            >>> est, infos = pf.run(odometry, scans, return_info=True)  # doctest: +SKIP
+            >>> [i.ess for i in infos], sum(i.reinitialized for i in infos)  # doctest: +SKIP
         """
         steps = range(len(odometry)) if index is None else [int(i) for i in index]
-        est = []
+        est, infos = [], []
         for k, i in enumerate(steps):
             if k:
                 self.predict(odometry[steps[k - 1]].to(self.dtype), odometry[i].to(self.dtype))
-            self.update(scans[i])
+            infos.append(self.update(scans[i]))
             est.append(self.estimate()[0].to(torch.float64))
-        return torch.stack(est)
+        est_t = torch.stack(est)
+        return (est_t, infos) if return_info else est_t
 
     def inject_probability(self) -> float:
         """Augmented MCL's ``max(0, 1 - w_fast / w_slow)`` (0 when disabled)."""
