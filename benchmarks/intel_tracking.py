@@ -32,7 +32,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import machine_info, markdown_table, set_threads, write_json  # noqa: E402
-from gbptorch.experiments.real_log import MODELS, SPLITS, build_model, intel_setup, summarize, track_errors  # noqa: E402
+from gbptorch.experiments.real_log import INTEL_MAP_PRIOR, MODELS, SPLITS, build_model, intel_setup, summarize, track_errors  # noqa: E402
 
 
 def map_check(setup) -> list[dict]:
@@ -75,7 +75,7 @@ def trace(setup, model_name: str, beams: int, seed: int, start: int, end: int, c
     lf = build_model(setup, "lf", beams)
     sub = setup.scans.subsample(beams)
     pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), 500,
-                        generator=torch.Generator().manual_seed(seed), grid=setup.grid)
+                        generator=torch.Generator().manual_seed(seed), grid=setup.grid, map_prior=INTEL_MAP_PRIOR)
     idx = [int(i) for i in setup.track_index]
     gt = setup.truth
     pf.initialize_gaussian(gt[idx[0]], torch.tensor(INTEL_INIT_STD, dtype=torch.float64) ** 2)
@@ -104,7 +104,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=list(range(10)))
     ap.add_argument("--particles", type=int, default=500)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--map-prior", default=None, choices=[None, "occupied", "not_free"])
+    ap.add_argument("--map-prior", default=INTEL_MAP_PRIOR, choices=["none", "occupied", "not_free"],
+                    help="particles in ruled-out cells get weight 0 and are not scored (default %(default)s)")
     ap.add_argument("--split", default="eval", choices=SPLITS,
                     help="eval: map from the even scans, track the odd ones; val: map 0 mod 4, track 2 mod 4")
     ap.add_argument("--cache-dir", default="outputs/cache")
@@ -112,6 +113,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trace", default=None, metavar="MODEL:BEAMS:SEED:START:END",
                     help="only trace one run: log p(z | truth) - log p(z | estimate) per step, e.g. gbp:61:3:405:420")
     args = ap.parse_args(argv)
+    if args.map_prior == "none":
+        args.map_prior = None
     if args.trace:
         set_threads(args.threads)
         name, b, seed, start, end = args.trace.split(":")

@@ -48,7 +48,7 @@ from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.motion import OdometryMotionModel
 from gbptorch.scans import LaserScan
 
-__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS", "SPLITS"]
+__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS", "SPLITS", "INTEL_MAP_PRIOR"]
 
 MODELS = ("lf", "beam", "gbp", "gbp_paper", "gbp_drop")
 SPLITS = ("eval", "val")
@@ -60,6 +60,13 @@ SPLITS = ("eval", "val")
 #: keeps them in the outlier EM), moment tables, the sequential outlier mixture with the rate and
 #: the range offset fitted on validation scans.
 INTEL_GBP = dict(sigma_x=(0.05, 0.05, 0.01), samples=2, max_range_readings="score", moments="table")
+
+#: The particle filter's map prior on the Intel log: particles in occupied or unknown cells get
+#: weight 0 and are not scored (the robot drives in mapped free space; AMCL's semantics). On the
+#: evaluation and validation splits it leaves the medians unchanged (one fewer lost GBP run in ten
+#: on the evaluation split) and makes the GBP's steps 2.3-2.4x faster: particles in cells that the
+#: free-space moment table does not cover take its Monte-Carlo fallback (docs/real_data.md §6).
+INTEL_MAP_PRIOR = "not_free"
 
 
 @dataclass
@@ -164,7 +171,7 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
 
 
 def track_errors(setup: IntelSetup, model, beams: int, seed: int, particles: int = 500,
-                 map_prior: Optional[str] = None, split: str = "eval") -> dict[str, Any]:
+                 map_prior: Optional[str] = INTEL_MAP_PRIOR, split: str = "eval") -> dict[str, Any]:
     """Track the odd scans (``split="eval"``; the scans ``2 mod 4`` on the validation map with
     ``"val"``) with ``particles`` particles; returns per-step position and heading errors
     (``(T,)`` float64 tensors), the seconds per step and the re-initialisation count."""
