@@ -13,7 +13,7 @@ defaults:
   - model@model_library.beam: beam
   - model@model_library.likelihood_field: likelihood_field
   - model@model_library.gbp: gbp
-  - experiment: simulate
+  - experiment: compare
   - _self_
 
 seed: 0          # every random number in a run comes from generators seeded with this

@@ -55,9 +55,10 @@ def test_key_typo_is_rejected(hydra_conf):
 
 
 def test_default_job_writes_results_and_plot(tmp_path):
-    """`python train_eval.py` with its default config (shrunk with overrides) runs end to end."""
+    """`python train_eval.py experiment=simulate` (shrunk with overrides) runs end to end (the default
+    experiment, compare, is tested in tests/test_compare.py)."""
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}",
+    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}", "experiment=simulate",
            "experiment.num_poses=2", "sensor=laser_31"]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -1,0 +1,71 @@
+"""``experiment=compare`` (the default job of ``train_eval.py``) at a tiny size, through the compose path."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+MODELS = ["uniform", "beam", "likelihood_field", "gbp"]
+
+
+@pytest.fixture()
+def hydra_conf():
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        yield
+    GlobalHydra.instance().clear()
+    HydraConfig.instance().cfg = None
+
+
+def test_default_experiment_is_compare(hydra_conf):
+    cfg = compose(config_name="config", return_hydra_config=True)
+    assert cfg.hydra.runtime.choices["experiment"] == "compare"
+    assert cfg.experiment.name == "compare" and list(cfg.experiment.models) == MODELS
+    assert cfg.experiment.num_beams == 31 and cfg.map._target_.endswith("office")
+    # the simulate job stays available
+    assert compose(config_name="config", overrides=["experiment=simulate"]).experiment.name == "simulate"
+
+
+def test_compare_tiny_end_to_end(hydra_conf, tmp_path):
+    from train_eval import run_experiment
+
+    cache = tmp_path / "cache"
+    cfg = compose(config_name="config", overrides=[
+        "experiment.num_runs=2", "experiment.max_steps=30",
+        "experiment.kld.bounds=[1.0,5.0,1.0,5.0]", "experiment.kld.cell_size=1.0", "experiment.kld.heading_bins=4",
+        "experiment.kld.samples=6", "experiment.kld.num_true_cells=4", "experiment.kld.test_scans=2",
+        "model_library.gbp.samples=4", "model_library.gbp.fit.num_poses=3", "model_library.gbp.fit.samples=6",
+        "model_library.gbp.fit.iterations=1", "model_library.gbp.fit.max_iter=10",
+        f"model_library.gbp.cache_dir={cache}",
+    ])
+    out = tmp_path / "run"
+    res = run_experiment(cfg, out)
+    for name in ("results.json", "compare.csv", "compare.png", "tracking/results.json", "kld/results.json"):
+        assert (out / name).is_file(), name
+    assert (out / "compare.png").stat().st_size > 10_000
+    rows = {r["model"]: r for r in csv.DictReader((out / "compare.csv").open())}
+    assert list(rows) == MODELS
+    for r in rows.values():
+        assert r["runs"] == "2" and r["steps"] == "30" and r["num_beams"] == "31"
+        for key in ("median_error_m", "mean_error_m", "divergences", "ms_per_step", "kld"):
+            assert r[key] != "" and float(r[key]) >= 0.0, (r["model"], key)
+    stored = json.loads((out / "results.json").read_text())
+    assert set(stored["units"]) == set(MODELS) and stored == json.loads(json.dumps(res))
+    assert all(m in stored["table"] for m in MODELS)
+    # a real property: a model that looks at the scans tracks better than the uniform baseline
+    uniform = float(rows["uniform"]["mean_error_m"])
+    for name in ("beam", "likelihood_field"):
+        assert float(rows[name]["mean_error_m"]) < uniform, (name, rows[name]["mean_error_m"], uniform)
+        assert float(rows[name]["median_error_m"]) < float(rows["uniform"]["median_error_m"])
+    # rerun into the same folder: every unit is reused, nothing recomputed
+    mtime = (out / "tracking" / "results.json").read_text()
+    run_experiment(cfg, out)
+    assert json.loads((out / "tracking" / "results.json").read_text())["units"] == json.loads(mtime)["units"]
