@@ -1,7 +1,9 @@
 """Experiments run by ``train_eval.py``: each is ``run(grid, sensor, output_dir, seed, device, **cfg)``
 (``conf/experiment/<name>.yaml``) and writes ``results.json``, a CSV and PNG plots.
 
-- :mod:`~gbptorch.experiments.simulate`: scans at random poses (the default job);
+- :mod:`~gbptorch.experiments.compare`: the default job: uniform / beam / likelihood field / GBP,
+  tracking and a small KL-D study on the office map;
+- :mod:`~gbptorch.experiments.simulate`: scans at random poses;
 - :mod:`~gbptorch.experiments.kld`: KL-D of the pose posterior on a cell grid (paper Fig. 6);
 - :mod:`~gbptorch.experiments.tracking`: MCL tracking error vs iteration (Fig. 5a,b);
 - :mod:`~gbptorch.experiments.global_localization`: success rate vs particles (Fig. 5c);
