@@ -160,7 +160,7 @@ def test_every_setting_is_in_the_resume_signature(name, setup, computed, tmp_pat
 # ------------------------------------------------------------------------------ multirun
 def _multirun(sweep_dir: Path, values: str):
     cmd = [sys.executable, str(ROOT / "train_eval.py"), "-m", f"hydra.sweep.dir={sweep_dir}", *ROOM,
-           "sensor=laser_31", f"experiment.num_poses={values}"]
+           "experiment=simulate", "sensor=laser_31", f"experiment.num_poses={values}"]
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
@@ -181,9 +181,9 @@ def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(tmp_path):
 
 # ------------------------------------------------------------------------------ bad settings
 @pytest.mark.parametrize("overrides, message", [
-    (["experiment.num_poses=-3"], "experiment.num_poses must be >= 1, got -3"),
-    (["experiment.num_poses=0"], "experiment.num_poses must be >= 1, got 0"),
-    (["experiment.clearance=-1"], "experiment.clearance must be >= 0, got -1"),
+    (["experiment=simulate", "experiment.num_poses=-3"], "experiment.num_poses must be >= 1, got -3"),
+    (["experiment=simulate", "experiment.num_poses=0"], "experiment.num_poses must be >= 1, got 0"),
+    (["experiment=simulate", "experiment.clearance=-1"], "experiment.clearance must be >= 0, got -1"),
     (["experiment=tracking", "experiment.max_steps=0"], "experiment.max_steps must be >= 1, got 0"),
     (["experiment=tracking", "experiment.num_runs=0"], "experiment.num_runs must be >= 1, got 0"),
     (["experiment=tracking", "experiment.num_beams=[0]"], "experiment.num_beams must be >= 1, got 0"),

@@ -246,7 +246,7 @@ def test_config_has_threads_auto(hydra_conf):
     assert compose(config_name="config", overrides=["threads=1"]).threads == 1
 
 
-TINY = ["experiment.num_poses=2", "sensor=laser_31"]
+TINY = ["experiment=simulate", "experiment.num_poses=2", "sensor=laser_31"]
 
 
 def test_train_eval_sets_and_logs_threads_per_job(tmp_path):
