@@ -45,3 +45,18 @@ def shared_file(shared_datasets):
         return p
 
     return get
+
+
+@pytest.fixture()
+def hydra_conf():
+    """Hydra initialised on the project's ``conf/`` for ``compose``; cleared afterwards, with no
+    job config left behind for later tests."""
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        yield
+    GlobalHydra.instance().clear()
+    HydraConfig.instance().cfg = None

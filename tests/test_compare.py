@@ -4,25 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-from pathlib import Path
 
-import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
+from hydra import compose
 
-ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "conf"
 MODELS = ["uniform", "beam", "likelihood_field", "gbp"]
-
-
-@pytest.fixture()
-def hydra_conf():
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        yield
-    GlobalHydra.instance().clear()
-    HydraConfig.instance().cfg = None
 
 
 def test_default_experiment_is_compare(hydra_conf):

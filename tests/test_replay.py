@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from hydra import compose
 
 from gbptorch.data.carmen import flaser_angles
 from gbptorch.experiments import common
@@ -25,7 +24,6 @@ from gbptorch.raycast import make_caster
 from gbptorch.sim import ScanSimulator, simulate_run
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "conf"
 RANGE_MAX = 8.0
 STEPS = 40
 PARTICLES = 200
@@ -73,14 +71,6 @@ def _write_log(path: Path, run) -> Path:
 def files(tmp_path_factory, office, sim_run):
     d = tmp_path_factory.mktemp("replay_inputs")
     return dict(log=_write_log(d / "sim.log", sim_run), map=save_map(office, d / "office.yaml"))
-
-
-@pytest.fixture()
-def hydra_conf():
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        yield
-    GlobalHydra.instance().clear()
 
 
 def _overrides(files, *extra) -> list[str]:

@@ -11,15 +11,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
+from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 
 from gbptorch import threads as th
 from gbptorch.threads import choose_threads, explain_threads, set_threads
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "conf"
 JOBLIB = "hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher"
 ENV_KEYS = ("OMP_NUM_THREADS", "SLURM_CPUS_PER_TASK", th.PARALLEL_JOBS_ENV)
 
@@ -185,14 +183,6 @@ def test_auto_on_this_machine_is_within_the_affinity_mask(clean_env):
 
 
 # --- auto: parallel sweeps -----------------------------------------------------------------------------
-
-@pytest.fixture()
-def hydra_conf():
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        yield
-    GlobalHydra.instance().clear()
-
 
 def as_job(overrides):
     """Make HydraConfig look as it does inside a job launched with these hydra overrides."""

@@ -356,32 +356,26 @@ class ParticleFilter:
         :attr:`last_update`) an :class:`UpdateInfo`."""
         self.num_updates += 1
         info = UpdateInfo(step=self.num_updates)
-        off = None
+        scored = None  # None: every particle; else the mask of particles the map prior allows
         if self.map_prior is not None:
             # particles the map prior rules out get weight 0 and are not scored at all (a
             # model may be expensive exactly there: cells its tables do not cover)
             state = self.grid.state_at(self.particles[:, :2])
             off = state == CellState.OCCUPIED if self.map_prior == "occupied" else state != CellState.FREE
             info.off_free = int(off.sum())
+            scored = ~off
+        poses = self.particles if scored is None else self.particles[scored]
         with torch.no_grad():  # the filter never differentiates through the model
-            if off is None:
-                ll = self.model.log_likelihood(scan, self.particles).to(device=self.device, dtype=torch.float64)
-                expected = self.num_particles
-            else:
-                on = ~off
-                expected = int(on.sum())
-                ll_on = (self.model.log_likelihood(scan, self.particles[on]) if expected
-                         else torch.zeros(0, device=self.device))
-                ll_on = ll_on.to(device=self.device, dtype=torch.float64)
-        if (ll if off is None else ll_on).shape != (expected,):
-            got = (ll if off is None else ll_on).shape
-            raise ValueError(f"model.log_likelihood returned shape {tuple(got)}, expected ({expected},)")
-        if off is not None:
-            ll = torch.full((self.num_particles,), -math.inf, dtype=torch.float64, device=self.device)
-            ll[~off] = ll_on
-            bad = ~torch.isfinite(ll) & ~off
+            part = self.model.log_likelihood(scan, poses) if poses.shape[0] else poses.new_zeros(0)
+        part = part.to(device=self.device, dtype=torch.float64)
+        if part.shape != (poses.shape[0],):
+            raise ValueError(f"model.log_likelihood returned shape {tuple(part.shape)}, expected ({poses.shape[0]},)")
+        if scored is None:
+            ll, bad = part, ~torch.isfinite(part)
         else:
-            bad = ~torch.isfinite(ll)
+            ll = torch.full((self.num_particles,), -math.inf, dtype=torch.float64, device=self.device)
+            ll[scored] = part
+            bad = ~torch.isfinite(ll) & scored
         info.nonfinite = int(bad.sum())
         if info.nonfinite:
             warn_invalid_log_likelihoods(ll, "particles")
