@@ -83,6 +83,23 @@ def test_threshold_semantics(tmp_path):
     assert grid.states[0].tolist() == [CellState.OCCUPIED, CellState.UNKNOWN, CellState.UNKNOWN, CellState.FREE]
 
 
+def test_threshold_overrides(tmp_path):
+    """load_map's occupied_thresh / free_thresh replace the yaml's: at 0.5 a pixel of 127
+    (p = 0.502) is occupied, 128 (p = 0.498) unknown; invalid overrides name the argument."""
+    img = np.array([[89, 127, 128, 205, 206]], dtype=np.uint8)
+    y = _map(tmp_path, img=img)
+    grid = load_map(y, occupied_thresh=0.5)
+    assert grid.states[0].tolist() == [CellState.OCCUPIED, CellState.OCCUPIED, CellState.UNKNOWN,
+                                       CellState.UNKNOWN, CellState.FREE]
+    grid = load_map(y, occupied_thresh=0.5, free_thresh=0.3)  # p(128) = 0.498, p(205) = 0.196
+    assert grid.states[0].tolist() == [CellState.OCCUPIED, CellState.OCCUPIED, CellState.UNKNOWN,
+                                       CellState.FREE, CellState.FREE]
+    with pytest.raises(ValueError, match="occupied_thresh must be a number in"):
+        load_map(y, occupied_thresh=1.5)
+    with pytest.raises(ValueError, match="free_thresh .* must be below occupied_thresh"):
+        load_map(y, free_thresh=0.7)
+
+
 def test_png_rgb_rgba_and_modes(tmp_path):
     from PIL import Image
 

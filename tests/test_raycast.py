@@ -339,3 +339,29 @@ def test_cuda_matches_cpu(name):
     poses = grid.sample_free_poses(100, generator=torch.Generator().manual_seed(1))
     angles = torch.linspace(-1.5, 1.5, 31)
     assert ((c.cast(poses.cuda(), angles.cuda()).cpu() - c.cast(poses, angles)).abs() > 1e-3).float().mean() < 2e-3
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_unknown_is_occupied_stops_rays_at_the_map_edge(name):
+    """With ``unknown_is_occupied`` off-map space counts as unknown (AMCL): a ray that leaves the
+    map stops at the edge and one that starts off the map returns 0; by default it returns
+    max_range in both cases."""
+    h, w, res = 40, 60, 0.1  # 6 m x 4 m, no obstacles
+    grid = OccupancyGrid.from_occupancy(torch.zeros(h, w, dtype=torch.bool), res)
+    # cell centres and headings on the 72-bin grid: the lookup table is exact there
+    x = torch.tensor([1.05, 5.55, 3.05, 3.05, -1.0, 3.0])
+    y = torch.tensor([2.05, 2.05, 0.55, 3.45, 2.0, 5.0])
+    th = torch.tensor([0.0, math.pi, -math.pi / 2, math.pi / 4, 0.0, 0.0])
+    edge = [4.95, 5.55, 0.55, 0.55 * math.sqrt(2.0), 0.0, 0.0]
+    tol = ROOM_TOL.get(name, 5e-4) + 1e-5
+    free = make_caster(name, grid, 8.0, **CASTER_KW[name])
+    np.testing.assert_allclose(free.cast_rays(x, y, th).numpy(), [8.0] * 6, atol=tol)
+    stop = make_caster(name, grid, 8.0, unknown_is_occupied=True, **CASTER_KW[name])
+    np.testing.assert_allclose(stop.cast_rays(x, y, th).numpy(), edge, atol=tol)
+    # the poses x beams path: sensor at (1.05, 2.05, 0) looking forward / back / left
+    poses = torch.tensor([[1.05, 2.05, 0.0]])
+    np.testing.assert_allclose(stop.cast(poses, torch.tensor([0.0, math.pi, math.pi / 2])).numpy(),
+                               [[4.95, 1.05, 1.95]], atol=tol)
+    # short max range: max_range wins over the edge
+    short = make_caster(name, grid, 0.5, unknown_is_occupied=True, **CASTER_KW[name])
+    np.testing.assert_allclose(short.cast_rays(x[:2], y[:2], th[:2]).numpy(), [0.5, 0.5], atol=tol)

@@ -205,12 +205,18 @@ def _states_from_pixels(grey: np.ndarray, maxval: int, alpha: np.ndarray | None,
     return states
 
 
-def load_map(yaml_path: PathLike, name: str | None = None) -> OccupancyGrid:
+def load_map(yaml_path: PathLike, name: str | None = None, occupied_thresh: float | None = None,
+             free_thresh: float | None = None) -> OccupancyGrid:
     """Load a ROS map_server map (yaml + PGM/PNG image) as an :class:`OccupancyGrid`.
 
     Args:
         yaml_path: the map's yaml file.
         name: the grid's name (default: the yaml file's stem).
+        occupied_thresh, free_thresh: override the yaml's thresholds (``None``: the yaml's, as
+            map_server). Greyscale SLAM maps such as Willow's hold occupancy probabilities
+            between the thresholds (anti-aliased walls): with the yaml's 0.65 those cells are
+            UNKNOWN, which stop rays only with ``unknown_is_occupied`` (the default of the
+            sensor configs, as AMCL; docs/real_data.md "Map semantics").
 
     Returns:
         The grid, ``states (H, W)`` with row 0 at the bottom (the image flipped).
@@ -223,6 +229,14 @@ def load_map(yaml_path: PathLike, name: str | None = None) -> OccupancyGrid:
     if not yaml_path.is_file():
         raise FileNotFoundError(f"map yaml not found: {yaml_path}")
     meta = _parse_yaml(yaml_path)
+    for key, value in (("occupied_thresh", occupied_thresh), ("free_thresh", free_thresh)):
+        if value is not None:
+            if not _is_number(value) or not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"load_map({yaml_path}): {key} must be a number in [0, 1], got {value!r}")
+            meta[key] = float(value)
+    if meta["free_thresh"] >= meta["occupied_thresh"]:
+        raise ValueError(f"load_map({yaml_path}): free_thresh ({meta['free_thresh']}) must be below "
+                         f"occupied_thresh ({meta['occupied_thresh']})")
     image_path = Path(os.path.expanduser(meta["image"]))
     if not image_path.is_absolute():
         image_path = yaml_path.parent / image_path

@@ -4,8 +4,11 @@ Convention:
     ``cast(poses (P, 3), angles (B,)) -> ranges (P, B)``: ``poses`` are *sensor* poses in the
     world (map) frame, ``angles`` are beam directions relative to the sensor heading (radians),
     ranges are metres from the sensor to the first occupied cell's boundary, clamped to
-    ``max_range``. A ray that leaves the map without a hit returns ``max_range``; unknown cells
-    are free unless ``unknown_is_occupied``; a ray starting inside an occupied cell returns 0.
+    ``max_range``. Unknown cells are free unless ``unknown_is_occupied``; a ray starting inside an
+    occupied cell returns 0. Off-map space has the state of the unknown cells: by default a ray
+    that leaves the map without a hit returns ``max_range``; with ``unknown_is_occupied`` (AMCL's
+    range-finder semantics: its ray stops at unknown cells and at the map edge) it stops where it
+    leaves the map, and a ray starting off the map returns 0.
     Implementations work on flat rays in the grid frame (:meth:`RayCaster.cast_rays`), so the
     map's origin (including its yaw) is applied exactly once, in :meth:`RayCaster.cast`.
 
@@ -157,7 +160,8 @@ class RayCaster(ABC):
     Args:
         grid: the occupancy grid.
         max_range: maximum range in metres.
-        unknown_is_occupied: treat unknown cells as obstacles (default: free, as range_libc).
+        unknown_is_occupied: treat unknown cells and off-map space as obstacles, as AMCL
+            (default: free, as range_libc).
 
     A subclass that overrides :meth:`cast` gets the same input policy (numpy / list / integer
     inputs converted, bool and complex rejected): it is wrapped when the class is created.
@@ -179,6 +183,22 @@ class RayCaster(ABC):
         """``(H, W)`` bool: cells that stop a ray."""
         occ = self.grid.occupied
         return occ | self.grid.unknown if self.unknown_is_occupied else occ
+
+    def stop_at_map_edge(self, x: Tensor, y: Tensor, theta: Tensor, ranges: Tensor) -> Tensor:
+        """``ranges (N,)`` clamped to where the grid-frame rays ``x, y, theta (N,)`` leave the map
+        (0 for a ray starting off the map) when ``unknown_is_occupied``; unchanged otherwise."""
+        if not self.unknown_is_occupied:
+            return ranges
+        from gbptorch.raycast.exact import clip_rays_to_box
+
+        h, w = self.grid.shape
+        res = self.grid.resolution
+        px, py = x.to(ranges.dtype) / res, y.to(ranges.dtype) / res
+        th = theta.to(ranges.dtype)
+        t_enter, t_exit = clip_rays_to_box(px, py, torch.cos(th), torch.sin(th), float(w), float(h))
+        inside = (px >= 0) & (px <= w) & (py >= 0) & (py <= h)
+        edge = torch.where(inside, t_exit.clamp(min=0.0) * res, torch.zeros_like(t_exit))
+        return torch.minimum(ranges, edge)
 
     @abstractmethod
     def cast_rays(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:

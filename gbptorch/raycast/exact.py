@@ -82,7 +82,7 @@ class ExactCaster(RayCaster):
     Args:
         grid: the occupancy grid.
         max_range: maximum range (m).
-        unknown_is_occupied: unknown cells stop rays (default: free).
+        unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         dtype: computation dtype (``torch.float32``; ``torch.float64`` for a tighter reference).
 
     Accuracy: matches an independent float64 traversal to ~1e-4 cells in float32 (ties at cell
@@ -164,7 +164,8 @@ class ExactCaster(RayCaster):
             if keep.numel() < idx.numel():
                 st = st[:, keep]
                 idx = idx[keep]
-        return torch.clamp(out, max=self.max_range).reshape(shape)
+        out = self.stop_at_map_edge(x, y, theta, torch.clamp(out, max=self.max_range))
+        return out.reshape(shape)
 
 
 def traverse_cells(x: Tensor, y: Tensor, theta: Tensor, t_max: Tensor, shape: tuple[int, int],

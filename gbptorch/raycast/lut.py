@@ -352,7 +352,7 @@ class LookupTableCaster(RayCaster):
     Args:
         grid: the occupancy grid.
         max_range: maximum range (m).
-        unknown_is_occupied: unknown cells stop rays (default: free).
+        unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         theta_bins: heading bins over ``2 pi`` (default 108, range_libc's GLT default: 3.33 deg
             bins; 360 gives 1 deg bins at 3.3x the memory and build time).
         stride: spatial downsampling: one table row per ``stride x stride`` block of cells.

@@ -69,7 +69,7 @@ class MarchingCaster(RayCaster):
     Args:
         grid: the occupancy grid.
         max_range: maximum range (m).
-        unknown_is_occupied: unknown cells stop rays (default: free).
+        unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         chunk_size: rays marched together (the pool size; cache-sized is fastest on one thread,
             larger pools amortise thread synchronisation when several threads share the work).
         compact_every: march steps between compactions of the pool.
@@ -131,7 +131,7 @@ class MarchingCaster(RayCaster):
         shape = x.shape
         # the march updates its state in place: it is not differentiable, inputs are detached
         x, y, theta = (v.detach().reshape(-1).to(torch.float32) for v in (x, y, theta))
-        return self._march(x, y, theta).reshape(shape)
+        return self.stop_at_map_edge(x, y, theta, self._march(x, y, theta)).reshape(shape)
 
     def _initial_state(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         """``(17, N)`` state of fresh rays (rows documented in :meth:`_march`); branch-free."""

@@ -159,7 +159,7 @@ class MomentTable:
         sigma_x: ``(sx, sy, stheta)`` standard deviations of the pose noise (m, m, rad; world
             frame, >= 0). ``sx != sy`` needs a map without origin yaw.
         theta_bins: heading bins ``T`` over ``2 pi`` (default 360: 1 degree bins).
-        unknown_is_occupied: unknown cells stop rays (default: free).
+        unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         region: ``"all"``, ``"free"`` or ``"auto"``: which cells get a row (module doc).
         cache_dir: folder for an on-disk cache of the table (``None``: no cache).
         supersample: ``k``: cast from ``k x k`` lattice points per cell for the position
