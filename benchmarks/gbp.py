@@ -277,7 +277,7 @@ def main(argv=None) -> int:
     for k, v in slopes.items():
         print(f"log-log slope, {k}: {v:.2f}")
     print("PF step time vs B (P=1000): " + ", ".join(f"B={b}: {t:.4f} s" for b, t in zip(bs, full_b)))
-    out = dict(benchmark="gbp", machine=machine_info(), map="office()", max_range=MAX_RANGE, quick=args.quick,
+    out = dict(benchmark="gbp", machine=machine_info(), map="office()", range_max=MAX_RANGE, quick=args.quick,
                moment_table=dict(rows=table.num_rows, bins=table.theta_bins, megabytes=table.nbytes / 1e6,
                                  build_s=table.build_seconds, from_cache=table.from_cache),
                moments=moment_rows, gp=gp_rows_all, pf_step=step_rows, slopes=slopes, wrap=wrap_rows,

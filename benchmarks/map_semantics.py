@@ -62,10 +62,10 @@ def map_rows(root: Path) -> list[dict]:
             if dark is None:
                 dark = torch.from_numpy(np.ascontiguousarray(npz[prefix + "occupied"][::-1]))
             unknown_dark = float((grid.unknown & dark).sum()) / float(dark.sum())
-            x, y, th, ref, max_range = reference_rays(prefix, npz, grid)
+            x, y, th, ref, range_max = reference_rays(prefix, npz, grid)
             assert bool(grid.free[(y / grid.resolution).long(), (x / grid.resolution).long()].all())
             for stop in (False, True):
-                caster = make_caster("marching", grid, max_range, unknown_is_occupied=stop)
+                caster = make_caster("marching", grid, range_max, unknown_is_occupied=stop)
                 err = np.abs(caster.cast_rays(x, y, th).double().numpy() - ref)
                 rows.append(dict(map=name, occupied_thresh=occ_t, unknown_stops=stop,
                                  dark_pixels_unknown=round(unknown_dark, 4),
@@ -84,8 +84,8 @@ def intel_rows(beams: int, seeds: list[int], cache_dir: str) -> list[dict]:
     sub = setup.scans.subsample(beams)
     rm = float(setup.scans.range_max)
     hp = build_model(setup, "gbp", beams, cache_dir=cache_dir, split="val").hyperparameters()
-    hp.pop("samples", None)
-    hp.pop("moments", None)
+    for key in ("samples", "moments", "sigma_x"):
+        hp.pop(key, None)
     scans = sub[index]
     truth = setup.truth[index].float()
     scores, rows = {}, []

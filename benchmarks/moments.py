@@ -271,7 +271,7 @@ def main(argv=None) -> int:
     print(markdown_table(lookups, ["map", "path", "P", "B", "threads", "seconds", "Mlookups_per_s",
                                    "speedup_vs_S16_lut"]))
     out = write_results("moments", acc_rows, extra=dict(builds=builds, lookups=lookups, by_spread=buckets,
-                                                       settings=dict(sigma_x=SIGMA, max_range=MAX_RANGE,
+                                                       settings=dict(sigma_x=SIGMA, range_max=MAX_RANGE,
                                                                      poses=args.poses, samples=args.samples,
                                                                      theta_bins=args.theta_bins, threads=args.threads,
                                                                      build_threads=args.build_threads)),

@@ -84,7 +84,7 @@ def real_maps() -> list[OccupancyGrid]:
         return []
     out = []
     for load, name in ((stata_map, "stata_basement"), (willow_map, "willow")):
-        grid = load()
+        grid = load(occupied_thresh=None)  # the yamls' thresholds, as the numbers in docs/benchmarks.md
         grid.name = name
         out.append(grid)
     return out
@@ -221,7 +221,7 @@ def main() -> None:
     print()
     print(markdown_table(builds))
     out = write_results("raycast", rows, extra={"lut_builds": builds, "lut_numba_vs_torch": paired,
-                                                "args": vars(args), "max_range": MAX_RANGE}, path=args.json)
+                                                "args": vars(args), "range_max": MAX_RANGE}, path=args.json)
     print(f"\nwrote {out}")
 
 

@@ -123,7 +123,7 @@ class ScanSimulator:
     """Ray casting plus sensor noise (see the module docstring for the model).
 
     Args:
-        caster: a :class:`gbptorch.raycast.base.RayCaster`; its ``max_range`` is the sensor's
+        caster: a :class:`gbptorch.raycast.base.RayCaster`; its ``range_max`` is the sensor's
             ``range_max``.
         range_min: readings below this are reported as ``-inf`` (too close).
         sigma_hit: std (m) of the Gaussian noise on hits.
@@ -139,7 +139,7 @@ class ScanSimulator:
         >>> from gbptorch.raycast import make_caster
         >>> from gbptorch.scans import beam_angles
         >>> from gbptorch.sim import ScanSimulator
-        >>> caster = make_caster("exact", office(), max_range=10.0)
+        >>> caster = make_caster("exact", office(), range_max=10.0)
         >>> sim = ScanSimulator(caster, sigma_hit=0.02, p_max=0.01)
         >>> poses = torch.tensor([[2.5, 7.0, 0.3], [10.0, 7.0, 0.0]])  # (P, 3)
         >>> scan = sim.simulate(poses, beam_angles(61), torch.Generator().manual_seed(0))
@@ -158,7 +158,7 @@ class ScanSimulator:
         if not lambda_short > 0:
             raise ValueError(f"lambda_short must be > 0, got {lambda_short}")
         self.caster = caster
-        self.range_max = float(caster.max_range)
+        self.range_max = float(caster.range_max)
         if not 0 <= range_min < self.range_max:
             raise ValueError(f"need 0 <= range_min < range_max, got {range_min}, {self.range_max}")
         self.range_min = float(range_min)

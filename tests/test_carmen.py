@@ -102,7 +102,7 @@ def test_robotlaser_and_rawlaser(tmp_path):
     log = read_carmen(p)
     assert log.flaser is None and log.odom is None
     rl = log.robotlaser
-    assert rl.ranges.shape == (1, n) and rl.max_range == 30.0
+    assert rl.ranges.shape == (1, n) and rl.range_max == 30.0
     assert rl.laser_poses[0].tolist() == pytest.approx([1.0, 2.0, 0.1])
     assert rl.odom_poses[0].tolist() == pytest.approx([0.9, 1.9, 0.2])
     assert rl.timestamps.tolist() == [7.0]

@@ -3,7 +3,7 @@ fuzzing the library as a new user would.
 
 - casters with poses that require gradients (the exact and marching traversals crashed);
 - CARMEN files that are truncated / corrupt gzip, have a ``FLASER 0`` line or a ROBOTLASER1
-  ``max_range`` of 0 (errors without the path; a silently invented max range);
+  ``range_max`` of 0 (errors without the path; a silently invented max range);
 - numpy, list, integer and half-precision poses at every model and caster;
 - scans edited after construction (NaN angles, ranges and angles of different lengths) and
   poses of the wrong shape at every model's ``log_likelihood``.
@@ -164,12 +164,12 @@ def test_stated_max_range_of_zero_is_not_replaced(tmp_path):
              "1.0 2.0 0.1 0.9 1.9 0.2 0.0 0.0 0.5 0.5 0.0 7.0 host 7.01\n")
     raw = f"RAWLASER1 0 -1.5708 3.1416 0.7854 0 0.01 0 {n} {r} 0 8.0 host 8.01\n"
     p = tmp_path / "zero.log"
-    p.write_text("# a logger that writes max_range 0\n" + robot + raw)
+    p.write_text("# a logger that writes range_max 0\n" + robot + raw)
     log = read_carmen(p)
-    assert log.robotlaser.max_range == 0.0  # the file's value, as written
+    assert log.robotlaser.range_max == 0.0  # the file's value, as written
     for records, kind, line in ((log, "ROBOTLASER1", 2), (log.robotlaser, "ROBOTLASER1", 2),
                                 (log.rawlaser, "RAWLASER1", 3)):
-        with pytest.raises(ValueError, match=rf"zero\.log:{line}: the {kind} records state max_range 0"):
+        with pytest.raises(ValueError, match=rf"zero\.log:{line}: the {kind} records state range_max 0"):
             to_laser_scan(records)
     scan = to_laser_scan(log, range_max=30.0)  # the user's value is used as given
     assert scan.range_max == 30.0 and scan.ranges.shape == (1, n)

@@ -55,7 +55,7 @@ def _track(model, grid, scans, odom, gt, idx, particles=500, beams=61, seed=0):
 
 
 def _lf(grid):
-    return LikelihoodFieldModel(grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
+    return LikelihoodFieldModel(grid, w_hit=0.9, w_rand=0.1, sigma_hit=0.1, max_dist=2.0)
 
 
 def _summary(pos, head) -> str:
@@ -82,7 +82,7 @@ def test_intel_map_sanity(intel, intel_map):
 
 def test_intel_map_recast_matches_logged_ranges(intel, intel_map):
     scans, poses, _ = intel
-    caster = ExactCaster(intel_map.grid, max_range=30.0)  # the longest hit is 25.4 m
+    caster = ExactCaster(intel_map.grid, range_max=30.0)  # the longest hit is 25.4 m
     z = caster.cast(poses.to(torch.float32), scans.angles)
     hit = scans.is_hit
     err = (z - scans.ranges).abs()[hit]

@@ -135,7 +135,7 @@ def test_cast_equals_reference(monkeypatch, map_name, variant):
     ref = reference(monkeypatch, lut.cast, poses, angles)
     assert calls["poses"] == 1  # the reference did not use the kernel
     assert_same(fast, ref, VARIANTS[variant].get("interpolate", False))
-    assert fast.dtype == torch.float32 and float(fast.max()) <= lut.max_range and float(fast.min()) >= 0.0
+    assert fast.dtype == torch.float32 and float(fast.max()) <= lut.range_max and float(fast.min()) >= 0.0
 
 
 @needs_numba

@@ -331,3 +331,36 @@ def test_stata_against_reference_occupancy(shared_file, tmp_path):
     y.write_text(_yaml_text(dict(image=str(img), resolution=0.0504, origin=[25.9, 48.5, 3.14], negate=0,
                                  occupied_thresh=0.5, free_thresh=0.196)))
     np.testing.assert_array_equal(load_map(y).occupied.numpy()[::-1], ref)
+
+
+@pytest.mark.parametrize("name, yaml_name", [("willow", "willow-full-0.05.yaml"), ("stata", "stata_basement.yaml")])
+def test_map_configs_load_the_shared_maps(shared_file, hydra_conf, monkeypatch, name, yaml_name):
+    """``map=willow`` / ``map=stata`` instantiate (through Hydra) the shared map files with the
+    0.5 occupancy threshold: no pixel darker than 128 is left UNKNOWN; ``occupied_thresh=null``
+    gives the yaml's 0.65, which leaves some of them UNKNOWN."""
+    from hydra import compose
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.utils import instantiate
+    from PIL import Image
+
+    path = shared_file("maps", yaml_name)
+    monkeypatch.setenv("GBPTORCH_DATASETS", str(path.parent.parent))
+
+    def compose_map(*overrides):
+        cfg = compose("config", overrides=[f"map={name}", *overrides], return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)  # the map path's fallback names hydra:runtime.cwd
+        return instantiate(cfg.map)
+
+    grid = compose_map()
+    img = np.asarray(Image.open(path.parent / load_yaml_image(path)).convert("L"))[::-1]
+    dark = torch.from_numpy((img < 128).copy())
+    assert grid.shape == tuple(img.shape)
+    assert bool(grid.occupied[dark].all())
+    legacy = compose_map("map.occupied_thresh=null")
+    assert int((legacy.unknown & dark).sum()) > 0
+
+
+def load_yaml_image(path: Path) -> str:
+    import yaml
+
+    return yaml.safe_load(path.read_text())["image"]

@@ -9,19 +9,19 @@ from gbptorch.raycast import make_caster
 from gbptorch.scans import LaserScan, beam_angles
 from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, simulate_scan, small_test_grid, torch_threads
 
-TRUE = dict(z_hit=0.7, z_short=0.1, z_max=0.1, z_rand=0.1, sigma_hit=0.15, lambda_short=0.8)
+TRUE = dict(w_hit=0.7, w_short=0.1, w_max=0.1, w_rand=0.1, sigma_hit=0.15, lambda_short=0.8)
 
 
 class TestBeamModel(BaseMeasurementModelTestCase):
     def create_model(self, grid, dtype, device):
-        return BeamModel(BruteForceCaster(grid.to(device), self.max_range), sigma_hit=0.05,
+        return BeamModel(BruteForceCaster(grid.to(device), self.range_max), sigma_hit=0.05,
                          lambda_short=0.5).to(device)
 
 
 class TestBeamModelMaxBin(BaseMeasurementModelTestCase):
     def create_model(self, grid, dtype, device):
-        return BeamModel(BruteForceCaster(grid.to(device), self.max_range), z_hit=0.7, z_short=0.1, z_max=0.1,
-                         z_rand=0.1, sigma_hit=0.05, max_bin=0.05).to(device)
+        return BeamModel(BruteForceCaster(grid.to(device), self.range_max), w_hit=0.7, w_short=0.1, w_max=0.1,
+                         w_rand=0.1, sigma_hit=0.05, max_bin=0.05).to(device)
 
 
 # ---------------------------------------------------------------------- normalisation
@@ -83,7 +83,7 @@ def test_em_recovers_known_parameters():
     g = torch.Generator().manual_seed(0)
     n = 100_000
     expected = 0.5 + 8.5 * torch.rand(n, generator=g, dtype=torch.float64)
-    measured = sample_beam_ranges(expected, 10.0, TRUE["z_hit"], TRUE["z_short"], TRUE["z_max"], TRUE["z_rand"],
+    measured = sample_beam_ranges(expected, 10.0, TRUE["w_hit"], TRUE["w_short"], TRUE["w_max"], TRUE["w_rand"],
                                   TRUE["sigma_hit"], TRUE["lambda_short"], generator=g)
     with torch_threads(1):
         fit = fit_beam_model(measured, expected, 10.0, iters=300)
@@ -94,7 +94,7 @@ def test_em_recovers_known_parameters():
     assert fit["converged"]
     model = BeamModel.from_fit(BruteForceCaster(small_test_grid(), 10.0), fit)
     assert abs(float(model.sigma_hit) - fit["sigma_hit"]) < 1e-6
-    assert abs(model.weights["z_short"] - fit["z_short"]) < 1e-6
+    assert abs(model.weights["w_short"] - fit["w_short"]) < 1e-6
 
 
 def test_em_closed_form_m_step_and_bad_input():
@@ -105,7 +105,7 @@ def test_em_closed_form_m_step_and_bad_input():
     measured[10:20] = math.inf
     with torch_threads(1):
         fit = fit_beam_model(measured, expected, 10.0, exact_m_step=False)
-    assert abs(fit["sigma_hit"] - 0.1) / 0.1 < 0.1 and abs(fit["z_hit"] - 0.8) / 0.8 < 0.1
+    assert abs(fit["sigma_hit"] - 0.1) / 0.1 < 0.1 and abs(fit["w_hit"] - 0.8) / 0.8 < 0.1
     with pytest.raises(ValueError):
         fit_beam_model(torch.ones(3), torch.ones(4), 10.0)
     with pytest.raises(ValueError):
@@ -152,7 +152,7 @@ def test_gradient_wrt_sigma_hit_matches_finite_differences():
 
 def test_max_range_reading_probability_is_w_max():
     grid = small_test_grid()
-    model = BeamModel(BruteForceCaster(grid, 5.0), z_hit=0.5, z_short=0.2, z_max=0.2, z_rand=0.1)
+    model = BeamModel(BruteForceCaster(grid, 5.0), w_hit=0.5, w_short=0.2, w_max=0.2, w_rand=0.1)
     scan = LaserScan(torch.tensor([math.inf, 7.0]), torch.tensor([0.0, 0.1]), 0.0, 5.0)
     ll = model.log_likelihood(scan, torch.tensor([[1.0, 1.0, 0.0], [2.0, 0.5, 1.0]]))
     torch.testing.assert_close(ll, torch.full((2,), 2 * math.log(0.2)))
@@ -161,9 +161,9 @@ def test_max_range_reading_probability_is_w_max():
 def test_bad_parameters():
     caster = BruteForceCaster(small_test_grid(), 5.0)
     with pytest.raises(ValueError):
-        BeamModel(caster, z_hit=-0.1)
+        BeamModel(caster, w_hit=-0.1)
     with pytest.raises(ValueError):
-        BeamModel(caster, z_hit=0, z_short=0, z_max=0, z_rand=0)
+        BeamModel(caster, w_hit=0, w_short=0, w_max=0, w_rand=0)
     with pytest.raises(ValueError):
         BeamModel(caster, sigma_hit=0.0)
     with pytest.raises(ValueError):
@@ -171,7 +171,7 @@ def test_bad_parameters():
     m = BeamModel(caster)
     m.sigma_hit = 0.3
     m.set_weights(1, 1, 1, 1)
-    assert abs(float(m.sigma_hit) - 0.3) < 1e-6 and abs(m.weights["z_hit"] - 0.25) < 1e-6
+    assert abs(float(m.sigma_hit) - 0.3) < 1e-6 and abs(m.weights["w_hit"] - 0.25) < 1e-6
 
 
 def test_with_project_exact_caster():

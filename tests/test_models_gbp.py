@@ -19,15 +19,15 @@ from gbptorch.scans import LaserScan, beam_angles
 from gbptorch.testing import BaseMeasurementModelTestCase, BruteForceCaster, small_test_grid
 
 
-def make_model(grid=None, max_range=5.0, **kw) -> GBPModel:
+def make_model(grid=None, range_max=5.0, **kw) -> GBPModel:
     grid = small_test_grid() if grid is None else grid
     kw.setdefault("samples", 8)
-    return GBPModel(BruteForceCaster(grid, max_range), **kw)
+    return GBPModel(BruteForceCaster(grid, range_max), **kw)
 
 
 class TestGBPModel(BaseMeasurementModelTestCase):
     def create_model(self, grid, dtype, device):
-        return GBPModel(BruteForceCaster(grid, self.max_range), samples=8).to(device)
+        return GBPModel(BruteForceCaster(grid, self.range_max), samples=8).to(device)
 
     @pytest.mark.parametrize("dtype", (torch.float32, torch.float64))
     def test_region_log_likelihood(self, dtype):
@@ -126,7 +126,7 @@ def test_save_load_round_trip(tmp_path):
     torch.testing.assert_close(loaded.log_likelihood(scan, poses), model.log_likelihood(scan, poses), rtol=0, atol=0)
     body = json.loads(path.read_text())
     assert body["format"] == "gbptorch.GBPModel" and body["version"] == 2
-    assert body["map"]["map"] == model.caster.grid.fingerprint() and body["map"]["max_range"] == 5.0
+    assert body["map"]["map"] == model.caster.grid.fingerprint() and body["map"]["range_max"] == 5.0
     with pytest.raises(FileNotFoundError):
         GBPModel.load(tmp_path / "missing.pt", model.caster)
 
@@ -546,8 +546,8 @@ class TestGBPModelMomentTable(BaseMeasurementModelTestCase):
         from gbptorch.raycast import MomentTable
 
         if TestGBPModelMomentTable._table is None or TestGBPModelMomentTable._table.grid is not grid:
-            TestGBPModelMomentTable._table = MomentTable(grid, self.max_range, theta_bins=180)
-        return GBPModel(BruteForceCaster(grid, self.max_range), samples=8, moments=TestGBPModelMomentTable._table).to(device)
+            TestGBPModelMomentTable._table = MomentTable(grid, self.range_max, theta_bins=180)
+        return GBPModel(BruteForceCaster(grid, self.range_max), samples=8, moments=TestGBPModelMomentTable._table).to(device)
 
     @pytest.mark.parametrize("dtype", (torch.float32, torch.float64))
     def test_region_log_likelihood(self, dtype):

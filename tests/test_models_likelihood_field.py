@@ -16,7 +16,7 @@ class TestLikelihoodFieldBilinear(BaseMeasurementModelTestCase):
 
 class TestLikelihoodFieldNearestClamp(BaseMeasurementModelTestCase):
     def create_model(self, grid, dtype, device):
-        return LikelihoodFieldModel(grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, interpolation="nearest",
+        return LikelihoodFieldModel(grid, w_hit=0.9, w_rand=0.1, sigma_hit=0.1, interpolation="nearest",
                                     off_map="clamp").to(device)
 
 
@@ -27,8 +27,8 @@ def _reference(model: LikelihoodFieldModel, scan: LaserScan, poses: torch.Tensor
     field = grid.distance_field.double().clamp(max=model.max_dist)
     h, w = field.shape
     res = grid.resolution
-    z_max = scan.range_max
-    sigma, z_hit, z_rand = float(model.sigma_hit), float(model.z_hit), float(model.z_rand)
+    range_max = scan.range_max
+    sigma, w_hit, w_rand = float(model.sigma_hit), float(model.w_hit), float(model.w_rand)
 
     def value(row, col):  # padded-field semantics
         if 0 <= row < h and 0 <= col < w:
@@ -61,7 +61,7 @@ def _reference(model: LikelihoodFieldModel, scan: LaserScan, poses: torch.Tensor
                 fu, fv = u - c0, v - r0
                 d = ((1 - fu) * (1 - fv) * value(r0, c0) + fu * (1 - fv) * value(r0, c0 + 1)
                      + (1 - fu) * fv * value(r0 + 1, c0) + fu * fv * value(r0 + 1, c0 + 1))
-            p = z_hit * math.exp(-0.5 * d * d / sigma ** 2) / (math.sqrt(2 * math.pi) * sigma) + z_rand / z_max
+            p = w_hit * math.exp(-0.5 * d * d / sigma ** 2) / (math.sqrt(2 * math.pi) * sigma) + w_rand / range_max
             total += math.log(p)
         out.append(total)
     return torch.tensor(out, dtype=torch.float64)
@@ -114,10 +114,10 @@ def test_off_map_end_points_get_max_dist_or_border():
     grid = OccupancyGrid.from_occupancy(occ, 0.1)
     scan = LaserScan(torch.tensor([3.0]), torch.tensor([0.0]), 0.0, 10.0)
     pose = torch.tensor([[0.55, 0.25, 0.0]])  # end point at x = 3.55, far off the right edge
-    m1 = LikelihoodFieldModel(grid, z_hit=1.0, z_rand=0.0, sigma_hit=1.0, max_dist=0.3)
+    m1 = LikelihoodFieldModel(grid, w_hit=1.0, w_rand=0.0, sigma_hit=1.0, max_dist=0.3)
     expect = -0.5 * 0.3 ** 2 - 0.5 * math.log(2 * math.pi)
     torch.testing.assert_close(m1.log_likelihood(scan, pose), torch.tensor([expect]))
-    m2 = LikelihoodFieldModel(grid, z_hit=1.0, z_rand=0.0, sigma_hit=1.0, max_dist=5.0, off_map="clamp")
+    m2 = LikelihoodFieldModel(grid, w_hit=1.0, w_rand=0.0, sigma_hit=1.0, max_dist=5.0, off_map="clamp")
     d = float(grid.distance_field[2, 9])  # border cell of the end point's row
     torch.testing.assert_close(m2.log_likelihood(scan, pose), torch.tensor([-0.5 * d * d - 0.5 * math.log(2 * math.pi)]))
 

@@ -19,7 +19,7 @@ def test_value_is_minus_valid_beams_log_range_max():
                      torch.linspace(-1, 1, 6), range_min=0.05, range_max=8.0)
     ll = UniformModel().log_likelihood(scan, torch.randn(4, 3))
     torch.testing.assert_close(ll, torch.full((4,), -3 * math.log(8.0)))
-    ll = UniformModel(max_range=2.0).log_likelihood(scan, torch.randn(2, 3, dtype=torch.float64))
+    ll = UniformModel(range_max=2.0).log_likelihood(scan, torch.randn(2, 3, dtype=torch.float64))
     assert ll.dtype == torch.float64
     torch.testing.assert_close(ll, torch.full((2,), -3 * math.log(2.0), dtype=torch.float64))
 

@@ -249,7 +249,7 @@ def test_dtype_and_device(table, free_poses):
 # ---------------------------------------------------------------------- bad input
 def test_bad_input(grid, table):
     for bad in (0.0, -1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="max_range"):
+        with pytest.raises(ValueError, match="range_max"):
             MomentTable(grid, bad)
     for bad in ((-0.1, 0.05, 0.02), (0.05, float("nan"), 0.02), (0.05, 0.05, float("inf")), (0.05, 0.05), 3.0):
         with pytest.raises(ValueError, match="sigma_x"):

@@ -33,13 +33,13 @@ def room_grid(h=40, w=60, res=0.1, origin=(0.0, 0.0, 0.0)) -> OccupancyGrid:
     return OccupancyGrid.from_occupancy(occ, res, origin)
 
 
-def box_ranges(x, y, theta, x0, x1, y0, y1, max_range):
+def box_ranges(x, y, theta, x0, x1, y0, y1, range_max):
     """Closed-form distance from inside the box ``[x0, x1] x [y0, y1]`` to its boundary."""
     c, s = np.cos(theta), np.sin(theta)
     with np.errstate(divide="ignore"):
         tx = np.where(c > 0, (x1 - x) / c, np.where(c < 0, (x0 - x) / c, np.inf))
         ty = np.where(s > 0, (y1 - y) / s, np.where(s < 0, (y0 - y) / s, np.inf))
-    return np.minimum(np.minimum(tx, ty), max_range)
+    return np.minimum(np.minimum(tx, ty), range_max)
 
 
 def random_rects_grid(seed=0, h=160, w=200, res=0.05, n=40) -> OccupancyGrid:
@@ -63,7 +63,7 @@ def random_rays(grid: OccupancyGrid, n: int, seed: int = 0):
 
 
 def load_reference(prefix: str):
-    """``(grid, x, y, theta, ref, max_range)`` in metres from the npz (our row order)."""
+    """``(grid, x, y, theta, ref, range_max)`` in metres from the npz (our row order)."""
     d = np.load(REF)
     occ = d[prefix + "occupied"]
     res = float(d[prefix + "resolution_m"])
@@ -82,7 +82,7 @@ def test_make_caster_names():
     grid = room_grid()
     for name in NAMES:
         c = make_caster(name.upper(), grid, 5.0, **CASTER_KW[name])  # names are case-insensitive
-        assert type(c) is CASTERS[name] and c.max_range == 5.0
+        assert type(c) is CASTERS[name] and c.range_max == 5.0
     with pytest.raises(ValueError, match="unknown ray caster"):
         make_caster("nope", grid, 5.0)
     with pytest.raises(ValueError):
@@ -208,12 +208,12 @@ def test_origin_with_yaw_matches_axis_aligned(name):
 def test_exact_matches_reference_traversal(prefix):
     """ExactCaster vs the npz's independent float64 traversal (``ref_dda``), 1000 rays per map.
     Measured: max 4e-4 px in float32 (0 in float64)."""
-    grid, x, y, th, ref, max_range = load_reference(prefix)
+    grid, x, y, th, ref, range_max = load_reference(prefix)
     res = grid.resolution
-    r = ExactCaster(grid, max_range).cast_rays(x, y, th).double().numpy()
+    r = ExactCaster(grid, range_max).cast_rays(x, y, th).double().numpy()
     err_px = np.abs(r - ref) / res
     assert err_px.max() < 2e-3
-    r64 = ExactCaster(grid, max_range, dtype=torch.float64).cast_rays(x.double(), y.double(), th.double())
+    r64 = ExactCaster(grid, range_max, dtype=torch.float64).cast_rays(x.double(), y.double(), th.double())
     assert (np.abs(r64.double().numpy() - ref) / res).max() < 2e-3
 
 
@@ -296,8 +296,8 @@ def test_lut_disk_cache(tmp_path):
 @pytest.mark.parametrize("prefix", ["", "willow_"])
 def test_marching_matches_reference_on_real_maps(prefix):
     """Measured (px): Stata median 5e-6, p99 2.6e-4, max 7.8e-4; Willow p99 1.4e-4, max 5.1e-4."""
-    grid, x, y, th, ref, max_range = load_reference(prefix)
-    r = make_caster("marching", grid, max_range).cast_rays(x, y, th).double().numpy()
+    grid, x, y, th, ref, range_max = load_reference(prefix)
+    r = make_caster("marching", grid, range_max).cast_rays(x, y, th).double().numpy()
     err_px = np.abs(r - ref) / grid.resolution
     assert np.median(err_px) < 1e-4
     assert np.percentile(err_px, 99) < 1e-3
@@ -313,11 +313,11 @@ def test_lut_on_real_maps(prefix):
     (range_libc GLT108: 0.71, -, 3.5); Willow median 0.47, p75 2.0, p90 36 (GLT108: 0.94, -, 55).
     The npz occupancy has no unknown cells, so every non-obstacle cell gets a row (Stata: 490 MB,
     ~50 s build on one thread)."""
-    grid, x, y, th, ref, max_range = load_reference(prefix)
-    lut = make_caster("lut", grid, max_range)
+    grid, x, y, th, ref, range_max = load_reference(prefix)
+    lut = make_caster("lut", grid, range_max)
     err_px = np.abs(lut.cast_rays(x, y, th).double().numpy() - ref) / grid.resolution
     glt = np.load(REF)[prefix + "ranges_glt108"].astype(np.float64)
-    err_glt = np.abs(np.minimum(glt, max_range / grid.resolution) - ref / grid.resolution)
+    err_glt = np.abs(np.minimum(glt, range_max / grid.resolution) - ref / grid.resolution)
     assert np.median(err_px) < 1.0
     assert np.percentile(err_px, 75) < 3.0
     assert np.median(err_px) < np.median(err_glt)
@@ -345,7 +345,7 @@ def test_cuda_matches_cpu(name):
 def test_unknown_is_occupied_stops_rays_at_the_map_edge(name):
     """With ``unknown_is_occupied`` off-map space counts as unknown (AMCL): a ray that leaves the
     map stops at the edge and one that starts off the map returns 0; by default it returns
-    max_range in both cases."""
+    range_max in both cases."""
     h, w, res = 40, 60, 0.1  # 6 m x 4 m, no obstacles
     grid = OccupancyGrid.from_occupancy(torch.zeros(h, w, dtype=torch.bool), res)
     # cell centres and headings on the 72-bin grid: the lookup table is exact there
@@ -362,6 +362,6 @@ def test_unknown_is_occupied_stops_rays_at_the_map_edge(name):
     poses = torch.tensor([[1.05, 2.05, 0.0]])
     np.testing.assert_allclose(stop.cast(poses, torch.tensor([0.0, math.pi, math.pi / 2])).numpy(),
                                [[4.95, 1.05, 1.95]], atol=tol)
-    # short max range: max_range wins over the edge
+    # short max range: range_max wins over the edge
     short = make_caster(name, grid, 0.5, unknown_is_occupied=True, **CASTER_KW[name])
     np.testing.assert_allclose(short.cast_rays(x[:2], y[:2], th[:2]).numpy(), [0.5, 0.5], atol=tol)

@@ -170,7 +170,7 @@ def test_odometry_poses_extrinsic_and_scans(tmp_path, ros):
     np.testing.assert_array_equal(rec.ranges.numpy(), want_r)
     a32 = np.float64(np.float32(-math.pi / 2)) + np.arange(len(RANGES)) * np.float64(np.float32(math.pi / 180))
     np.testing.assert_allclose(rec.angles.numpy(), a32, atol=1e-6)
-    assert rec.max_range == pytest.approx(30.0) and rec.range_min == pytest.approx(0.1)
+    assert rec.range_max == pytest.approx(30.0) and rec.range_min == pytest.approx(0.1)
     scan = to_laser_scan(log)
     assert scan.ranges.shape == (len(scans_t), len(RANGES))
     assert scan.range_min == pytest.approx(0.1) and scan.range_max == pytest.approx(30.0)

@@ -3,10 +3,10 @@
 # learn_poses simulated scans of the map (measured vs ray-cast ranges).
 name: beam
 _target_: gbptorch.models.BeamModel
-z_hit: 0.8
-z_short: 0.1
-z_max: 0.05
-z_rand: 0.05
+w_hit: 0.8
+w_short: 0.1
+w_max: 0.05
+w_rand: 0.05
 sigma_hit: 0.2
 lambda_short: 0.1
 max_bin: 0.0

@@ -1,8 +1,8 @@
 # Likelihood-field (end point) model, Probabilistic Robotics §6.4. The grid comes from the map.
 name: likelihood_field
 _target_: gbptorch.models.LikelihoodFieldModel
-z_hit: 0.95
-z_rand: 0.05
+w_hit: 0.95
+w_rand: 0.05
 sigma_hit: 0.2
 max_dist: 2.0
 interpolation: bilinear

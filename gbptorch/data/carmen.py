@@ -106,7 +106,7 @@ class LaserRecords:
         timestamps: ``(T,)`` float64 ipc timestamps (s).
         logger_timestamps: ``(T,)`` float64 logger timestamps (s).
         angles: ``(B,)`` float32 beam angles (see the module's convention).
-        max_range: the sensor's max range as the first record states it (ROBOTLASER1; as
+        range_max: the sensor's max range as the first record states it (ROBOTLASER1; as
             written, 0 included), else ``None``.
         line_numbers: ``(T,)`` 1-based line numbers in the file.
         path: the file the records were read from (``None`` when built by hand).
@@ -121,7 +121,7 @@ class LaserRecords:
     timestamps: Tensor
     logger_timestamps: Tensor
     angles: Tensor
-    max_range: Optional[float] = None
+    range_max: Optional[float] = None
     line_numbers: Optional[Tensor] = None
     path: Optional[str] = None
     range_min: Optional[float] = None
@@ -153,14 +153,14 @@ class OdometryRecords:
 @dataclass
 class RawLaserRecords:
     """RAWLASER records (no poses): ``ranges (T, B)``, ``angles (B,)``, ``timestamps (T,)``,
-    ``logger_timestamps (T,)``, ``max_range`` (as the first record states it), ``line_numbers
+    ``logger_timestamps (T,)``, ``range_max`` (as the first record states it), ``line_numbers
     (T,)`` (1-based) and the ``path`` read."""
 
     ranges: Tensor
     angles: Tensor
     timestamps: Tensor
     logger_timestamps: Tensor
-    max_range: Optional[float] = None
+    range_max: Optional[float] = None
     line_numbers: Optional[Tensor] = None
     path: Optional[str] = None
 
@@ -244,12 +244,12 @@ def _parse_odom(tok: list[str]) -> tuple:
 
 
 def _parse_laser_header(tok: list[str], kind: str) -> tuple[float, float, float, float, int, list[float], int]:
-    """Shared head of ROBOTLASER1 / RAWLASER1: returns (start, fov, res, max_range, n, ranges,
+    """Shared head of ROBOTLASER1 / RAWLASER1: returns (start, fov, res, range_max, n, ranges,
     index after the remissions)."""
     if len(tok) < 9:
         raise _Fail(f"{kind} is too short ({len(tok)} fields)")
     head = _floats(tok[2:7], f"{kind} header")
-    start, fov, res, max_range = head[0], head[1], head[2], head[3]
+    start, fov, res, range_max = head[0], head[1], head[2], head[3]
     n = _count(tok[8], f"{kind} beam count")
     if n == 0:
         raise _Fail(f"{kind} with 0 beams (a scan needs at least one)")
@@ -257,24 +257,24 @@ def _parse_laser_header(tok: list[str], kind: str) -> tuple[float, float, float,
         raise _Fail(f"{kind} with {n} beams is truncated ({len(tok)} fields)")
     ranges = _floats(tok[9:9 + n], f"{kind} range")
     m = _count(tok[9 + n], f"{kind} remission count")
-    return start, fov, res, max_range, n, ranges, 9 + n + 1 + m
+    return start, fov, res, range_max, n, ranges, 9 + n + 1 + m
 
 
 def _parse_robotlaser(tok: list[str]) -> tuple:
-    start, fov, res, max_range, n, ranges, i = _parse_laser_header(tok, "ROBOTLASER1")
+    start, fov, res, range_max, n, ranges, i = _parse_laser_header(tok, "ROBOTLASER1")
     if len(tok) != i + 14:
         raise _Fail(f"ROBOTLASER1 needs {i + 14} fields, got {len(tok)}")
     p = _floats(tok[i:i + 6], "ROBOTLASER1 pose")
     ts = _floats([tok[i + 11], tok[i + 13]], "ROBOTLASER1 timestamp")
-    return (start, res, max_range), ranges, p[:3], p[3:6], ts[0], ts[1]
+    return (start, res, range_max), ranges, p[:3], p[3:6], ts[0], ts[1]
 
 
 def _parse_rawlaser(tok: list[str]) -> tuple:
-    start, fov, res, max_range, n, ranges, i = _parse_laser_header(tok, tok[0])
+    start, fov, res, range_max, n, ranges, i = _parse_laser_header(tok, tok[0])
     if len(tok) != i + 3:
         raise _Fail(f"{tok[0]} needs {i + 3} fields, got {len(tok)}")
     ts = _floats([tok[i], tok[i + 2]], f"{tok[0]} timestamp")
-    return (start, res, max_range), ranges, ts[0], ts[1]
+    return (start, res, range_max), ranges, ts[0], ts[1]
 
 
 def _poses(rows: list[list[float]]) -> Tensor:
@@ -293,12 +293,12 @@ def _ranges(rows: list[list[float]], kind: str, path: Path, lines: list[int]) ->
 
 
 def _angles_from(headers: list[tuple], n: int, kind: str, path: Path, lines: list[int]) -> tuple[Tensor, float]:
-    start, res, max_range = headers[0]
+    start, res, range_max = headers[0]
     for h, ln in zip(headers, lines):
         if not (math.isclose(h[0], start, abs_tol=1e-6) and math.isclose(h[1], res, abs_tol=1e-9)):
             raise ValueError(f"{path}:{ln}: {kind} beam angles change within the log")
     i = torch.arange(n, dtype=torch.float64)
-    return (start + i * res).to(torch.float32), float(max_range)
+    return (start + i * res).to(torch.float32), float(range_max)
 
 
 def read_carmen(path: PathLike) -> CarmenLog:
@@ -370,13 +370,13 @@ def read_carmen(path: PathLike) -> CarmenLog:
                                    torch.tensor(od["ln"]))
     if rl["r"]:
         ranges = _ranges(rl["r"], "ROBOTLASER1", path, rl["ln"])
-        angles, max_range = _angles_from(rl["h"], ranges.shape[1], "ROBOTLASER1", path, rl["ln"])
+        angles, range_max = _angles_from(rl["h"], ranges.shape[1], "ROBOTLASER1", path, rl["ln"])
         log.robotlaser = LaserRecords(ranges, _poses(rl["lp"]), _poses(rl["op"]), f64(rl["ts"]), f64(rl["lts"]),
-                                      angles, max_range, torch.tensor(rl["ln"]), str(path))
+                                      angles, range_max, torch.tensor(rl["ln"]), str(path))
     if rw["r"]:
         ranges = _ranges(rw["r"], "RAWLASER1", path, rw["ln"])
-        angles, max_range = _angles_from(rw["h"], ranges.shape[1], "RAWLASER1", path, rw["ln"])
-        log.rawlaser = RawLaserRecords(ranges, angles, f64(rw["ts"]), f64(rw["lts"]), max_range,
+        angles, range_max = _angles_from(rw["h"], ranges.shape[1], "RAWLASER1", path, rw["ln"])
+        log.rawlaser = RawLaserRecords(ranges, angles, f64(rw["ts"]), f64(rw["lts"]), range_max,
                                        torch.tensor(rw["ln"]), str(path))
     return log
 
@@ -414,7 +414,7 @@ def to_laser_scan(
             raise ValueError(f"{records.path}: no FLASER or ROBOTLASER1 records")
         records = rec
     if range_max is None:
-        stated = records.max_range
+        stated = records.range_max
         if stated is None:
             range_max = INTEL_MAX_RANGE
         elif math.isfinite(stated) and stated > 0:
@@ -423,7 +423,7 @@ def to_laser_scan(
             kind = "ROBOTLASER1" if isinstance(records, LaserRecords) else "RAWLASER1"
             lines = getattr(records, "line_numbers", None)
             where = f"{records.path or '<records>'}" + (f":{int(lines[0])}" if lines is not None and len(lines) else "")
-            raise ValueError(f"{where}: the {kind} records state max_range {stated}, not a positive range; "
+            raise ValueError(f"{where}: the {kind} records state range_max {stated}, not a positive range; "
                              f"pass the sensor's range_max to to_laser_scan explicitly")
     if range_min is None:
         stated_min = getattr(records, "range_min", None)

@@ -40,6 +40,7 @@ __all__ = [
     "intel_raw_odometry",
     "RawOdometry",
     "willow_map",
+    "REAL_MAP_OCCUPIED_THRESH",
     "stata_map",
     "raycast_reference",
 ]
@@ -148,18 +149,26 @@ def intel_raw_odometry(path: Optional[os.PathLike] = None) -> RawOdometry:
     return RawOdometry(torch.tensor(idx, dtype=torch.long), torch.tensor(ts, dtype=torch.float64), p)
 
 
-def willow_map():
+#: ``occupied_thresh`` for the shared greyscale map files (their yamls say 0.65): a pixel whose
+#: occupancy probability is above 0.5 is an obstacle. With 0.65, 42 % of Willow's dark pixels
+#: (p > 0.5, its anti-aliased walls) are UNKNOWN and 18.5 % of the reference rays pass through a
+#: wall by more than 1 m; with 0.5 none do (``benchmarks/map_semantics.py``; docs/real_data.md
+#: "Map semantics"). ``None`` keeps the yaml's.
+REAL_MAP_OCCUPIED_THRESH = 0.5
+
+
+def willow_map(occupied_thresh: Optional[float] = REAL_MAP_OCCUPIED_THRESH):
     """The Willow Garage map (``maps/willow-full-0.05.yaml``) as an OccupancyGrid."""
     from gbptorch.maps.io import load_map
 
-    return load_map(dataset_path("maps", "willow-full-0.05.yaml"))
+    return load_map(dataset_path("maps", "willow-full-0.05.yaml"), occupied_thresh=occupied_thresh)
 
 
-def stata_map():
+def stata_map(occupied_thresh: Optional[float] = REAL_MAP_OCCUPIED_THRESH):
     """The MIT Stata basement map (``maps/stata_basement.yaml``) as an OccupancyGrid."""
     from gbptorch.maps.io import load_map
 
-    return load_map(dataset_path("maps", "stata_basement.yaml"))
+    return load_map(dataset_path("maps", "stata_basement.yaml"), occupied_thresh=occupied_thresh)
 
 
 def raycast_reference() -> Path:

@@ -26,7 +26,7 @@ Convention (as :mod:`gbptorch.data.carmen`):
     increasing (counter-clockwise), as :class:`~gbptorch.scans.LaserScan` needs: a scan with a
     negative increment is reversed and a 360 degree scan that crosses ``+-pi`` is rotated; the
     ranges are permuted with the angles. Ranges keep their REP-117 values (``+inf`` no return,
-    ``-inf`` too close, ``NaN`` invalid); ``max_range`` and ``range_min`` are the messages'
+    ``-inf`` too close, ``NaN`` invalid); ``range_max`` and ``range_min`` are the messages'
     ``range_max`` / ``range_min`` and :func:`~gbptorch.data.carmen.to_laser_scan` applies them.
 
     Timestamps: ``timestamps`` are the scans' header stamps (s, float64: about 0.2 us resolution
@@ -347,7 +347,7 @@ def read_rosbag(
 
     Returns:
         :class:`RosbagLog`; ``log.laser`` holds ``ranges (T, B)`` float32, ``angles (B,)``,
-        ``odom_poses (T, 3)``, ``laser_poses (T, 3)``, ``timestamps (T,)``, ``max_range``,
+        ``odom_poses (T, 3)``, ``laser_poses (T, 3)``, ``timestamps (T,)``, ``range_max``,
         ``range_min``.
 
     Raises:
@@ -544,7 +544,7 @@ def read_rosbag(
         timestamps=f64(scan_ns[keep] / 1e9),
         logger_timestamps=f64(scan_log_ns[keep] / 1e9),
         angles=torch.tensor(angles, dtype=torch.float32),
-        max_range=limits[1],
+        range_max=limits[1],
         line_numbers=None,
         path=name,
         range_min=limits[0],

@@ -27,7 +27,6 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
@@ -36,9 +35,8 @@ import torch
 from tqdm.auto import tqdm
 
 from gbptorch.maps.grid import OccupancyGrid
-from gbptorch.raycast import RayCaster, make_caster
-from gbptorch.scans import beam_angles
-from gbptorch.sim import ScanSimulator
+from gbptorch.raycast import RayCaster
+from gbptorch.sensor import Sensor, canonical_angles  # noqa: F401  (canonical_angles: re-exported for the experiments)
 
 __all__ = [
     "Sensor", "build_sensor", "write_json", "to_jsonable", "build_model", "build_filter", "build_motion",
@@ -52,41 +50,10 @@ log = logging.getLogger("gbptorch")
 _MODEL_KEYS = ("name", "learn", "learn_poses", "learn_iters", "fit", "cache_dir")
 
 
-@dataclass
-class Sensor:
-    """A configured laser: beam angles ``(B,)``, its caster, and a scan simulator."""
-
-    angles: torch.Tensor
-    caster: RayCaster
-    simulator: ScanSimulator
-    range_min: float
-    range_max: float
-
-    @property
-    def num_beams(self) -> int:
-        return int(self.angles.numel())
-
-
 def build_sensor(grid: OccupancyGrid, cfg: Mapping[str, Any], device="cpu", dtype=torch.float32,
                  caster: Optional[RayCaster] = None, num_beams: Optional[int] = None) -> Sensor:
-    """Build a :class:`Sensor` from a ``conf/sensor`` mapping (num_beams, fov, range_min,
-    range_max, caster, noise). ``caster`` reuses an existing caster (it must match the map and
-    ``range_max``); ``num_beams`` overrides the config's beam count."""
-    if caster is None:
-        caster = make_caster(str(cfg.get("caster", "exact")), grid, float(cfg["range_max"]))
-    noise = dict(cfg.get("noise", {}) or {})
-    sim = ScanSimulator(caster, range_min=float(cfg.get("range_min", 0.0)), **noise)
-    b = int(cfg["num_beams"] if num_beams is None else num_beams)
-    angles = canonical_angles(b, float(cfg.get("fov", math.pi)), dtype=dtype, device=device)
-    return Sensor(angles, caster, sim, float(cfg.get("range_min", 0.0)), float(cfg["range_max"]))
-
-
-def canonical_angles(num_beams: int, fov: float = math.pi, dtype=torch.float32, device=None) -> torch.Tensor:
-    """:func:`gbptorch.scans.beam_angles` computed in float64 and rounded to 1e-9 rad before the
-    cast to ``dtype``: beams that coincide in two beam counts (31 beams are every 6th of 181)
-    get bit-identical angles, so shared casts and resumed runs reproduce exactly."""
-    a = beam_angles(int(num_beams), float(fov), dtype=torch.float64)
-    return (torch.round(a * 1e9) / 1e9).to(dtype=dtype, device=device)
+    """:meth:`gbptorch.sensor.Sensor.from_config` (the experiments' name for it)."""
+    return Sensor.from_config(grid, cfg, device=device, dtype=dtype, caster=caster, num_beams=num_beams)
 
 
 # ------------------------------------------------------------------------------ randomness
@@ -296,7 +263,7 @@ def _learn_beam(grid, sensor: Sensor, gen, num_poses: int, iters: int) -> dict:
     scan = sensor.simulator.simulate(poses, sensor.angles, generator=gen)
     expected = sensor.caster.cast(poses, sensor.angles)
     fit = fit_beam_model(scan.ranges.reshape(-1), expected.reshape(-1), sensor.range_max, iters=iters)
-    keys = ("z_hit", "z_short", "z_max", "z_rand", "sigma_hit", "lambda_short")
+    keys = ("w_hit", "w_short", "w_max", "w_rand", "sigma_hit", "lambda_short")
     out = {k: float(fit[k]) for k in keys}
     log.info("beam model learned from %d beams: %s", scan.ranges.numel(), out)
     return out

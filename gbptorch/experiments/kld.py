@@ -71,9 +71,6 @@ from gbptorch.experiments.common import (
 )
 from gbptorch.geometry import wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
-from gbptorch.models.base import scan_beams
-from gbptorch.models.beam import BeamModel, beam_log_density
-from gbptorch.models.uniform import UniformModel
 from gbptorch.plotting import plot_curves, save_figure
 from gbptorch.scans import LaserScan
 
@@ -155,75 +152,23 @@ def cast_cells(caster, poses: torch.Tensor, angles: torch.Tensor, range_max: flo
 
 
 # ------------------------------------------------------------------------------ scoring
-def _is_gbp(model) -> bool:
-    return hasattr(model, "local_posterior") and hasattr(model, "log_likelihood_from_casts")
-
-
 def region_scores(model, scans: LaserScan, cells: CellGrid, casts: Optional[torch.Tensor] = None,
                   chunk: int = 16) -> torch.Tensor:
     """``log p(z_t | X_c)`` ``(T, C)`` for the scans ``ranges (T, B)`` and every cell.
 
-    ``casts (C, S, B)``: the cells' ray casts at ``scans.angles`` (used by the beam model and the
-    GBP; other models evaluate their point likelihood at the cells' poses)."""
+    ``casts (C, S, B)``: the cells' ray casts at ``scans.angles``, scored by models that score
+    casts (``model.scores_casts``: beam, GBP, uniform) through
+    ``region_log_likelihood_from_casts``; other models (the likelihood field) evaluate their
+    point likelihood at the cells' ``S`` sample poses, averaged in probability."""
+    if casts is not None and getattr(model, "scores_casts", False):
+        return model.region_log_likelihood_from_casts(scans, casts)
     t_n = scans.ranges.shape[0]
     c, s, _ = cells.sample_poses.shape
     out = torch.empty(t_n, c, dtype=torch.float64)
-    if isinstance(model, UniformModel):
-        for t in range(t_n):
-            out[t] = model.log_likelihood(scans[t], cells.centres).double()
-        return out
-    if isinstance(model, BeamModel) and casts is not None:
-        z_star = casts.float()
-        for t in range(t_n):
-            ranges, valid, is_max = scan_beams(scans[t], z_star)
-            z_max = scans.range_max if model.max_range is None else model.max_range
-            lp = beam_log_density(ranges.clamp(max=z_max), z_star, is_max | (ranges >= z_max), z_max,
-                                  model.log_weights.float(), model.sigma_hit.float(), model.lambda_short.float(),
-                                  model.max_bin)
-            ll = torch.where(valid, lp, torch.zeros_like(lp)).sum(-1)  # (C, S)
-            out[t] = (torch.logsumexp(ll.double(), 1) - math.log(s))
-        return out
-    if _is_gbp(model) and casts is not None:
-        return _gbp_scores(model, scans, casts, chunk)
     flat = cells.sample_poses.reshape(-1, 3)
     for t in range(t_n):
         ll = model.log_likelihood(scans[t], flat).double().reshape(c, s)
         out[t] = torch.logsumexp(ll, 1) - math.log(s)
-    return out
-
-
-def _gbp_scores(model, scans: LaserScan, casts: torch.Tensor, chunk: int) -> torch.Tensor:
-    """GBP region scores ``(T, C)``. Dense solver without an outlier term: one Cholesky per cell
-    for all the scans with every beam valid; otherwise (the state-space solver, the outlier
-    term, scans with invalid beams) the model's own scorer, one scan at a time (``O(C B)`` per
-    scan with the state-space solver)."""
-    from gbptorch.gp.batched import cholesky_jitter
-
-    ranges = casts.to(model.dtype)
-    c, _, b = ranges.shape
-    t_n = scans.ranges.shape[0]
-    out = torch.empty(t_n, c, dtype=torch.float64)
-    full = scans.valid.all(-1)
-    if hasattr(model, "scored_beams"):
-        full = model.scored_beams(scans).all(-1)
-    dense = (getattr(model, "solver_for", None) is None or model.solver_for(scans.angles) != "state_space")
-    plain = float(getattr(model, "outlier_probability", 0.0)) == 0.0
-    done = torch.zeros(t_n, dtype=torch.bool)
-    if dense and plain and bool(full.any()):
-        mu, cov = model.local_posterior(ranges, scans.angles)
-        chol = cholesky_jitter(cov, name=type(model).__name__)
-        logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (C,)
-        obs = scans.clean_ranges.to(model.dtype)
-        idx = torch.nonzero(full).squeeze(1)
-        for i in range(0, idx.numel(), chunk):
-            sel = idx[i:i + chunk]
-            r = obs[sel].T[None] - mu[..., None]  # (C, B, t)
-            y = torch.linalg.solve_triangular(chol, r, upper=False)
-            ll = -0.5 * ((y * y).sum(1) + logdet[:, None] + b * math.log(2 * math.pi))  # (C, t)
-            out[sel] = ll.T.double()
-        done[idx] = True
-    for t in torch.nonzero(~done).squeeze(1).tolist():
-        out[t] = model.log_likelihood_from_casts(scans[t], ranges).double()
     return out
 
 

@@ -125,7 +125,7 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
     """The model ``name`` for the evaluation map (``split="eval"``) or the validation map
     (``"val"``, to choose settings without seeing an odd scan):
 
-    * ``"lf"``: likelihood field, ``sigma_hit = 0.1``, ``z_hit 0.9 / z_rand 0.1``, 2 m cap;
+    * ``"lf"``: likelihood field, ``sigma_hit = 0.1``, ``w_hit 0.9 / w_rand 0.1``, 2 m cap;
     * ``"beam"``: beam mixture, lookup-table caster, ``sigma_hit = 0.1``;
     * ``"gbp"``: :data:`INTEL_GBP` fitted by :func:`~gbptorch.models.gbp_fit.fit_gbp` on the
       validation map and every ``fit_scans``-th validation scan: the GP hyper-parameters on 16
@@ -142,7 +142,7 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
 
     grid, _ = _split(setup, split)
     if name == "lf":
-        return LikelihoodFieldModel(grid, z_hit=0.9, z_rand=0.1, sigma_hit=0.1, max_dist=2.0)
+        return LikelihoodFieldModel(grid, w_hit=0.9, w_rand=0.1, sigma_hit=0.1, max_dist=2.0)
     if name == "beam":
         return BeamModel(make_caster("lut", grid, float(setup.scans.range_max), cache_dir=cache_dir),
                          sigma_hit=0.1)

@@ -176,6 +176,37 @@ class MeasurementModel(nn.Module, ABC):
         ll = self.log_likelihood(scan, xs.reshape(p * samples, 3)).reshape(p, samples)
         return torch.logsumexp(ll, dim=1) - math.log(samples)
 
+    #: whether :meth:`region_log_likelihood_from_casts` scores precomputed ray casts
+    scores_casts: bool = False
+
+    def region_log_likelihood_from_casts(self, scans: LaserScan, casts: Tensor) -> Tensor:
+        """``log p(z_t | X_c)`` ``(T, C)`` for scans ``ranges (T, B)`` (or one scan ``(B,)``:
+        ``(1, C)``) and the ray casts ``casts (C, S, B)`` at ``scans.angles`` of ``S`` sensor
+        poses sampled in each region ``X_c``, so a study that scores many scans against the same
+        regions casts once (the KL-D study). Models that cast (beam, GBP) and the uniform
+        baseline implement it (``scores_casts``); the others score poses (raise
+        ``NotImplementedError``: use :meth:`region_log_likelihood`)."""
+        raise NotImplementedError(f"{type(self).__name__} scores poses, not ray casts: use region_log_likelihood")
+
+    @staticmethod
+    def check_casts(scans: LaserScan, casts: Tensor) -> tuple[LaserScan, Tensor]:
+        """Shared checks of :meth:`region_log_likelihood_from_casts`: ``scans`` a LaserScan with
+        ranges ``(T, B)`` (a ``(B,)`` scan becomes ``(1, B)``), ``casts`` a finite ``(C, S, B)``
+        tensor. Returns ``(scans, casts)``."""
+        if not isinstance(scans, LaserScan):
+            raise TypeError(f"scans must be a LaserScan, got {type(scans).__name__}")
+        casts = torch.as_tensor(casts)
+        if casts.dim() != 3:
+            raise ValueError(f"casts must be (C, S, B), got {tuple(casts.shape)}")
+        if scans.ranges.dim() == 1:
+            scans = LaserScan(scans.ranges[None], scans.angles, scans.range_min, scans.range_max)
+        if scans.ranges.dim() != 2 or scans.num_beams != casts.shape[-1]:
+            raise ValueError(f"scans.ranges (T, B) and casts (C, S, B) must have the same beams: "
+                             f"{tuple(scans.ranges.shape)} vs {tuple(casts.shape)}")
+        if not bool(torch.isfinite(casts).all()):
+            raise ValueError("casts must be finite (a caster returned NaN or Inf)")
+        return scans, casts
+
     def repeat_per_pose(self, scan, num_poses: int, samples: int):
         """The observation for ``num_poses * samples`` poses (pose-major, as
         ``sample_region_poses(...).reshape(-1, 3)``): a per-pose observation ``(P, B)`` has each

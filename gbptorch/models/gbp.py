@@ -55,7 +55,7 @@ Convention:
       scan with those beams removed (no reading and no cast at that angle). Max-range readings
       (+Inf or >= ``range_max``) are scored as the value ``range_max``
       (``max_range_readings="score"``, consistent with the casts, which are clamped to
-      ``min(range_max, caster.max_range)``) or dropped like invalid beams (``"drop"``, the
+      ``min(range_max, caster.range_max)``) or dropped like invalid beams (``"drop"``, the
       paper's choice). A pose whose scan has no scored beam gets log-likelihood 0.
     * sampling: by default the ``S`` standard offsets are *common random numbers* — one draw
       shared by every pose of a call — and *antithetic* (``+e`` and ``-e``), drawn from a
@@ -68,7 +68,7 @@ Convention:
 Example:
     >>> from gbptorch.maps.synthetic import office
     >>> from gbptorch.raycast import make_caster
-    >>> caster = make_caster("exact", office(), max_range=10.0)
+    >>> caster = make_caster("exact", office(), range_max=10.0)
     >>> model = GBPModel(caster, samples=16)  # or fit_gbp(grid, caster, angles, ...)
     >>> angles = torch.linspace(-math.pi / 2, math.pi / 2, 31)
     >>> pose = torch.tensor([[2.5, 7.0, 0.3]])
@@ -147,18 +147,18 @@ def _dtype_name(dtype: torch.dtype) -> str:
     raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
 
 
-def _bounds(max_range: float) -> dict[str, tuple[float, float]]:
+def _bounds(range_max: float) -> dict[str, tuple[float, float]]:
     """Physical bounds of each hyper-parameter (the modules' ``Interval`` constraints): a
     lengthscale between 0.001 rad and a full turn (noise: 10 rad), a range variance below
-    ``max_range^2`` (ranges lie in ``[0, max_range]``), a noise level between 1e-8 m^2 and
-    ``max_range^2``, the log-noise process' variances below 100 (a factor ``e^10`` of spread)."""
-    top = float(max_range) ** 2
+    ``range_max^2`` (ranges lie in ``[0, range_max]``), a noise level between 1e-8 m^2 and
+    ``range_max^2``, the log-noise process' variances below 100 (a factor ``e^10`` of spread)."""
+    top = float(range_max) ** 2
     return {"range_lengthscale": (1e-3, 2 * math.pi), "range_outputscale": (1e-8, top),
             "noise_mean": (math.log(1e-8), math.log(top)), "noise_lengthscale": (1e-3, 10.0),
             "noise_outputscale": (1e-6, 100.0), "noise_noise": (1e-6, 100.0)}
 
 
-def default_priors(max_range: float = 10.0) -> dict[str, gpytorch.priors.Prior]:
+def default_priors(range_max: float = 10.0) -> dict[str, gpytorch.priors.Prior]:
     """Weak priors on the hyper-parameters (for refining on real scans, where a few wild
     readings should not move them far): log-normal lengthscales around 0.1 rad (range) and
     0.2 rad (noise), a log-normal range variance around 1 m^2, a normal log-noise mean around
@@ -319,7 +319,7 @@ class GBPModel(MeasurementModel):
         self.fitted_for: dict[str, Any] = {}
 
         # ---- the GPyTorch modules that hold the hyper-parameters
-        bounds = _bounds(caster.max_range)
+        bounds = _bounds(caster.range_max)
         pri = dict(priors or {})
         unknown = set(pri) - set(HYPERPARAMETERS)
         if unknown:
@@ -427,7 +427,7 @@ class GBPModel(MeasurementModel):
                 lo, hi = self._bounds[k]
                 if not lo < x < hi:
                     raise ValueError(f"GBPModel: {k} = {x:g} is outside its physical bounds ({lo:g}, {hi:g}) "
-                                     f"(caster max range {self.caster.max_range:g} m)")
+                                     f"(caster max range {self.caster.range_max:g} m)")
                 checked[k] = x
             elif k == "variance_floor":
                 x = float(val)
@@ -574,7 +574,7 @@ class GBPModel(MeasurementModel):
         grid = self.caster.grid
         return {"map": grid.fingerprint(), "map_name": grid.name, "map_shape": list(grid.shape),
                 "resolution": grid.resolution, "caster": type(self.caster).__name__,
-                "max_range": self.caster.max_range}
+                "range_max": self.caster.range_max}
 
     def save(self, path: Union[str, Path]) -> None:
         """Save configuration, hyper-parameters and what they were fitted for (map fingerprint,
@@ -647,11 +647,11 @@ class GBPModel(MeasurementModel):
         model.fitted_for = dict(body.get("fitted_for") or {})
         rec = body.get("map") or {}
         here = model._map_record()
-        if rec and (rec.get("map") != here["map"] or abs(float(rec.get("max_range", here["max_range"]))
-                                                         - here["max_range"]) > 1e-9):
+        if rec and (rec.get("map") != here["map"] or abs(float(rec.get("range_max", rec.get("max_range", here["range_max"])))
+                                                         - here["range_max"]) > 1e-9):
             warnings.warn(f"{path}: the GBP was saved for map {rec.get('map_name')!r} ({rec.get('map')}, max range "
-                          f"{rec.get('max_range')} m) but is loaded for {here['map_name']!r} ({here['map']}, max "
-                          f"range {here['max_range']} m); its hyper-parameters may not fit", stacklevel=2)
+                          f"{rec.get('range_max')} m) but is loaded for {here['map_name']!r} ({here['map']}, max "
+                          f"range {here['range_max']} m); its hyper-parameters may not fit", stacklevel=2)
         return model
 
     @staticmethod
@@ -793,7 +793,7 @@ class GBPModel(MeasurementModel):
 
             kw = dict(self._table_kwargs)
             kw.setdefault("unknown_is_occupied", self.caster.unknown_is_occupied)
-            self._table = MomentTable(self.caster.grid, self.caster.max_range,
+            self._table = MomentTable(self.caster.grid, self.caster.range_max,
                                       sigma_x=[float(v) for v in self.sigma_x], **kw)
             self._check_table(self._table)
         return self._table
@@ -803,9 +803,9 @@ class GBPModel(MeasurementModel):
         if any(abs(a - float(b)) > 1e-12 for a, b in zip(sx, self.sigma_x)):
             raise ValueError(f"GBPModel: the moment table was built for sigma_x {sx}, the model has "
                              f"{[float(v) for v in self.sigma_x]}")
-        if abs(float(table.max_range) - self.caster.max_range) > 1e-9:
-            raise ValueError(f"GBPModel: the moment table was built for max range {table.max_range} m, the "
-                             f"caster has {self.caster.max_range} m")
+        if abs(float(table.range_max) - self.caster.range_max) > 1e-9:
+            raise ValueError(f"GBPModel: the moment table was built for max range {table.range_max} m, the "
+                             f"caster has {self.caster.range_max} m")
         if table.grid is not self.caster.grid and table.grid.fingerprint() != self.caster.grid.fingerprint():
             raise ValueError("GBPModel: the moment table was built for another map than the caster's")
 
@@ -845,11 +845,11 @@ class GBPModel(MeasurementModel):
 
     def cast_samples(self, sample_poses: Tensor, angles: Tensor, range_max: Optional[float] = None) -> Tensor:
         """Ray-cast robot poses ``(P, S, 3)`` at ``angles (B,)`` -> ranges ``(P, S, B)`` in the
-        model dtype, clamped to ``min(range_max, caster.max_range)``."""
+        model dtype, clamped to ``min(range_max, caster.range_max)``."""
         p, s, _ = sample_poses.shape
         sensor = self.sensor_poses(sample_poses.reshape(p * s, 3))
         r = self.caster.cast(sensor, angles.to(sensor.dtype)).reshape(p, s, angles.shape[-1]).to(self.dtype)
-        top = self.caster.max_range if range_max is None else min(float(range_max), self.caster.max_range)
+        top = self.caster.range_max if range_max is None else min(float(range_max), self.caster.range_max)
         return r.clamp(max=top)
 
     # ------------------------------------------------------------------ the local GBP (dense)
@@ -863,7 +863,7 @@ class GBPModel(MeasurementModel):
         s = ranges.shape[-2]
         hp = self._values(ranges.device)
         rbar, z = replicate_moments(ranges, hp["variance_floor"])
-        rbar = self._offset(rbar, hp, self.caster.max_range)
+        rbar = self._offset(rbar, hp, self.caster.range_max)
         v, m = self._noise_and_mean(z, rbar, angles, mask)
         if mask is None and self.backend == "gpytorch":
             return self._posterior_gpytorch(angles, rbar, v, s, m)
@@ -958,7 +958,7 @@ class GBPModel(MeasurementModel):
             mask = mask.to(dev)
         hp = self._values(dev)
         z = torch.log(var + hp["variance_floor"])
-        rbar = self._offset(rbar, hp, min(float(scan.range_max), self.caster.max_range))
+        rbar = self._offset(rbar, hp, min(float(scan.range_max), self.caster.range_max))
         v, m = self._noise_and_mean(z, rbar, angles, mask)
         eps = self.outlier_probability
         log_u = self._outlier_log_density(obs, rbar, v, scan.range_max) if eps > 0 else 0.0
@@ -1002,6 +1002,43 @@ class GBPModel(MeasurementModel):
                 resp = torch.zeros(p, angles.shape[0], dtype=ll.dtype, device=dev)
             return ll, resp.to(dev)
         return ll
+
+    scores_casts = True
+
+    def region_log_likelihood_from_casts(self, scans: LaserScan, casts: Tensor, chunk: int = 16) -> Tensor:
+        """``log p(z_t | local GBP of X_c)`` ``(T, C)`` float64 for scans ``(T, B)`` and the casts
+        ``(C, S, B)`` of ``S`` sensor poses per region (the paper's region likelihood, one local
+        GBP per region shared by all the scans). The dense solver without an outlier term
+        factorises each region's covariance once for every scan whose beams are all scored;
+        other scans (and the state-space solver, the outlier term) go through
+        :meth:`log_likelihood_from_casts`, one scan at a time (``O(C B)`` per scan with the
+        state-space solver)."""
+        from gbptorch.gp.batched import cholesky_jitter
+
+        scans, casts = self.check_casts(scans, casts)
+        ranges = casts.to(self.dtype)
+        c, _, b = ranges.shape
+        t_n = scans.ranges.shape[0]
+        out = torch.empty(t_n, c, dtype=torch.float64, device=ranges.device)
+        full = self.scored_beams(scans).all(-1)
+        dense = self.solver_for(scans.angles) != "state_space"
+        done = torch.zeros(t_n, dtype=torch.bool)
+        if dense and float(self.outlier_probability) == 0.0 and bool(full.any()):
+            mu, cov = self.local_posterior(ranges, scans.angles)
+            chol = cholesky_jitter(cov, name=type(self).__name__)
+            logdet = 2 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)  # (C,)
+            obs = scans.clean_ranges.to(device=ranges.device, dtype=self.dtype)
+            idx = torch.nonzero(full).squeeze(1)
+            for i in range(0, idx.numel(), chunk):
+                sel = idx[i:i + chunk]
+                r = obs[sel].T[None] - mu[..., None]  # (C, B, t)
+                y = torch.linalg.solve_triangular(chol, r, upper=False)
+                ll = -0.5 * ((y * y).sum(1) + logdet[:, None] + b * math.log(2 * math.pi))  # (C, t)
+                out[sel] = ll.T.double()
+            done[idx] = True
+        for t in torch.nonzero(~done).squeeze(1).tolist():
+            out[t] = self.log_likelihood_from_casts(scans[t], ranges).double()
+        return out
 
     def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor) -> Tensor:
         """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` at ``scan.angles``
@@ -1056,9 +1093,9 @@ class GBPModel(MeasurementModel):
 
     def _table_moments(self, scan: LaserScan, poses: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
         table = self.moment_table
-        top = min(float(scan.range_max), self.caster.max_range)
-        if abs(top - float(table.max_range)) > 1e-9:
-            raise ValueError(f"GBPModel: the moment table holds ranges clamped at {table.max_range} m but this scan "
+        top = min(float(scan.range_max), self.caster.range_max)
+        if abs(top - float(table.range_max)) > 1e-9:
+            raise ValueError(f"GBPModel: the moment table holds ranges clamped at {table.range_max} m but this scan "
                              f"needs {top} m (scan range_max {scan.range_max}); build the caster for the sensor's "
                              f"max range or use moments='samples'")
         mean, var = table.moments(self.sensor_poses(poses), angles.to(poses.dtype))
@@ -1172,8 +1209,8 @@ class GBPModel(MeasurementModel):
         test = angles if test_angles is None else test_angles
         a = angles.to(self.dtype)
         t = test.to(device=a.device, dtype=self.dtype)
-        top = self.caster.max_range if range_max is None else min(float(range_max), self.caster.max_range)
-        if self.moments == "table" and generator is None and abs(top - self.caster.max_range) < 1e-9:
+        top = self.caster.range_max if range_max is None else min(float(range_max), self.caster.range_max)
+        if self.moments == "table" and generator is None and abs(top - self.caster.range_max) < 1e-9:
             mean_r, var_r = self.moment_table.moments(self.sensor_poses(poses), angles.to(poses.dtype))
             rbar, var = mean_r.to(self.dtype), var_r.to(self.dtype)
             s = self.samples

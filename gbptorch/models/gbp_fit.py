@@ -20,7 +20,7 @@ With real ``scans`` at known ``poses`` (e.g. a log with corrected poses):
   scans — the quantity a filter uses — alternating with the EM of ``eps``; with
   ``refine_gp=True`` the six GP hyper-parameters too, under priors centred at the simulated fit
   (or ``priors``). The modules' interval constraints keep every value physical (lengthscales
-  below a turn, variances below ``max_range^2``); a refinement that does not improve the
+  below a turn, variances below ``range_max^2``); a refinement that does not improve the
   objective, or breaks down numerically, is undone and says why in ``history``; one that ends
   at a physical bound raises :class:`GBPFitError`.
 
@@ -211,8 +211,8 @@ def fit_gbp(
     if s < 2:
         raise ValueError("fit_gbp: need samples >= 2 to estimate replicate variances")
     if range_max is None:
-        range_max = caster.max_range
-    top = min(float(range_max), caster.max_range)
+        range_max = caster.range_max
+    top = min(float(range_max), caster.range_max)
     model = GBPModel(caster, variance_floor=variance_floor, sigma_x=sigma_x, samples=s, distance=distance, nu=nu,
                      dtype=dtype, sensor_offset=sensor_offset, **model_kwargs)
 
@@ -255,7 +255,7 @@ def fit_gbp(
         model.eval()
         _check_at_bounds(model, "refinement on real scans")
     model.fitted_for = {
-        "map": caster.grid.fingerprint(), "map_name": caster.grid.name, "max_range": top,
+        "map": caster.grid.fingerprint(), "map_name": caster.grid.name, "range_max": top,
         "num_beams": int(angles.numel()), "angle_min": float(angles.min()), "angle_max": float(angles.max()),
         "training_poses": int(poses.shape[0]), "samples": s, "real_scans": 0 if scans is None else int(len(scans)),
         "refined": bool(scans is not None and refine),

@@ -6,7 +6,7 @@ Math:
     ``(s, theta_s)``. With ``d_b = min(dist(e_b), max_dist)`` the distance from ``e_b`` to the
     nearest occupied cell::
 
-        log p(z | x) = sum_b log( z_hit N(d_b; 0, sigma_hit^2) + z_rand / z_max )
+        log p(z | x) = sum_b log( w_hit N(d_b; 0, sigma_hit^2) + w_rand / range_max )
 
     Max-range readings are skipped (they carry no end point), invalid beams (NaN, -Inf, below
     ``range_min``) are dropped, so a scan without a hit scores 0. As in Probabilistic Robotics the
@@ -58,17 +58,17 @@ class LikelihoodFieldModel(MeasurementModel):
     Args:
         grid: the occupancy grid (its distance field is computed once and copied into a
             padded table; the model keeps no reference to later edits of the grid).
-        z_hit, z_rand: mixture weights (non-negative, not both 0; used as given).
+        w_hit, w_rand: mixture weights (non-negative, not both 0; used as given).
         sigma_hit: std (m) of the end-point Gaussian.
         max_dist: cap (m) on the distance to the nearest obstacle (amcl's
             ``laser_likelihood_max_dist``).
         interpolation: ``"bilinear"`` or ``"nearest"``.
         off_map: ``"max_dist"`` or ``"clamp"`` (see module docstring).
-        max_range: ``z_max`` (m) in ``z_rand / z_max``; ``None`` uses each scan's ``range_max``.
+        range_max: the maximum range (m) in ``w_rand / range_max``; ``None`` uses each scan's ``range_max``.
         chunk_beams: poses are processed in chunks of about this many beams.
         sensor_offset: the sensor's pose on the robot.
 
-    ``z_hit``, ``z_rand``, ``sigma_hit`` are buffers (saved in ``state_dict``); the padded
+    ``w_hit``, ``w_rand``, ``sigma_hit`` are buffers (saved in ``state_dict``); the padded
     distance table is a non-persistent buffer that moves with ``.to(device)``.
 
     Example:
@@ -92,22 +92,22 @@ class LikelihoodFieldModel(MeasurementModel):
     def __init__(
         self,
         grid: OccupancyGrid,
-        z_hit: float = 0.95,
-        z_rand: float = 0.05,
+        w_hit: float = 0.95,
+        w_rand: float = 0.05,
         sigma_hit: float = 0.2,
         max_dist: float = 2.0,
         interpolation: str = "bilinear",
         off_map: str = "max_dist",
-        max_range: Optional[float] = None,
+        range_max: Optional[float] = None,
         chunk_beams: int = 1 << 16,
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
-        for name, v in (("z_hit", z_hit), ("z_rand", z_rand)):
+        for name, v in (("w_hit", w_hit), ("w_rand", w_rand)):
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite non-negative number, got {v}")
-        if z_hit + z_rand <= 0:
-            raise ValueError("z_hit and z_rand cannot both be 0")
+        if w_hit + w_rand <= 0:
+            raise ValueError("w_hit and w_rand cannot both be 0")
         if not (math.isfinite(sigma_hit) and sigma_hit > 0):
             raise ValueError(f"sigma_hit must be positive, got {sigma_hit}")
         if not (math.isfinite(max_dist) and max_dist > 0):
@@ -116,16 +116,16 @@ class LikelihoodFieldModel(MeasurementModel):
             raise ValueError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
         if off_map not in ("max_dist", "clamp"):
             raise ValueError(f"off_map must be 'max_dist' or 'clamp', got {off_map!r}")
-        if max_range is not None and not (math.isfinite(max_range) and max_range > 0):
-            raise ValueError(f"max_range must be a positive finite number, got {max_range}")
+        if range_max is not None and not (math.isfinite(range_max) and range_max > 0):
+            raise ValueError(f"range_max must be a positive finite number, got {range_max}")
         self.grid = grid
         self.max_dist = float(max_dist)
         self.interpolation = interpolation
         self.off_map = off_map
-        self.max_range = None if max_range is None else float(max_range)
+        self.range_max = None if range_max is None else float(range_max)
         self.chunk_beams = int(chunk_beams)
-        self.register_buffer("z_hit", torch.tensor(float(z_hit)))
-        self.register_buffer("z_rand", torch.tensor(float(z_rand)))
+        self.register_buffer("w_hit", torch.tensor(float(w_hit)))
+        self.register_buffer("w_rand", torch.tensor(float(w_rand)))
         self.register_buffer("sigma_hit", torch.tensor(float(sigma_hit)))
         # float32, uncapped (the cap is applied in the evaluation dtype when building a table)
         field = grid.distance_field.detach().to(torch.float32).cpu()
@@ -138,12 +138,12 @@ class LikelihoodFieldModel(MeasurementModel):
         self._cache: dict = {}
 
     # ------------------------------------------------------------------ tables
-    def _constants(self, z_max: float, dtype: torch.dtype) -> tuple[float, float, float]:
+    def _constants(self, range_max: float, dtype: torch.dtype) -> tuple[float, float, float]:
         """``(log A, k, C)`` with ``p = A exp(-k d^2) + C``."""
         sigma = float(self.sigma_hit)
-        z_hit, z_rand = float(self.z_hit), float(self.z_rand)
-        log_a = math.log(z_hit) - math.log(sigma) - _LOG_SQRT_2PI if z_hit > 0 else -math.inf
-        return log_a, 0.5 / (sigma * sigma), z_rand / z_max
+        w_hit, w_rand = float(self.w_hit), float(self.w_rand)
+        log_a = math.log(w_hit) - math.log(sigma) - _LOG_SQRT_2PI if w_hit > 0 else -math.inf
+        return log_a, 0.5 / (sigma * sigma), w_rand / range_max
 
     def _bilinear_coefficients(self, dist_flat: Tensor) -> Tensor:
         """``(Hp * Wp, 4)`` per padded cell ``(i, j)``: the patch ``d = a + b fu + fv (c + e fu)``
@@ -154,17 +154,17 @@ class LikelihoodFieldModel(MeasurementModel):
         d11 = torch.cat([d10[:, 1:], d10[:, -1:]], dim=1)
         return torch.stack([d00, d01 - d00, d10 - d00, d11 - d10 - d01 + d00], dim=-1).reshape(-1, 4).contiguous()
 
-    def _table(self, name: str, dtype: torch.dtype, device: torch.device, z_max: float = 0.0) -> Tensor:
+    def _table(self, name: str, dtype: torch.dtype, device: torch.device, range_max: float = 0.0) -> Tensor:
         """Cached lookup tables in ``dtype`` on ``device``: ``"coef"`` (bilinear patches, built in
-        ``dtype``) or ``"logp"`` (nearest: log p per padded cell for ``z_max``)."""
+        ``dtype``) or ``"logp"`` (nearest: log p per padded cell for ``range_max``)."""
         src = self._dist_flat
-        key = (name, dtype, device, z_max if name == "logp" else 0.0, float(self.sigma_hit), float(self.z_hit),
-               float(self.z_rand), src.data_ptr())
+        key = (name, dtype, device, range_max if name == "logp" else 0.0, float(self.sigma_hit), float(self.w_hit),
+               float(self.w_rand), src.data_ptr())
         t = self._cache.get(key)
         if t is None:
             d = src.to(device=device, dtype=dtype, copy=True).clamp_(max=self.max_dist)
             if name == "logp":
-                t = self._log_p(d, *self._constants(z_max, dtype))
+                t = self._log_p(d, *self._constants(range_max, dtype))
             else:
                 t = self._bilinear_coefficients(d)
             if len(self._cache) > 8:
@@ -195,7 +195,7 @@ class LikelihoodFieldModel(MeasurementModel):
         self.check_inputs(scan, poses)
         dtype, device = poses.dtype, poses.device
         p = poses.shape[0]
-        z_max = scan.range_max if self.max_range is None else self.max_range
+        range_max = scan.range_max if self.range_max is None else self.range_max
         angles = scan.angles.to(device=device, dtype=dtype)
         inv_res = 1.0 / self.grid.resolution
         shared = scan.ranges.dim() == 1
@@ -217,11 +217,11 @@ class LikelihoodFieldModel(MeasurementModel):
         py = g[:, 1] * inv_res + off
         c, s = torch.cos(g[:, 2]), torch.sin(g[:, 2])
         if self.interpolation == "nearest":
-            table = self._table("logp", dtype, device, z_max)
+            table = self._table("logp", dtype, device, range_max)
             consts = None
         else:
             table = self._table("coef", dtype, device)
-            consts = self._constants(z_max, dtype)
+            consts = self._constants(range_max, dtype)
         b = ex.shape[1]
         step = max(1, self.chunk_beams // b)
         out = torch.empty(p, dtype=dtype, device=device)

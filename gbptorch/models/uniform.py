@@ -1,10 +1,10 @@
 """The uniform baseline: every pose explains a scan equally well.
 
 Math:
-    Each valid beam (a hit or a max-range reading, REP 117) is uniform on ``[0, z_max]``:
-    ``p(z_b | x) = 1 / z_max``, so ``log p(z | x) = -B_valid * log(z_max)`` for every pose ``x``,
-    with ``B_valid`` the number of valid beams of the scan scored at that pose and ``z_max`` the
-    scan's ``range_max`` (or the model's ``max_range`` when given). Invalid beams (NaN, -Inf,
+    Each valid beam (a hit or a max-range reading, REP 117) is uniform on ``[0, range_max]``:
+    ``p(z_b | x) = 1 / range_max``, so ``log p(z | x) = -B_valid * log(range_max)`` for every pose ``x``,
+    with ``B_valid`` the number of valid beams of the scan scored at that pose and ``range_max`` the
+    scan's ``range_max`` (or the model's ``range_max`` when given). Invalid beams (NaN, -Inf,
     below ``range_min``) are dropped, so a scan without valid beams scores 0.
 
 This is the paper's "uniform" baseline of the KL-D study: its posterior over poses is flat.
@@ -25,10 +25,10 @@ __all__ = ["UniformModel"]
 
 
 class UniformModel(MeasurementModel):
-    """Constant log-likelihood ``-B_valid * log(z_max)``.
+    """Constant log-likelihood ``-B_valid * log(range_max)``.
 
     Args:
-        max_range: ``z_max`` in metres; ``None`` (default) uses each scan's ``range_max``.
+        range_max: the range bound in metres; ``None`` (default) uses each scan's ``range_max``.
         sensor_offset: the sensor's pose on the robot (unused: the value does not depend on it).
 
     Example:
@@ -37,16 +37,26 @@ class UniformModel(MeasurementModel):
         tensor([-4.6052, -4.6052])
     """
 
-    def __init__(self, max_range: Optional[float] = None, sensor_offset: Optional[Sequence[float]] = None) -> None:
+    def __init__(self, range_max: Optional[float] = None, sensor_offset: Optional[Sequence[float]] = None) -> None:
         super().__init__(sensor_offset)
-        if max_range is not None and not (math.isfinite(max_range) and max_range > 0):
-            raise ValueError(f"max_range must be a positive finite number, got {max_range}")
-        self.max_range = None if max_range is None else float(max_range)
+        if range_max is not None and not (math.isfinite(range_max) and range_max > 0):
+            raise ValueError(f"range_max must be a positive finite number, got {range_max}")
+        self.range_max = None if range_max is None else float(range_max)
 
     def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:
         """``log p(z | x)`` for robot poses ``poses (P, 3)`` (world) -> ``(P,)`` in the poses' dtype."""
         self.check_inputs(scan, poses)
         _, valid, _ = scan_beams(scan, poses)  # (R, B)
-        z_max = scan.range_max if self.max_range is None else self.max_range
+        range_max = scan.range_max if self.range_max is None else self.range_max
         n_valid = valid.sum(dim=-1).to(poses.dtype)  # (R,)
-        return (-math.log(z_max) * n_valid).expand(poses.shape[0]).clone()
+        return (-math.log(range_max) * n_valid).expand(poses.shape[0]).clone()
+
+    scores_casts = True
+
+    def region_log_likelihood_from_casts(self, scans: LaserScan, casts: Tensor) -> Tensor:
+        """``(T, C)`` float64: every region scores ``-B_valid(t) log(range_max)`` (the casts only
+        give ``C``)."""
+        scans, casts = self.check_casts(scans, casts)
+        range_max = scans.range_max if self.range_max is None else self.range_max
+        n_valid = scans.valid.sum(dim=-1).to(torch.float64)  # (T,)
+        return (-math.log(range_max) * n_valid)[:, None].expand(-1, casts.shape[0]).clone()

@@ -4,9 +4,9 @@ Convention:
     ``cast(poses (P, 3), angles (B,)) -> ranges (P, B)``: ``poses`` are *sensor* poses in the
     world (map) frame, ``angles`` are beam directions relative to the sensor heading (radians),
     ranges are metres from the sensor to the first occupied cell's boundary, clamped to
-    ``max_range``. Unknown cells are free unless ``unknown_is_occupied``; a ray starting inside an
+    ``range_max``. Unknown cells are free unless ``unknown_is_occupied``; a ray starting inside an
     occupied cell returns 0. Off-map space has the state of the unknown cells: by default a ray
-    that leaves the map without a hit returns ``max_range``; with ``unknown_is_occupied`` (AMCL's
+    that leaves the map without a hit returns ``range_max``; with ``unknown_is_occupied`` (AMCL's
     range-finder semantics: its ray stops at unknown cells and at the map edge) it stops where it
     leaves the map, and a ray starting off the map returns 0.
     Implementations work on flat rays in the grid frame (:meth:`RayCaster.cast_rays`), so the
@@ -30,6 +30,7 @@ Gradients:
 from __future__ import annotations
 
 import functools
+import warnings
 import inspect
 from abc import ABC, abstractmethod
 from typing import Any, Callable, Optional
@@ -159,7 +160,7 @@ class RayCaster(ABC):
 
     Args:
         grid: the occupancy grid.
-        max_range: maximum range in metres.
+        range_max: maximum range in metres.
         unknown_is_occupied: treat unknown cells and off-map space as obstacles, as AMCL
             (default: free, as range_libc).
 
@@ -167,11 +168,11 @@ class RayCaster(ABC):
     inputs converted, bool and complex rejected): it is wrapped when the class is created.
     """
 
-    def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False) -> None:
-        if not max_range > 0:
-            raise ValueError(f"max_range must be positive, got {max_range}")
+    def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False) -> None:
+        if not range_max > 0:
+            raise ValueError(f"range_max must be positive, got {range_max}")
         self.grid = grid
-        self.max_range = float(max_range)
+        self.range_max = float(range_max)
         self.unknown_is_occupied = bool(unknown_is_occupied)
 
     def __init_subclass__(cls, **kwargs) -> None:
@@ -183,6 +184,12 @@ class RayCaster(ABC):
         """``(H, W)`` bool: cells that stop a ray."""
         occ = self.grid.occupied
         return occ | self.grid.unknown if self.unknown_is_occupied else occ
+
+    @property
+    def max_range(self) -> float:
+        """Deprecated name of :attr:`range_max`."""
+        warnings.warn("RayCaster.max_range is deprecated; use range_max", DeprecationWarning, stacklevel=2)
+        return self.range_max
 
     def stop_at_map_edge(self, x: Tensor, y: Tensor, theta: Tensor, ranges: Tensor) -> Tensor:
         """``ranges (N,)`` clamped to where the grid-frame rays ``x, y, theta (N,)`` leave the map

@@ -3,10 +3,10 @@
 Convention:
     Rays are flat ``x, y, theta (N,)`` in the grid frame (metres, radians counter-clockwise
     from the grid's +x axis = the column direction). The range is the distance from the ray's
-    start to the *entry* of the first obstacle cell it visits, clamped to ``max_range``. A ray
-    that leaves the map without a hit returns ``max_range``; space off the map is free, so a
+    start to the *entry* of the first obstacle cell it visits, clamped to ``range_max``. A ray
+    that leaves the map without a hit returns ``range_max``; space off the map is free, so a
     ray that starts off the map is first advanced to where it enters the map (and returns
-    ``max_range`` if it never does). A ray starting inside an obstacle cell returns 0.
+    ``range_max`` if it never does). A ray starting inside an obstacle cell returns 0.
     Obstacles are occupied cells (plus unknown cells when ``unknown_is_occupied``). When a ray
     passes exactly through a cell corner (a tie), the x crossing is taken first. The traversal
     is not differentiable (it steps through integer cells and updates its state in place):
@@ -14,7 +14,7 @@ Convention:
 
 Every active ray advances one cell boundary per step, all rays together; finished rays are
 compacted out after each step, so the cost per step falls as rays hit walls. A ray crosses at
-most ``max_range / resolution * sqrt(2)`` boundaries (283 for 10 m at 5 cm).
+most ``range_max / resolution * sqrt(2)`` boundaries (283 for 10 m at 5 cm).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class ExactCaster(RayCaster):
 
     Args:
         grid: the occupancy grid.
-        max_range: maximum range (m).
+        range_max: maximum range (m).
         unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         dtype: computation dtype (``torch.float32``; ``torch.float64`` for a tighter reference).
 
@@ -91,14 +91,14 @@ class ExactCaster(RayCaster):
 
     Example:
         >>> occ = torch.zeros(20, 20, dtype=torch.bool); occ[:, 15] = True
-        >>> caster = ExactCaster(OccupancyGrid.from_occupancy(occ, 0.1), max_range=5.0)
+        >>> caster = ExactCaster(OccupancyGrid.from_occupancy(occ, 0.1), range_max=5.0)
         >>> round(float(caster.cast_rays(torch.tensor([0.5]), torch.tensor([1.0]), torch.tensor([0.0]))), 4)
         1.0
     """
 
-    def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
+    def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False,
                  dtype: torch.dtype = torch.float32) -> None:
-        super().__init__(grid, max_range, unknown_is_occupied)
+        super().__init__(grid, range_max, unknown_is_occupied)
         self.dtype = dtype
         h, w = grid.shape
         # obstacle codes with a one-cell border: 0 free, 1 obstacle, 2 off the map
@@ -119,19 +119,19 @@ class ExactCaster(RayCaster):
         # the traversal updates its state in place: it is not differentiable, inputs are detached
         x, y, theta = (v.detach().reshape(-1).to(dt) for v in (x, y, theta))
         n = x.numel()
-        out = torch.full((n,), self.max_range, dtype=dt, device=device)
+        out = torch.full((n,), self.range_max, dtype=dt, device=device)
         if n == 0:
             return out.reshape(shape)
         h, w = self.grid.shape
         res = self.grid.resolution
-        max_cells = self.max_range / res
+        max_cells = self.range_max / res
         codes = self._codes_on(device)
         wp = w + 2
 
         t_enter, t_exit, ix, iy, tmx0, tmy0, tdx, tdy, stx, sty = _dda_setup(x / res, y / res, theta, w, h)
         t_lim = torch.clamp(t_exit, max=max_cells)
 
-        # rays that miss the map or enter it beyond max range keep max_range
+        # rays that miss the map or enter it beyond max range keep range_max
         start_code = codes[((iy + 1) * wp + ix + 1).long()]
         enters = t_enter < t_lim
         hit0 = enters & (start_code == 1)
@@ -164,7 +164,7 @@ class ExactCaster(RayCaster):
             if keep.numel() < idx.numel():
                 st = st[:, keep]
                 idx = idx[keep]
-        out = self.stop_at_map_edge(x, y, theta, torch.clamp(out, max=self.max_range))
+        out = self.stop_at_map_edge(x, y, theta, torch.clamp(out, max=self.range_max))
         return out.reshape(shape)
 
 

@@ -2,7 +2,7 @@
 
 Convention:
     As the other casters (grid-frame rays, range to the first obstacle cell's boundary, clamped
-    to ``max_range``, off-map space free, 0 from inside an obstacle). A query returns the range
+    to ``range_max``, off-map space free, 0 from inside an obstacle). A query returns the range
     stored for the *centre* of the cell that contains the ray's start (of its ``stride x stride``
     block when downsampled) and the heading bin nearest to the ray's heading: bin ``k`` is
     centred on ``k * 2 pi / theta_bins`` (grid frame). Rays that start off the map, or in a cell
@@ -10,7 +10,7 @@ Convention:
     (:class:`~gbptorch.raycast.marching.MarchingCaster`, exact) instead, so every query has an
     answer.
 
-Storage: ``int16`` ranges in units of ``max_range / 32767`` (0.31 mm for 10 m: negligible next to
+Storage: ``int16`` ranges in units of ``range_max / 32767`` (0.31 mm for 10 m: negligible next to
 the discretisation), one row of ``theta_bins`` per stored cell; obstacle cells share one row of
 zeros. A per-cell ``int32`` index maps each cell to its row. Memory = ``rows * theta_bins * 2 +
 H * W * 4`` bytes: the 20 m x 14 m office at 5 cm with 108 bins is 93 k rows -> 20 MB + 0.45 MB.
@@ -19,7 +19,7 @@ Build: ``rows * theta_bins`` rays from the cell centres with the marching caster
 chunks of ``build_chunk`` rays: 10 M rays for the office map (20 m x 14 m, 5 cm, 108 bins),
 measured 2.7 s on one CPU thread (the benchmark reports it per map; on an oversubscribed machine
 two threads can be far slower than one). Optionally cached on disk (``cache_dir``), keyed on a
-hash of the map's cells, resolution, ``max_range`` and every table parameter.
+hash of the map's cells, resolution, ``range_max`` and every table parameter.
 
 Query: for CPU tensors without gradients (and Numba installed, ``GBPTORCH_NUMBA`` not ``0``) the
 queries run as one fused Numba kernel each (:func:`_cast_poses_kernel` for ``cast``: parallel
@@ -162,7 +162,7 @@ def _cell_row(x, y, cell_row, w, h, inv):
 
 
 @njit(cache=True)
-def _lookup_one(row, k0, k1, frac, x, y, table, centres, dirs, t_bins, scale, max_range, interpolate, offset):
+def _lookup_one(row, k0, k1, frac, x, y, table, centres, dirs, t_bins, scale, range_max, interpolate, offset):
     """Range (float32) for one ray, as ``LookupTableCaster._lookup``: table ``row >= 0``, bin
     ``k0`` (nearest) or bins ``k0, k1`` and weight ``frac`` (``interpolate``); ``x, y``: the
     grid-frame start, for the offset correction."""
@@ -178,16 +178,16 @@ def _lookup_one(row, k0, k1, frac, x, y, table, centres, dirs, t_bins, scale, ma
     else:
         r = np.float32(table[base + k0]) * scale
         k = k0
-    r = min(r, max_range)
-    if offset and row > 0 and r < max_range:
+    r = min(r, range_max)
+    if offset and row > 0 and r < range_max:
         along = (x - centres[row, 0]) * dirs[k, 0] + (y - centres[row, 1]) * dirs[k, 1]
-        r = min(max(r - along, _F0), max_range)
+        r = min(max(r - along, _F0), range_max)
     return r
 
 
 @njit(parallel=True, cache=True)
 def _cast_poses_kernel(poses, tf, angles, table, cell_row, centres, dirs, w, h, t_bins, inv, kb, scale,
-                       max_range, interpolate, offset, out, miss):
+                       range_max, interpolate, offset, out, miss):
     """The fused poses x beams cast.
 
     Args:
@@ -196,7 +196,7 @@ def _cast_poses_kernel(poses, tf, angles, table, cell_row, centres, dirs, w, h, 
         angles: ``(B,)`` float32 beam angles.
         table, cell_row, centres, dirs: the caster's tables (numpy views).
         w, h, t_bins: map width, height (cells), number of heading bins.
-        inv, kb, scale, max_range: float32 ``1 / resolution``, ``T / 2 pi``, decode scale, range.
+        inv, kb, scale, range_max: float32 ``1 / resolution``, ``T / 2 pi``, decode scale, range.
         interpolate, offset: the variants.
         out: ``(P, B)`` float32 or float64, written for covered poses.
         miss: ``(P,)`` bool, zeros; set for poses whose cell is not covered (row -1).
@@ -239,7 +239,7 @@ def _cast_poses_kernel(poses, tf, angles, table, cell_row, centres, dirs, w, h, 
         if plain:  # the default: add, round, gather, scale, clamp
             for j in range(b):
                 k = _wrap_bin(np.int64(np.floor(pose_bin + beam[j] + _HALF)), t_bins)
-                out[i, j] = min(np.float32(table[base + k]) * scale, max_range)
+                out[i, j] = min(np.float32(table[base + k]) * scale, range_max)
         elif not offset:  # interpolate
             for j in range(b):
                 bins = pose_bin + beam[j]
@@ -249,26 +249,26 @@ def _cast_poses_kernel(poses, tf, angles, table, cell_row, centres, dirs, w, h, 
                 q1 = np.float32(table[base + _wrap_bin(np.int64(lo + _F1), t_bins)])
                 small = abs(frac) < _HALF
                 r = _fma32(frac if small else frac - _F1, q1 - q0, q0 if small else q1) * scale
-                out[i, j] = min(r, max_range)
+                out[i, j] = min(r, range_max)
         elif not interpolate:  # offset correction
             dx = gx - centres[row, 0]
             dy = gy - centres[row, 1]
             for j in range(b):
                 k = _wrap_bin(np.int64(np.floor(pose_bin + beam[j] + _HALF)), t_bins)
-                r = min(np.float32(table[base + k]) * scale, max_range)
-                corrected = min(max(r - (dx * dirs[k, 0] + dy * dirs[k, 1]), _F0), max_range)
-                out[i, j] = corrected if (r < max_range and row > 0) else r
+                r = min(np.float32(table[base + k]) * scale, range_max)
+                corrected = min(max(r - (dx * dirs[k, 0] + dy * dirs[k, 1]), _F0), range_max)
+                out[i, j] = corrected if (r < range_max and row > 0) else r
         else:  # both
             for j in range(b):
                 bins = pose_bin + beam[j]
                 lo = np.floor(bins)
                 out[i, j] = _lookup_one(row, _wrap_bin(np.int64(lo), t_bins), _wrap_bin(np.int64(lo + _F1), t_bins),
-                                        bins - lo, gx, gy, table, centres, dirs, t_bins, scale, max_range, True, True)
+                                        bins - lo, gx, gy, table, centres, dirs, t_bins, scale, range_max, True, True)
     return n_miss, n_bad
 
 
 @njit(parallel=True, cache=True)
-def _cast_rays_kernel(x, y, theta, table, cell_row, centres, dirs, w, h, t_bins, inv, kb, scale, max_range,
+def _cast_rays_kernel(x, y, theta, table, cell_row, centres, dirs, w, h, t_bins, inv, kb, scale, range_max,
                       interpolate, offset, out):
     """The fused per-ray cast of grid-frame rays ``x, y, theta (N,)`` float32 into ``out (N,)``
     float32 (arguments as :func:`_cast_poses_kernel`); rays whose cell is not covered get -1.
@@ -313,7 +313,7 @@ def _cast_rays_kernel(x, y, theta, table, cell_row, centres, dirs, w, h, t_bins,
         if plain:
             for t in range(m):
                 row = rows[t]
-                r = min(np.float32(table[max(row, 0) * t_bins + k0[t]]) * scale, max_range)
+                r = min(np.float32(table[max(row, 0) * t_bins + k0[t]]) * scale, range_max)
                 out[i0 + t] = r if row >= 0 else np.float32(-1.0)
         elif not offset:  # interpolate
             for t in range(m):
@@ -323,17 +323,17 @@ def _cast_rays_kernel(x, y, theta, table, cell_row, centres, dirs, w, h, t_bins,
                 q1 = np.float32(table[base + k1[t]])
                 f = frac[t]
                 small = abs(f) < _HALF
-                r = min(_fma32(f if small else f - _F1, q1 - q0, q0 if small else q1) * scale, max_range)
+                r = min(_fma32(f if small else f - _F1, q1 - q0, q0 if small else q1) * scale, range_max)
                 out[i0 + t] = r if row >= 0 else np.float32(-1.0)
         elif not interpolate:  # offset correction
             for t in range(m):
                 row = rows[t]
                 rc = max(row, 0)
                 k = k0[t]
-                r = min(np.float32(table[rc * t_bins + k]) * scale, max_range)
+                r = min(np.float32(table[rc * t_bins + k]) * scale, range_max)
                 along = (x[i0 + t] - centres[rc, 0]) * dirs[k, 0] + (y[i0 + t] - centres[rc, 1]) * dirs[k, 1]
-                corrected = min(max(r - along, _F0), max_range)
-                r = corrected if (r < max_range and row > 0) else r
+                corrected = min(max(r - along, _F0), range_max)
+                r = corrected if (r < range_max and row > 0) else r
                 out[i0 + t] = r if row >= 0 else np.float32(-1.0)
         else:  # both
             for t in range(m):
@@ -342,7 +342,7 @@ def _cast_rays_kernel(x, y, theta, table, cell_row, centres, dirs, w, h, t_bins,
                     out[i0 + t] = np.float32(-1.0)
                 else:
                     out[i0 + t] = _lookup_one(row, k0[t], k1[t], frac[t], x[i0 + t], y[i0 + t], table, centres,
-                                              dirs, t_bins, scale, max_range, True, True)
+                                              dirs, t_bins, scale, range_max, True, True)
     return n_miss, n_bad
 
 
@@ -351,7 +351,7 @@ class LookupTableCaster(RayCaster):
 
     Args:
         grid: the occupancy grid.
-        max_range: maximum range (m).
+        range_max: maximum range (m).
         unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         theta_bins: heading bins over ``2 pi`` (default 108, range_libc's GLT default: 3.33 deg
             bins; 360 gives 1 deg bins at 3.3x the memory and build time).
@@ -367,16 +367,16 @@ class LookupTableCaster(RayCaster):
 
     Example:
         >>> occ = torch.zeros(20, 20, dtype=torch.bool); occ[:, 15] = True
-        >>> lut = LookupTableCaster(OccupancyGrid.from_occupancy(occ, 0.1), max_range=5.0)
+        >>> lut = LookupTableCaster(OccupancyGrid.from_occupancy(occ, 0.1), range_max=5.0)
         >>> round(float(lut.cast_rays(torch.tensor([0.55]), torch.tensor([1.05]), torch.tensor([0.0]))), 3)
         0.95
     """
 
-    def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
+    def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False,
                  theta_bins: int = 108, stride: int = 1, region: str = "auto", interpolate: bool = False,
                  offset_correction: bool = False, cache_dir: Optional[str | os.PathLike] = None,
                  build_chunk: int = 1 << 21) -> None:
-        super().__init__(grid, max_range, unknown_is_occupied)
+        super().__init__(grid, range_max, unknown_is_occupied)
         if theta_bins < 1:
             raise ValueError(f"theta_bins must be >= 1, got {theta_bins}")
         if stride < 1:
@@ -391,10 +391,10 @@ class LookupTableCaster(RayCaster):
         self.interpolate = bool(interpolate)
         self.offset_correction = bool(offset_correction)
         self.build_chunk = int(build_chunk)
-        self.builder = MarchingCaster(grid, max_range, unknown_is_occupied)
-        # decode scale rounded up in float32, so the stored max range decodes to >= max_range and
-        # the final clamp returns exactly max_range (models test ``r >= max_range``)
-        self.scale = float(np.nextafter(np.float32(self.max_range / _QMAX), np.float32(np.inf)))
+        self.builder = MarchingCaster(grid, range_max, unknown_is_occupied)
+        # decode scale rounded up in float32, so the stored max range decodes to >= range_max and
+        # the final clamp returns exactly range_max (models test ``r >= range_max``)
+        self.scale = float(np.nextafter(np.float32(self.range_max / _QMAX), np.float32(np.inf)))
         self.build_seconds = 0.0
         self.from_cache = False
         table, cell_row, centres = self._load_or_build(cache_dir)
@@ -417,7 +417,7 @@ class LookupTableCaster(RayCaster):
     def _cache_key(self) -> str:
         h = hashlib.sha256()
         h.update(self.grid.states.cpu().numpy().tobytes())
-        h.update(repr((_VERSION, self.grid.shape, self.grid.resolution, self.max_range, self.unknown_is_occupied,
+        h.update(repr((_VERSION, self.grid.shape, self.grid.resolution, self.range_max, self.unknown_is_occupied,
                        self.theta_bins, self.stride, self.region)).encode())
         return h.hexdigest()[:24]
 
@@ -484,7 +484,7 @@ class LookupTableCaster(RayCaster):
             r = self.builder.cast_rays(xs[c0:c1, None].expand(m, t_bins).reshape(-1),
                                        ys[c0:c1, None].expand(m, t_bins).reshape(-1),
                                        thetas[None, :].expand(m, t_bins).reshape(-1))
-            q = torch.round(r * (_QMAX / self.max_range)).clamp_(0, _QMAX).to(torch.int16)
+            q = torch.round(r * (_QMAX / self.range_max)).clamp_(0, _QMAX).to(torch.int16)
             table[(c0 + 1) * t_bins:(c1 + 1) * t_bins] = q
         return table, torch.from_numpy(padded.reshape(-1)), torch.from_numpy(centres)
 
@@ -522,25 +522,25 @@ class LookupTableCaster(RayCaster):
             k1 = torch.remainder(lo + 1.0, t_bins).to(torch.int64)
             q0 = torch.take(table, base + k0).to(torch.float32)
             q1 = torch.take(table, base + k1).to(torch.float32)
-            r = torch.lerp(q0, q1, frac).mul_(self.scale).clamp_(max=self.max_range)
+            r = torch.lerp(q0, q1, frac).mul_(self.scale).clamp_(max=self.range_max)
             k = torch.where(frac < 0.5, k0, k1)
         else:
             k = torch.remainder(torch.floor(bins_f + 0.5), t_bins).to(torch.int64)
             idx = (base + k).reshape(-1)
             r = torch.index_select(table, 0, idx).reshape(k.shape).to(torch.float32)
-            r = r.mul_(self.scale).clamp_(max=self.max_range)
+            r = r.mul_(self.scale).clamp_(max=self.range_max)
         if self.offset_correction:
             c = centres[rows]
             d = dirs[k]
             along = (x - c[..., 0]) * d[..., 0] + (y - c[..., 1]) * d[..., 1]
             corrected = (r - along).clamp_(min=0.0)
             # max-range readings and starts in obstacles (row 0) stay as they are
-            r = torch.where((r < self.max_range) & (rows > 0), corrected.clamp_(max=self.max_range), r)
+            r = torch.where((r < self.range_max) & (rows > 0), corrected.clamp_(max=self.range_max), r)
         return r
 
     def _numba_args(self) -> tuple:
         """Arguments shared by the Numba kernels: the tables as numpy views (CPU, zero-copy),
-        then ``w, h, T``, the float32 scalars ``1 / resolution, T / 2 pi, scale, max_range`` and
+        then ``w, h, T``, the float32 scalars ``1 / resolution, T / 2 pi, scale, range_max`` and
         the variant flags ``interpolate, offset_correction``; and the float32 world->grid
         transform ``(5,)``."""
         if self._nb is None:
@@ -553,7 +553,7 @@ class LookupTableCaster(RayCaster):
             args = (table.numpy(), cell_row.numpy(), centres.numpy(), dirs.numpy(), int(w), int(h),
                     int(self.theta_bins), np.float32(1.0 / self.grid.resolution),
                     np.float32(self.theta_bins / (2 * math.pi)), np.float32(self.scale),
-                    np.float32(self.max_range))
+                    np.float32(self.range_max))
             self._nb = (args, tf)
         args, tf = self._nb
         return args + (self.interpolate, self.offset_correction), tf

@@ -2,7 +2,7 @@
 
 Convention:
     As :class:`~gbptorch.raycast.exact.ExactCaster`: grid-frame rays, range to the entry of the
-    first obstacle cell clamped to ``max_range``, off-map space free (``max_range`` when a ray
+    first obstacle cell clamped to ``range_max``, off-map space free (``range_max`` when a ray
     leaves the map), 0 when a ray starts inside an obstacle. Not differentiable (the march
     updates its state in place): inputs that require gradients are detached, the ranges carry
     no gradient.
@@ -68,7 +68,7 @@ class MarchingCaster(RayCaster):
 
     Args:
         grid: the occupancy grid.
-        max_range: maximum range (m).
+        range_max: maximum range (m).
         unknown_is_occupied: unknown cells and the map edge stop rays, as AMCL (default: free).
         chunk_size: rays marched together (the pool size; cache-sized is fastest on one thread,
             larger pools amortise thread synchronisation when several threads share the work).
@@ -80,14 +80,14 @@ class MarchingCaster(RayCaster):
 
     Example:
         >>> occ = torch.zeros(20, 20, dtype=torch.bool); occ[:, 15] = True
-        >>> caster = MarchingCaster(OccupancyGrid.from_occupancy(occ, 0.1), max_range=5.0)
+        >>> caster = MarchingCaster(OccupancyGrid.from_occupancy(occ, 0.1), range_max=5.0)
         >>> round(float(caster.cast_rays(torch.tensor([0.5]), torch.tensor([1.0]), torch.tensor([0.0]))), 4)
         1.0
     """
 
-    def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
+    def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False,
                  chunk_size: int = 1 << 17, compact_every: int = 6) -> None:
-        super().__init__(grid, max_range, unknown_is_occupied)
+        super().__init__(grid, range_max, unknown_is_occupied)
         self.chunk_size = int(chunk_size)
         self.compact_every = max(1, int(compact_every))
         h, w = grid.shape
@@ -140,7 +140,7 @@ class MarchingCaster(RayCaster):
         px, py = x / res, y / res
         dx, dy = torch.cos(theta), torch.sin(theta)
         t_enter, t_exit = clip_rays_to_box(px, py, dx, dy, float(w), float(h))
-        t_lim = torch.clamp(t_exit, max=self.max_range / res) - t_enter
+        t_lim = torch.clamp(t_exit, max=self.range_max / res) - t_enter
         sx0, sy0 = torch.addcmul(px, t_enter, dx), torch.addcmul(py, t_enter, dy)
         ix = torch.floor(sx0).clamp_(0, w - 1)
         iy = torch.floor(sy0).clamp_(0, h - 1)
@@ -162,11 +162,11 @@ class MarchingCaster(RayCaster):
     def _march(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         n = x.numel()
         device = x.device
-        out = torch.full((n,), self.max_range, dtype=torch.float32, device=device)
+        out = torch.full((n,), self.range_max, dtype=torch.float32, device=device)
         if n == 0:
             return out
         res = self.grid.resolution
-        max_range = self.max_range
+        range_max = self.range_max
         wp = torch.tensor(float(self.grid.shape[1] + 2), dtype=self._state_dtype, device=device)
         field = self._field_on(device)
         last = field.numel() - 1
@@ -206,7 +206,7 @@ class MarchingCaster(RayCaster):
             # hit: in an obstacle cell before t_lim; alive: neither hit nor past t_lim
             before = (tl - t).mul_(big).clamp_(0.0, 1.0)
             hit = g.neg().clamp_(0.0, 1.0).mul_(before)
-            r = ((t0 + t).mul_(res).clamp_(max=max_range).sub_(max_range)).mul_(hit).add_(max_range)
+            r = ((t0 + t).mul_(res).clamp_(max=range_max).sub_(range_max)).mul_(hit).add_(range_max)
             out.index_copy_(0, idx, r.to(torch.float32))
             alive = (g + 1.0).clamp_(0.0, 1.0).mul_(before)
             keep = torch.nonzero(alive > 0).squeeze(1)

@@ -9,7 +9,7 @@ What it is for:
 Convention:
     ``moments(poses (P, 3), angles (B,)) -> mean (P, B), var (P, B)``: world *sensor* poses and
     beam angles relative to the sensor heading, as :meth:`RayCaster.cast`; the moments are those
-    of ``r = min(cast(x_s, angle), max_range)`` with ``x_s = pose + N(0, diag(sx^2, sy^2,
+    of ``r = min(cast(x_s, angle), range_max)`` with ``x_s = pose + N(0, diag(sx^2, sy^2,
     stheta^2))`` (world frame), with the casters' semantics (:mod:`gbptorch.raycast.base`: range
     to the first obstacle cell's boundary, off-map space free, unknown cells free unless
     ``unknown_is_occupied``, and 0 for a sample that lands inside an obstacle). The table holds
@@ -56,7 +56,7 @@ cells whose blur halo reaches a non-obstacle point: a sensor inside a wall has n
 ranges, since most of its samples land in free space (the S-sample path does the same). Obstacle
 cells with only obstacles in their halo share row 0 (zeros: exact).
 
-Storage: ``int16`` mean and standard deviation in units of ``max_range / 32767`` (0.31 mm at
+Storage: ``int16`` mean and standard deviation in units of ``range_max / 32767`` (0.31 mm at
 10 m), interleaved ``(rows, T, 2)`` so an entry is one 4-byte read; a per-cell ``int32`` index
 (with a one-cell border of -1) maps each cell to its row. Memory = ``rows * T * 4 + (H + 2)
 (W + 2) * 4`` bytes. Build = ``castable points x T x kt`` rays (castable: the stored
@@ -65,7 +65,7 @@ non-obstacle cells and their halo), ~``rows x T`` for the defaults. Measured (on
 from its log (814 x 761 cells) 619 k rows, 895 MB, 77-87 s (``theta_bins=180`` halves
 both); the build's working set on top of the table is ~150 MB (the heading window).
 Optionally cached on disk (``cache_dir``), keyed on a hash of the map's cells, its resolution,
-``max_range``, ``sigma_x`` and every table parameter, written atomically; a corrupt or
+``range_max``, ``sigma_x`` and every table parameter, written atomically; a corrupt or
 mismatched cache file is rebuilt.
 
 Accuracy: |table - reference| with the reference = 2048 exact casts per pose (its standard
@@ -155,7 +155,7 @@ class MomentTable:
 
     Args:
         grid: the occupancy grid.
-        max_range: maximum range (m, > 0).
+        range_max: maximum range (m, > 0).
         sigma_x: ``(sx, sy, stheta)`` standard deviations of the pose noise (m, m, rad; world
             frame, >= 0). ``sx != sy`` needs a map without origin yaw.
         theta_bins: heading bins ``T`` over ``2 pi`` (default 360: 1 degree bins).
@@ -170,7 +170,7 @@ class MomentTable:
             uncovered neighbours dropped, weights renormalised). ``False``: nearest cell and bin.
         offset_correction: (``interpolate=False`` only) subtract from the mean the projection of
             the sensor's offset from its cell centre onto the beam direction (as the LUT option;
-            means below ``max_range`` only, clamped at 0; the variance is unchanged).
+            means below ``range_max`` only, clamped at 0; the variance is unchanged).
         truncate: the Gaussian kernels are cut at this many standard deviations.
         fallback_samples: ``K`` Monte-Carlo samples for uncovered poses.
         seed: seed of the fallback's standard-normal offsets.
@@ -195,17 +195,17 @@ class MomentTable:
         (0.925, 0.0)
     """
 
-    def __init__(self, grid: OccupancyGrid, max_range: float, sigma_x: Sequence[float] = (0.05, 0.05, 0.02),
+    def __init__(self, grid: OccupancyGrid, range_max: float, sigma_x: Sequence[float] = (0.05, 0.05, 0.02),
                  theta_bins: int = 360, unknown_is_occupied: bool = False, region: str = "auto",
                  cache_dir: Optional[str | os.PathLike] = None, supersample: int = 1, theta_supersample: int = 1,
                  interpolate: bool = True, offset_correction: bool = False, truncate: float = 4.0,
                  fallback_samples: int = 64, seed: int = 0, build_chunk: int = 1 << 21) -> None:
         try:
-            top = float(max_range)
+            top = float(range_max)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"max_range must be a positive finite number, got {max_range!r}") from exc
+            raise ValueError(f"range_max must be a positive finite number, got {range_max!r}") from exc
         if not (math.isfinite(top) and top > 0):
-            raise ValueError(f"max_range must be a positive finite number, got {max_range}")
+            raise ValueError(f"range_max must be a positive finite number, got {range_max}")
         try:
             sig = [float(v) for v in sigma_x]
         except TypeError as exc:
@@ -230,7 +230,7 @@ class MomentTable:
         if region == "auto":
             region = "free" if float(grid.unknown.float().mean()) > 0.5 else "all"
         self.grid = grid
-        self.max_range = float(max_range)
+        self.range_max = float(range_max)
         self.sigma_x = tuple(sig)
         self.theta_bins = int(theta_bins)
         self.unknown_is_occupied = bool(unknown_is_occupied)
@@ -245,10 +245,10 @@ class MomentTable:
         self.fallback_samples = int(fallback_samples)
         self.seed = int(seed)
         self.build_chunk = int(build_chunk)
-        self.builder = MarchingCaster(grid, max_range, unknown_is_occupied)
-        # decode scale rounded up in float32, as the LUT: max_range decodes to >= max_range and
-        # the clamp returns exactly max_range
-        self.scale = float(np.nextafter(np.float32(self.max_range / _QMAX), np.float32(np.inf)))
+        self.builder = MarchingCaster(grid, range_max, unknown_is_occupied)
+        # decode scale rounded up in float32, as the LUT: range_max decodes to >= range_max and
+        # the clamp returns exactly range_max
+        self.scale = float(np.nextafter(np.float32(self.range_max / _QMAX), np.float32(np.inf)))
         self.build_seconds = 0.0
         self.from_cache = False
         table, cell_row = self._load_or_build(cache_dir)
@@ -302,7 +302,7 @@ class MomentTable:
     def _cache_key(self) -> str:
         h = hashlib.sha256()
         h.update(self.grid.states.cpu().numpy().tobytes())
-        h.update(repr((_VERSION, self.grid.shape, self.grid.resolution, self.max_range, self.sigma_x,
+        h.update(repr((_VERSION, self.grid.shape, self.grid.resolution, self.range_max, self.sigma_x,
                        self.theta_bins, self.region, self.unknown_is_occupied, self.supersample,
                        self.theta_supersample, self.truncate)).encode())
         return h.hexdigest()[:24]
@@ -467,7 +467,7 @@ class MomentTable:
         """Mean and variance ``(P, B)`` of the range for world sensor poses ``(P, 3)`` and beam
         angles ``(B,)`` (relative to the sensor heading), in the dtype of ``poses``, on their
         device: ``mean = E[r]``, ``var = E[r^2] - E[r]^2`` of ``r = min(cast(x_s, angle),
-        max_range)``, ``x_s = pose + N(0, diag(sigma_x^2))``, interpolated from the table
+        range_max)``, ``x_s = pose + N(0, diag(sigma_x^2))``, interpolated from the table
         (trilinear, or nearest cell and bin with ``interpolate=False``; module doc) or, for poses
         in a cell without a row, from ``fallback_samples`` Monte-Carlo casts.
 
@@ -505,7 +505,7 @@ class MomentTable:
         u = g[:, 2] * kk
         v = angles.to(device=dev, dtype=torch.float64) * kk
         bf = u[:, None] + v[None, :]                                                                 # (P, B)
-        top = self.max_range
+        top = self.range_max
         if not self.interpolate:
             k = torch.remainder(torch.floor(bf + 0.5).to(torch.int64), t_bins)
             idx = (rows.clamp(min=0)[:, None] * t_bins + k) * 2
@@ -576,7 +576,7 @@ class MomentTable:
         var = torch.empty(p, b, dtype=dt)
         rows = torch.empty(p, dtype=torch.int64)
         args = (g.numpy(), angles.to(torch.float64).contiguous().numpy(), table.numpy(), cell_row.numpy(),
-                h, w, self.grid.resolution, self.theta_bins, self.scale, self.max_range)
+                h, w, self.grid.resolution, self.theta_bins, self.scale, self.range_max)
         n_torch = torch.get_num_threads()
         sync_threads()
         try:
@@ -606,7 +606,7 @@ class MomentTable:
                                                                    device=poses.device)
         xs = (poses.to(torch.float64)[:, None, :] + e[None]).reshape(m * kk, 3)
         r = self.builder.cast(xs, angles.to(device=poses.device, dtype=torch.float64))
-        r = r.to(torch.float64).clamp(max=self.max_range).reshape(m, kk, b)
+        r = r.to(torch.float64).clamp(max=self.range_max).reshape(m, kk, b)
         mean = r.mean(dim=1)
         var = r.var(dim=1, unbiased=True)
         return mean.to(poses.dtype), var.to(poses.dtype)
@@ -616,7 +616,7 @@ class MomentTable:
 # float64, without fast-math (no FMA contraction), so the two paths give identical numbers.
 
 @njit(parallel=True, cache=True)
-def _nearest_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, max_range, dirs, offset_correction,
+def _nearest_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_max, dirs, offset_correction,
                     out_mean, out_var, out_rows):  # pragma: no cover - compiled
     """Nearest cell and bin: per pose the row, per beam the bin, one (mean, std) pair, decode
     (and the offset correction). Uncovered poses get row -1 and are left to the caller."""
@@ -642,17 +642,17 @@ def _nearest_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, max_ra
             if k < 0:
                 k += t_bins
             idx = (base + k) * 2
-            mean = min(float(table[idx]) * scale, max_range)
+            mean = min(float(table[idx]) * scale, range_max)
             std = float(table[idx + 1]) * scale
-            if offset_correction and mean < max_range:
+            if offset_correction and mean < range_max:
                 c = mean - (ox * dirs[k, 0] + oy * dirs[k, 1])
-                mean = min(max(c, 0.0), max_range)
+                mean = min(max(c, 0.0), range_max)
             out_mean[i, j] = mean
             out_var[i, j] = std * std
 
 
 @njit(parallel=True, cache=True)
-def _interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, max_range,
+def _interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_max,
                    out_mean, out_var, out_rows):  # pragma: no cover - compiled
     """Trilinear: 4 cell centres x 2 bins, uncovered neighbours dropped and the cell weights
     renormalised; uncovered poses (their own cell) get row -1 and are left to the caller."""
@@ -714,10 +714,10 @@ def _interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, max_ran
                     kq = k0 if s == 0 else k1
                     wq = 1.0 - ft if s == 0 else ft
                     idx = (bases[q] + kq) * 2
-                    m = min(float(table[idx]) * scale, max_range)
+                    m = min(float(table[idx]) * scale, range_max)
                     sd = float(table[idx + 1]) * scale
                     wgt = wcs[q] * wq
                     mean = mean + wgt * m
                     var = var + wgt * (sd * sd)
-            out_mean[i, j] = min(mean / total, max_range)
+            out_mean[i, j] = min(mean / total, range_max)
             out_var[i, j] = var / total

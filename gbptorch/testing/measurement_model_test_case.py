@@ -90,11 +90,11 @@ def small_test_grid(resolution: float = 0.05) -> OccupancyGrid:
 class BruteForceCaster(RayCaster):
     """An exact, slow reference caster for tests: every ray against every obstacle cell's box
     (slab test), chunked over rays. Semantics as :class:`RayCaster`: range to the first
-    obstacle cell boundary, 0 for a ray starting inside one, ``max_range`` without a hit."""
+    obstacle cell boundary, 0 for a ray starting inside one, ``range_max`` without a hit."""
 
-    def __init__(self, grid: OccupancyGrid, max_range: float, unknown_is_occupied: bool = False,
+    def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False,
                  chunk: int = 1 << 21) -> None:
-        super().__init__(grid, max_range, unknown_is_occupied)
+        super().__init__(grid, range_max, unknown_is_occupied)
         rows, cols = torch.nonzero(self.obstacle_mask().cpu(), as_tuple=True)
         r = grid.resolution
         self._lo = torch.stack([cols * r, rows * r], dim=-1).to(torch.float64)  # (C, 2)
@@ -103,7 +103,7 @@ class BruteForceCaster(RayCaster):
 
     def cast_rays(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         n = x.shape[0]
-        out = torch.full((n,), self.max_range, dtype=torch.float64)
+        out = torch.full((n,), self.range_max, dtype=torch.float64)
         if self._lo.shape[0] == 0 or n == 0:
             return out.to(device=x.device, dtype=x.dtype)
         ox, oy = x.detach().cpu().double(), y.detach().cpu().double()
@@ -123,7 +123,7 @@ class BruteForceCaster(RayCaster):
             t_out = torch.minimum(torch.maximum(t1x, t2x), torch.maximum(t1y, t2y))
             hit = (t_in <= t_out) & (t_out >= 0)
             t = torch.where(hit, t_in.clamp(min=0.0), torch.full_like(t_in, math.inf))
-            out[sl] = t.min(dim=1).values.clamp(max=self.max_range)
+            out[sl] = t.min(dim=1).values.clamp(max=self.range_max)
         return out.to(device=x.device, dtype=x.dtype)
 
 
@@ -139,12 +139,12 @@ def simulate_scan(
     """Test scans: ray cast ``poses (3,) or (P, 3)`` (world sensor poses) at ``angles (B,)``,
     add ``N(0, sigma^2)`` noise; rays without a hit become ``+Inf`` (REP 117). Returns a
     :class:`LaserScan` with ranges ``(B,)`` or ``(P, B)`` in the poses' dtype."""
-    range_max = caster.max_range if range_max is None else range_max
+    range_max = caster.range_max if range_max is None else range_max
     single = poses.dim() == 1
     p = poses[None] if single else poses
     z = caster.cast(p, angles.to(p))
     noise = torch.randn(z.shape, generator=generator, dtype=torch.float64).to(z)
-    r = torch.where(z >= caster.max_range, torch.full_like(z, math.inf), (z + sigma * noise).clamp(min=0.0))
+    r = torch.where(z >= caster.range_max, torch.full_like(z, math.inf), (z + sigma * noise).clamp(min=0.0))
     return LaserScan(r[0] if single else r, angles.to(p), range_min, range_max)
 
 
@@ -153,7 +153,7 @@ class BaseMeasurementModelTestCase:
 
     num_beams: int = 31
     fov: float = 1.5 * math.pi
-    max_range: float = 5.0
+    range_max: float = 5.0
     range_min: float = 0.02
     noise_sigma: float = 0.02
     num_poses: int = 7
@@ -176,7 +176,7 @@ class BaseMeasurementModelTestCase:
         return torch.tensor([1.1, 1.0, 0.4], dtype=dtype, device=device)
 
     def create_caster(self, grid: OccupancyGrid) -> RayCaster:
-        return BruteForceCaster(grid, self.max_range)
+        return BruteForceCaster(grid, self.range_max)
 
     def create_scan(self, grid: OccupancyGrid, pose: Tensor, dtype: torch.dtype, device,
                     seed: int = 0) -> Any:
@@ -184,7 +184,7 @@ class BaseMeasurementModelTestCase:
         g = torch.Generator().manual_seed(seed)
         angles = beam_angles(self.num_beams, self.fov, dtype=torch.float64)
         scan = simulate_scan(self.create_caster(grid), pose.double().cpu(), angles, self.noise_sigma, g,
-                             self.range_min, self.max_range)
+                             self.range_min, self.range_max)
         return scan.to(device=device, dtype=dtype)
 
     def create_poses(self, grid: OccupancyGrid, n: int, dtype: torch.dtype, device, seed: int = 1) -> Tensor:
