@@ -51,7 +51,7 @@ from typing import Any, Optional
 
 import torch
 
-__all__ = ["ThreadChoice", "choose_threads", "explain_threads", "set_threads", "last_choice",
+__all__ = ["ThreadChoice", "choose_threads", "explain_threads", "set_threads", "last_choice", "thread_record",
            "available_cores", "parallel_jobs", "PARALLEL_JOBS_ENV"]
 
 log = logging.getLogger(__name__)
@@ -260,3 +260,10 @@ def set_threads(n: Any = "auto", *, log_choice: bool = True) -> int:
 def last_choice() -> Optional[ThreadChoice]:
     """The choice :func:`set_threads` applied last in this process (``None`` before the first)."""
     return _LAST
+
+
+def thread_record() -> dict:
+    """What this process runs with, for results headers: ``{"torch_threads": n, "choice": "..."}``
+    (``choice``: how :func:`set_threads` chose it, or ``"not set by gbptorch"``)."""
+    return {"torch_threads": torch.get_num_threads(),
+            "choice": str(_LAST) if _LAST is not None else "not set by gbptorch"}

@@ -4,6 +4,7 @@ mask, Slurm, cgroup quota, parallel Hydra sweeps) and train_eval.py's ``threads`
 from __future__ import annotations
 
 import logging
+import json
 import os
 import subprocess
 import sys
@@ -254,8 +255,9 @@ def test_train_eval_sets_and_logs_threads_per_job(tmp_path):
     log1 = (sweep / "1" / "train_eval.log").read_text()
     assert "torch threads: 1 (threads=1)" in log0
     assert "torch threads: 1 (auto: OMP_NUM_THREADS=1)" in log1
-    for job in ("0", "1"):
-        assert (sweep / job / "results.json").exists()
+    for job, choice in (("0", "torch threads: 1 (threads=1)"), ("1", "torch threads: 1 (auto: OMP_NUM_THREADS=1)")):
+        header = json.loads((sweep / job / "results.json").read_text())["threads"]
+        assert header == {"torch_threads": 1, "choice": choice}  # the results say how they were computed
     assert "ValueError: threads must be" in (sweep / "2" / "error.txt").read_text()
 
 
@@ -270,3 +272,18 @@ def test_train_eval_auto_in_a_parallel_sweep(tmp_path):
     log = (run_dir / "train_eval.log").read_text()
     assert f"torch threads: 1 (auto: 1 per job in a parallel sweep ({th.PARALLEL_JOBS_ENV}=2))" in log
     assert (run_dir / "results.json").exists()
+
+
+def test_results_store_header_records_the_thread_choice(clean_env, tmp_path):
+    """Every results.json written through ResultsStore says how many threads computed it and why."""
+    from gbptorch.experiments.common import ResultsStore
+
+    old = torch.get_num_threads()
+    try:
+        th.set_threads(1, log_choice=False)
+        store = ResultsStore(tmp_path / "results.json", {"a": 1})
+        store.put("u", {"x": 1.0})
+        header = json.loads((tmp_path / "results.json").read_text())["threads"]
+        assert header == {"torch_threads": 1, "choice": "torch threads: 1 (threads=1)"}
+    finally:
+        torch.set_num_threads(old)

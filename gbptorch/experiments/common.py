@@ -425,7 +425,8 @@ def write_csv(rows: Iterable[Mapping[str, Any]], path) -> Path:
 class ResultsStore:
     """An incrementally written ``results.json``: ``{"signature": ..., "units": {key: result}}``.
 
-    Each finished unit (e.g. one model and beam count) is written at once (atomically); a rerun
+    The header records the torch thread count and how it was chosen (``threads``). Each finished
+    unit (e.g. one model and beam count) is written at once (atomically); a rerun
     in the same folder skips the units already there, so an interrupted run loses at most the
     unit in progress. Two levels of settings decide what may be reused:
 
@@ -439,8 +440,11 @@ class ResultsStore:
     def __init__(self, path, signature: Mapping[str, Any], header: Optional[Mapping[str, Any]] = None) -> None:
         self.path = Path(path)
         self.signature = to_jsonable(dict(signature))
-        self.data: dict = {"signature": self.signature, **to_jsonable(dict(header or {})), "units": {},
-                           "unit_signatures": {}}
+        from gbptorch.threads import thread_record
+
+        # threads: how this run was computed (not part of the signature: results do not depend on it)
+        self.data: dict = {"signature": self.signature, "threads": thread_record(),
+                           **to_jsonable(dict(header or {})), "units": {}, "unit_signatures": {}}
         if self.path.exists():
             try:
                 old = json.loads(self.path.read_text())

@@ -51,5 +51,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     plot_poses(ax, poses, label="sensor poses")
     ax.legend(loc="upper right")
     save_figure(fig, out / "simulate.png")
-    write_json(results, out / "results.json")
+    from gbptorch.threads import thread_record
+
+    write_json({"threads": thread_record(), **results}, out / "results.json")
     return results
