@@ -28,6 +28,12 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger("gbptorch")
 
+# the experiments' settings are structured configs (gbptorch/experiments/configs.py), stored in
+# Hydra's ConfigStore as experiment/<name> before Hydra composes the config
+from gbptorch.experiments.configs import register_configs  # noqa: E402
+
+register_configs()
+
 
 _DTYPES = ("float32", "float64")
 

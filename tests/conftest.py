@@ -55,6 +55,9 @@ def hydra_conf():
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
 
+    from gbptorch.experiments.configs import register_configs
+
+    register_configs()  # the experiments' structured configs (ConfigStore)
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
         yield

@@ -87,13 +87,16 @@ def test_wilson_and_mean_ci():
 # ------------------------------------------------------------------------------ kld
 def test_kl_binary_and_uniform_closed_form():
     c, eps = 7, 1e-3
-    kl, nlq = kld.kl_binary(torch.zeros(c), 2, eps)
+    kl, nlq = kld.kl_binary(torch.zeros(c), 2, eps, "truth_model")
     z = 1 + (c - 1) * eps
     p = [eps / z] * (c - 1) + [1 / z]
     exact = sum(pi * math.log(pi * c) for pi in p)
-    assert kl == pytest.approx(exact, rel=1e-12) == pytest.approx(kld.uniform_kld(c, eps), rel=1e-12)
+    assert kl == pytest.approx(exact, rel=1e-12) == pytest.approx(kld.uniform_kld(c, eps, "truth_model"), rel=1e-12)
     assert nlq == pytest.approx(math.log(c))
-    kl_peak, nlq_peak = kld.kl_binary(torch.tensor([0.0, 0, 50, 0, 0, 0, 0]), 2, 0.0)
+    exact_rev = sum((1 / c) * math.log((1 / c) / pi) for pi in p)  # KL(u || p)
+    kl_rev, _ = kld.kl_binary(torch.zeros(c), 2, eps, "model_truth")
+    assert kl_rev == pytest.approx(exact_rev, rel=1e-12) == pytest.approx(kld.uniform_kld(c, eps), rel=1e-12)
+    kl_peak, nlq_peak = kld.kl_binary(torch.tensor([0.0, 0, 50, 0, 0, 0, 0]), 2, 0.0, "truth_model")
     assert kl_peak == pytest.approx(nlq_peak, abs=1e-12) and kl_peak < 1e-20
 
 
@@ -131,8 +134,10 @@ def test_kld_end_to_end_and_resume(room, sensor_cfg, library, tmp_path):
     eps = KLD_TINY.get("epsilon", 1e-10)
     for b in (5, 9):
         assert res["units"][f"uniform/{b}"]["kld"]["mean"] == pytest.approx(kld.uniform_kld(c, eps), rel=1e-9)
-    assert res["uniform_kld_exact"] == pytest.approx(math.log(c) - (math.log(1 + (c - 1) * eps)
-                                                                    - (c - 1) * eps * math.log(eps) / (1 + (c - 1) * eps)))
+    z = 1 + (c - 1) * eps  # the default direction: KL(uniform || truth) = -log C + log z - (C - 1) / C log eps
+    assert res["uniform_kld_exact"] == pytest.approx(-math.log(c) + math.log(z) - (c - 1) / c * math.log(eps))
+    assert res["uniform_kld_exact_variants"]["truth_model/product"] == pytest.approx(
+        math.log(c) - (math.log(z) - (c - 1) * eps * math.log(eps) / z))
     for u in res["units"].values():
         assert all(math.isfinite(v) and v >= -1e-9 for v in u["neg_log_q_true_per_cell"])
     assert (tmp_path / "full" / "kld.png").stat().st_size > 5000 and (tmp_path / "full" / "kld.csv").exists()

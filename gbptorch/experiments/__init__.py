@@ -1,5 +1,6 @@
-"""Experiments run by ``train_eval.py``: each is ``run(grid, sensor, output_dir, seed, device, **cfg)``
-(``conf/experiment/<name>.yaml``) and writes ``results.json``, a CSV and PNG plots.
+"""Experiments run by ``train_eval.py``: each is ``run(grid, sensor, output_dir, seed, device, **settings)``
+whose settings and their defaults are a structured config (:mod:`~gbptorch.experiments.configs`,
+``experiment=<name>`` in Hydra's ConfigStore); each writes ``results.json``, a CSV and PNG plots.
 
 - :mod:`~gbptorch.experiments.compare`: the default job: uniform / beam / likelihood field / GBP,
   tracking and a small KL-D study on the office map;

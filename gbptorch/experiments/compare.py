@@ -40,6 +40,7 @@ import matplotlib.pyplot as plt
 
 from gbptorch.experiments import kld as kld_exp
 from gbptorch.experiments import tracking as tracking_exp
+from gbptorch.experiments.configs import CompareConfig, experiment
 from gbptorch.experiments.common import (
     ResultsStore, check_device, check_float, check_int, model_configs, model_signature, run_signature, write_csv,
 )
@@ -50,8 +51,8 @@ __all__ = ["run", "markdown_table"]
 
 log = logging.getLogger("gbptorch")
 
-_KLD_DEFAULT = dict(bounds=[0.0, 10.0, 0.0, 8.0], cell_size=0.5, heading_bins=8, samples=16, num_true_cells=20,
-                    test_scans=5)
+# the kld settings a partial ``experiment.kld`` override is merged into (the config's default)
+_KLD_DEFAULT = CompareConfig().kld
 
 _COLUMNS = [("model", "model", "{}"), ("median_error_m", "median err [m]", "{:.3f}"),
             ("mean_error_m", "mean err [m]", "{:.3f}"), ("divergences", "diverged", "{}"),
@@ -59,14 +60,13 @@ _COLUMNS = [("model", "model", "{}"), ("median_error_m", "median err [m]", "{:.3
             ("kld_ci_low", "KL-D 95 % CI low", "{:.2f}"), ("kld_ci_high", "high", "{:.2f}")]
 
 
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        models: Any = ("uniform", "beam", "likelihood_field", "gbp"), model: Optional[Mapping[str, Any]] = None,
-        model_library: Optional[Mapping[str, Any]] = None, filter: Optional[Mapping[str, Any]] = None,
-        num_beams: Optional[int] = 31, num_runs: int = 3, num_particles: Optional[int] = 300,
-        max_steps: Optional[int] = 40, waypoints: Any = "auto", step: float = 0.25, turn_step_deg: float = 30.0,
-        motion_noise: Sequence[float] = (0.0025, 0.0025, 0.0025, 0.0025),
-        init_std: Sequence[float] = (0.1, 0.1, 0.05), divergence_threshold: float = 1.0,
-        kld: Optional[Mapping[str, Any]] = None, cache_dir: Optional[str] = None, **_: Any) -> dict:
+@experiment(CompareConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
+        filter: Optional[Mapping[str, Any]] = None, models: Any, num_beams: Optional[int], num_runs: int,
+        num_particles: Optional[int], max_steps: Optional[int], waypoints: Any, step: float, turn_step_deg: float,
+        motion_noise: Sequence[float], init_std: Sequence[float], divergence_threshold: float,
+        kld: Optional[Mapping[str, Any]], cache_dir: Optional[str]) -> dict:
     """Run the comparison (module docstring); returns the results dict (also on disk)."""
     params = dict(locals())
     check_device(device)

@@ -35,6 +35,7 @@ from typing import Any, Mapping, Optional, Sequence
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.configs import GlobalLocalizationConfig, experiment
 from gbptorch.experiments.common import (
     progress, ResultsStore, build_filter, build_model, build_sensor, check_device, check_float, check_floats, check_int,
     check_ints, filter_fraction_within, make_generator, model_configs, model_signature, run_signature, wilson_interval,
@@ -85,14 +86,13 @@ def localize(filt, trial: Mapping[str, Any], radius: float) -> tuple[float, floa
     return frac, float(torch.linalg.vector_norm(est[:2] - true[-1, :2]))
 
 
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        models: Any = None, model: Optional[Mapping[str, Any]] = None,
-        model_library: Optional[Mapping[str, Any]] = None, filter: Optional[Mapping[str, Any]] = None,
-        num_beams: Optional[int] = None, num_particles: Sequence[int] = (500, 1000, 2000), num_trials: int = 10,
-        integrations: int = 8, success_radius: float = 0.3, success_fraction: float = 0.95,
-        waypoints: Any = "auto", step: float = 0.25, turn_step_deg: float = 30.0,
-        motion_noise: Sequence[float] = (0.0025, 0.0025, 0.0025, 0.0025), cache_dir: Optional[str] = None,
-        **_: Any) -> dict:
+@experiment(GlobalLocalizationConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
+        filter: Optional[Mapping[str, Any]] = None, models: Any, num_beams: Optional[int],
+        num_particles: Sequence[int], num_trials: int, integrations: int, success_radius: float,
+        success_fraction: float, waypoints: Any, step: float, turn_step_deg: float, motion_noise: Sequence[float],
+        cache_dir: Optional[str]) -> dict:
     """Run the global-localization study (module docstring); returns the results dict."""
     params = dict(locals())
     check_device(device)

@@ -65,6 +65,7 @@ from typing import Any, Mapping, Optional, Sequence
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.configs import KLDConfig, experiment
 from gbptorch.experiments.common import (
     ResultsStore, build_model, build_sensor, canonical_angles, check_device, check_float, check_floats, check_int,
     check_ints, make_generator, mean_ci, model_configs, model_signature, run_signature, write_csv,
@@ -74,7 +75,8 @@ from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.plotting import plot_curves, save_figure
 from gbptorch.scans import LaserScan
 
-__all__ = ["run", "CellGrid", "make_cells", "region_scores", "kl_binary", "uniform_kld"]
+__all__ = ["run", "CellGrid", "make_cells", "region_scores", "kl_binary", "uniform_kld", "aggregate", "binary_truth",
+           "kld_variants", "DIRECTIONS", "AGGREGATIONS", "REGIONS"]
 
 log = logging.getLogger("gbptorch")
 
@@ -172,34 +174,90 @@ def region_scores(model, scans: LaserScan, cells: CellGrid, casts: Optional[torc
     return out
 
 
-def kl_binary(log_lik: torch.Tensor, true_index: int, epsilon: float) -> tuple[float, float]:
-    """``(KL(p || q), -log q_true)`` for the cell log-likelihoods ``(C,)`` (module docstring)."""
-    lq = log_lik.double() - torch.logsumexp(log_lik.double(), 0)
-    c = lq.numel()
-    z = 1.0 + (c - 1) * epsilon
-    p = torch.full((c,), epsilon / z, dtype=torch.float64)
+DIRECTIONS = ("model_truth", "truth_model")
+AGGREGATIONS = ("sum", "product")
+REGIONS = ("monte_carlo", "centre")
+MAX_RANGE_READINGS = ("keep", "drop")
+
+
+def aggregate(log_lik: torch.Tensor, how: str) -> torch.Tensor:
+    """Cell scores ``L (C,)`` from the test scans' region log-likelihoods ``(m, C)``:
+    ``"sum"`` of the likelihoods, ``L_i = log sum_m p(z_m | X_i)`` (the paper's "sum up the
+    likelihoods"), or their ``"product"``, ``L_i = sum_m log p(z_m | X_i)`` (the scans as
+    independent evidence)."""
+    if how == "sum":
+        return torch.logsumexp(log_lik.double(), 0)
+    if how == "product":
+        return log_lik.double().sum(0)
+    raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {how!r}")
+
+
+def binary_truth(num_cells: int, true_index: int, epsilon: float) -> torch.Tensor:
+    """``p (C,)``: 1 at the true cell, ``epsilon`` elsewhere, normalised."""
+    z = 1.0 + (num_cells - 1) * epsilon
+    p = torch.full((num_cells,), epsilon / z, dtype=torch.float64)
     p[true_index] = 1.0 / z
-    lp = torch.log(p) if epsilon > 0 else torch.where(p > 0, torch.log(p), torch.zeros_like(p))
-    terms = torch.where(p > 0, p * (lp - lq), torch.zeros_like(p))
+    return p
+
+
+def kl_binary(log_lik: torch.Tensor, true_index: int, epsilon: float, direction: str = "model_truth"
+              ) -> tuple[float, float]:
+    """``(KL, -log q_true)`` for the cell scores ``(C,)``, ``q = softmax(scores)``, against the
+    binary ground truth ``p`` (:func:`binary_truth`): ``direction="model_truth"`` is
+    ``KL(q || p) = sum_i q_i log(q_i / p_i)`` (the paper's formula: it needs the tiny value
+    ``epsilon > 0``), ``"truth_model"`` is ``KL(p || q) = sum_i p_i log(p_i / q_i)``."""
+    lq = log_lik.double() - torch.logsumexp(log_lik.double(), 0)
+    p = binary_truth(lq.numel(), true_index, epsilon)
+    if direction == "truth_model":
+        lp = torch.where(p > 0, torch.log(p), torch.zeros_like(p))
+        terms = torch.where(p > 0, p * (lp - lq), torch.zeros_like(p))
+    elif direction == "model_truth":
+        if not epsilon > 0:
+            raise ValueError("KL(model || truth) needs epsilon > 0 (the tiny value added to the empty cells)")
+        q = lq.exp()
+        terms = torch.where(q > 0, q * (lq - torch.log(p)), torch.zeros_like(q))
+    else:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     return float(terms.sum()), float(-lq[true_index])
 
 
-def uniform_kld(num_cells: int, epsilon: float) -> float:
-    """``KL(p || uniform) = log C - H(p)`` in closed form."""
+def uniform_kld(num_cells: int, epsilon: float, direction: str = "model_truth") -> float:
+    """KL-D of the uniform model (``q_i = 1/C``) in closed form: ``KL(p || u) = log C - H(p)``,
+    ``KL(u || p) = -log C - (1/C) sum_i log p_i``."""
     c = num_cells
     z = 1.0 + (c - 1) * epsilon
-    h = math.log(z) - ((c - 1) * epsilon * math.log(epsilon) / z if epsilon > 0 else 0.0)
-    return math.log(c) - h
+    if direction == "truth_model":
+        h = math.log(z) - ((c - 1) * epsilon * math.log(epsilon) / z if epsilon > 0 else 0.0)
+        return math.log(c) - h
+    if direction == "model_truth":
+        if not epsilon > 0:
+            raise ValueError("KL(model || truth) needs epsilon > 0")
+        return -math.log(c) + math.log(z) - (c - 1) / c * math.log(epsilon)
+    raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+
+
+def kld_variants(per_scan: torch.Tensor, true_idx: Sequence[int], epsilon: float) -> dict:
+    """Every protocol variant from the scans' region log-likelihoods ``per_scan (J, m, C)`` (true
+    cell ``k`` of ``J``, test scan, cell): ``{"<direction>/<aggregation>": (kl (J,), nlq (J,))}``."""
+    out = {}
+    for a in AGGREGATIONS:
+        scores = [aggregate(per_scan[k], a) for k in range(per_scan.shape[0])]
+        for d in DIRECTIONS:
+            if d == "model_truth" and not epsilon > 0:
+                continue
+            pairs = [kl_binary(scores[k], j, epsilon, d) for k, j in enumerate(true_idx)]
+            out[f"{d}/{a}"] = ([x for x, _ in pairs], [y for _, y in pairs])
+    return out
 
 
 # ------------------------------------------------------------------------------ the experiment
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        models: Any = None, model: Optional[Mapping[str, Any]] = None,
-        model_library: Optional[Mapping[str, Any]] = None, num_beams: Any = None,
-        bounds: Optional[Sequence[float]] = None, cell_size: float = 0.5, heading_bins: int = 8,
-        samples: int = 16, oversample: int = 4, min_free_fraction: float = 0.25, clearance: float = 0.0,
-        num_true_cells: Optional[int] = 20, test_scans: int = 5, epsilon: float = 1e-10,
-        cache_dir: Optional[str] = None, cache_casts: bool = True, **_: Any) -> dict:
+@experiment(KLDConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
+        models: Any, num_beams: Any, bounds: Optional[Sequence[float]], cell_size: float, heading_bins: int,
+        samples: int, oversample: int, min_free_fraction: float, clearance: float, num_true_cells: Optional[int],
+        test_scans: int, epsilon: float, direction: str, aggregation: str, region: str, outliers: bool,
+        max_range_readings: str, cache_dir: Optional[str], cache_casts: bool) -> dict:
     """Run the KL-D study (module docstring); returns the results dict (also on disk)."""
     params = dict(locals())
     check_device(device)
@@ -219,6 +277,15 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     check_int("experiment.num_true_cells", num_true_cells, optional=True)
     check_int("experiment.test_scans", test_scans)
     check_float("experiment.epsilon", epsilon, low=0.0, high=1.0)
+    for key, value, options in (("direction", direction, DIRECTIONS), ("aggregation", aggregation, AGGREGATIONS),
+                                ("region", region, REGIONS), ("max_range_readings", max_range_readings,
+                                                              MAX_RANGE_READINGS)):
+        if value not in options:
+            raise ValueError(f"experiment.{key} must be one of {options}, got {value!r}")
+    if direction == "model_truth" and not epsilon > 0:
+        raise ValueError("experiment.epsilon must be > 0 for direction=model_truth (KL(model || truth))")
+    if not isinstance(outliers, bool):
+        raise ValueError(f"experiment.outliers must be true or false, got {outliers!r}")
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
@@ -240,7 +307,11 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     test_poses = _pick_free(cand, free, test_scans).float()  # (J, m, 3)
     store = ResultsStore(out / "results.json", settings, header=dict(
         experiment="kld", map=grid.name, num_cells=c, cells_shape=list(cells.shape),
-        uniform_kld_exact=uniform_kld(c, epsilon), log_num_cells=math.log(c),
+        uniform_kld_exact=uniform_kld(c, epsilon, direction),
+        uniform_kld_exact_variants={f"{d}/{a}": uniform_kld(c, epsilon, d) for d in DIRECTIONS for a in AGGREGATIONS
+                                    if epsilon > 0 or d == "truth_model"},
+        protocol=dict(direction=direction, aggregation=aggregation, region=region, outliers=outliers,
+                      max_range_readings=max_range_readings), log_num_cells=math.log(c),
         true_cells=true_idx.tolist(), true_cell_centres=cells.centres[true_idx],
         models=list(mcfgs), num_beams=beams))
     log.info("kld: %d cells (%s), %d true cells x %d scans", c, cells.shape, true_idx.numel(), test_scans)
@@ -251,28 +322,39 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         all_angles = torch.unique(torch.cat([canonical_angles(b, float(sensor.get("fov", math.pi)))
                                              for b in union_b]))
         casts_all = _load_or_cast(out, cache_casts, base, cells, all_angles, settings)
+        centres = CellGrid(cells.centres, cells.extent, cells.centres[:, None, :], cells.free_fraction, cells.shape)
+        centre_casts = (cast_cells(base.caster, centres.sample_poses.to(base.angles.device),
+                                   all_angles.to(base.angles.device), base.range_max).cpu()
+                        if region == "centre" else None)
+        sim_sensor = sensor if outliers else _without_outliers(sensor)
         for b in union_b:
-            s = build_sensor(grid, sensor, device=device, caster=base.caster, num_beams=b)
+            s = build_sensor(grid, sim_sensor, device=device, caster=base.caster, num_beams=b)
             cols = torch.searchsorted(all_angles, s.angles)
             casts = casts_all[..., cols]
             scans = s.simulator.simulate(test_poses.reshape(-1, 3), s.angles,
                                          generator=make_generator(seed, "kld", "scans", b))
+            if max_range_readings == "drop":  # REP 117: an invalid reading is scored by no model
+                scans = LaserScan(torch.where(scans.is_max, torch.full_like(scans.ranges, float("nan")),
+                                              scans.ranges), scans.angles, scans.range_min, scans.range_max)
             for name, mcfg in mcfgs.items():
                 key = f"{name}/{b}"
                 if store.has(key, usigs[name]):
                     continue
                 tu = time.perf_counter()
                 m = build_model(mcfg, grid, s, make_generator(seed, "kld", "model", name, b), cache_dir=cache_dir)
-                ll = region_scores(m, scans, cells, casts)  # (J * m, C)
-                per_cell = ll.reshape(true_idx.numel(), test_scans, c).sum(1)
-                kl, nlq, rank = [], [], []
-                for k, j in enumerate(true_idx.tolist()):
-                    a, bq = kl_binary(per_cell[k], j, epsilon)
-                    kl.append(a)
-                    nlq.append(bq)
-                    rank.append(int((per_cell[k] > per_cell[k, j]).sum()))
+                if region == "centre" and _point_model(m):  # the baselines at the cell centre only
+                    ll = region_scores(m, scans, centres, centre_casts[..., cols])
+                else:
+                    ll = region_scores(m, scans, cells, casts)  # (J * m, C)
+                per_scan = ll.reshape(true_idx.numel(), test_scans, c)
+                variants = kld_variants(per_scan, true_idx.tolist(), epsilon)
+                kl, nlq = variants[f"{direction}/{aggregation}"]
+                scores = [aggregate(per_scan[k], aggregation) for k in range(true_idx.numel())]
+                rank = [int((scores[k] > scores[k][j]).sum()) for k, j in enumerate(true_idx.tolist())]
                 res = dict(model=name, num_beams=b, kld=mean_ci(kl), neg_log_q_true=mean_ci(nlq),
                            kld_per_true_cell=kl, neg_log_q_true_per_cell=nlq, rank_of_true_cell=rank,
+                           variants={k: dict(kld=mean_ci(v[0]), neg_log_q_true=mean_ci(v[1]))
+                                     for k, v in variants.items()},
                            top1=sum(r == 0 for r in rank) / len(rank), seconds=time.perf_counter() - tu)
                 store.put(key, res, usigs[name])
                 log.info("kld %-16s %3d beams: KL-D %.3f (+- %.3f) in %.1f s", name, b, res["kld"]["mean"],
@@ -280,11 +362,27 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     store.update(total_seconds=time.perf_counter() - t0)
     rows = [dict(model=u["model"], num_beams=u["num_beams"], kld_mean=u["kld"]["mean"], kld_std=u["kld"]["std"],
                  kld_ci_low=u["kld"]["ci_low"], kld_ci_high=u["kld"]["ci_high"], n=u["kld"]["n"],
-                 neg_log_q_true_mean=u["neg_log_q_true"]["mean"], top1=u["top1"], seconds=u["seconds"])
+                 neg_log_q_true_mean=u["neg_log_q_true"]["mean"], top1=u["top1"], seconds=u["seconds"],
+                 **{f"kld_{k.replace('/', '_')}": v["kld"]["mean"] for k, v in u.get("variants", {}).items()})
             for u in store.units.values()]
     write_csv(rows, out / "kld.csv")
     _plot(store.data, out / "kld.png")
     return store.data
+
+
+def _point_model(model) -> bool:
+    """A model scored at poses (beam, likelihood field), not by a local model of the region (GBP)
+    or a constant (uniform): ``region="centre"`` scores these at the cell centre."""
+    from gbptorch.models import GBPModel, UniformModel
+
+    return not isinstance(model, (GBPModel, UniformModel))
+
+
+def _without_outliers(sensor: Mapping[str, Any]) -> dict:
+    """The sensor config with the simulator's short / max / random readings switched off."""
+    noise = dict(sensor.get("noise", {}) or {})
+    noise.update(p_short=0.0, p_max=0.0, p_rand=0.0)
+    return dict(sensor, noise=noise)
 
 
 def _load_or_cast(out: Path, cache: bool, sensor, cells: CellGrid, angles: torch.Tensor, settings) -> torch.Tensor:

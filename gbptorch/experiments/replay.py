@@ -1,6 +1,6 @@
 """``experiment=replay``: run a measurement model and a filter along a recorded log on a map.
 
-Inputs (``conf/experiment/replay.yaml``):
+Inputs (:class:`~gbptorch.experiments.configs.ReplayConfig`, ``experiment=replay``):
 
 * ``log``: a CARMEN log (``.log``, ``.log.gz``, any other name: read by
   :func:`gbptorch.data.carmen.read_carmen`) or a ROS bag (``.bag`` file, a ROS 2 bag folder or
@@ -65,6 +65,7 @@ from typing import Any, Mapping, Optional, Sequence
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.configs import ReplayConfig, experiment
 from gbptorch.experiments.common import (
     ResultsStore, Sensor, build_filter, build_model, check_device, check_float, check_floats, check_int,
     make_generator, model_configs, model_signature, run_signature, write_csv,
@@ -231,16 +232,15 @@ def replay(filt, data: ReplayLog, steps: Sequence[int]) -> tuple[torch.Tensor, l
     return torch.stack(est), infos
 
 
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        models: Any = None, model: Optional[Mapping[str, Any]] = None,
-        model_library: Optional[Mapping[str, Any]] = None, filter: Optional[Mapping[str, Any]] = None,
-        log: Optional[str] = None, log_format: str = "auto", map: Any = "build", map_stride: int = 1,
-        map_offset: int = 0, map_settings: Optional[Mapping[str, Any]] = None,
-        num_beams: Optional[int] = None, num_particles: Optional[int] = None, odometry: str = "auto",
-        ground_truth: str = "auto", range_max: Optional[float] = None, range_min: Optional[float] = None,
-        start: int = 0, stride: int = 1, max_steps: Optional[int] = None, init: Any = "truth",
-        init_std: Sequence[float] = (0.1, 0.1, 0.05), caster: Optional[str] = None,
-        rosbag: Optional[Mapping[str, Any]] = None, cache_dir: Optional[str] = None, **_: Any) -> dict:
+@experiment(ReplayConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
+        filter: Optional[Mapping[str, Any]] = None, models: Any, log: Optional[str], log_format: str, map: Any,
+        map_stride: int, map_offset: int, map_settings: Optional[Mapping[str, Any]], num_beams: Optional[int],
+        num_particles: Optional[int], odometry: str, ground_truth: str, range_max: Optional[float],
+        range_min: Optional[float], start: int, stride: int, max_steps: Optional[int], init: Any,
+        init_std: Sequence[float], caster: Optional[str], rosbag: Optional[Mapping[str, Any]],
+        cache_dir: Optional[str]) -> dict:
     """Replay the log (module docstring); returns the results dict (also in ``results.json``)."""
     params = dict(locals())
     check_device(device)

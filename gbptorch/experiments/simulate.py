@@ -12,6 +12,7 @@ from typing import Any, Mapping
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.configs import SimulateConfig, experiment
 from gbptorch.experiments.common import build_sensor, check_device, check_float, check_int, write_json
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.plotting import plot_beams, plot_map, plot_poses, save_figure
@@ -19,8 +20,9 @@ from gbptorch.plotting import plot_beams, plot_map, plot_poses, save_figure
 __all__ = ["run"]
 
 
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        num_poses: int = 6, clearance: float = 0.4) -> dict:
+@experiment(SimulateConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        num_poses: int, clearance: float) -> dict:
     """Simulate ``num_poses`` scans; returns the results dict (also written to disk)."""
     check_device(device)
     num_poses = check_int("experiment.num_poses", num_poses)

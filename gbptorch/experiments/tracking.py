@@ -39,6 +39,7 @@ from typing import Any, Mapping, Optional, Sequence
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.configs import TrackingConfig, experiment
 from gbptorch.experiments.common import (
     progress, ResultsStore, build_filter, build_model, build_sensor, check_device, check_float, check_floats, check_int,
     check_ints, filter_estimate, make_generator, mean_ci, model_configs, model_signature, run_signature,
@@ -88,14 +89,13 @@ def track(filt, sim_run, init_std: Sequence[float]) -> tuple[list, list, float]:
     return pos, head, (time.perf_counter() - t0) / max(1, len(sim_run))
 
 
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        models: Any = None, model: Optional[Mapping[str, Any]] = None,
-        model_library: Optional[Mapping[str, Any]] = None, filter: Optional[Mapping[str, Any]] = None,
-        num_beams: Any = None, num_runs: int = 3, num_particles: Optional[int] = 300,
-        waypoints: Any = "auto", step: float = 0.25, turn_step_deg: float = 30.0, max_steps: Optional[int] = 60,
-        motion_noise: Sequence[float] = (0.0025, 0.0025, 0.0025, 0.0025),
-        init_std: Sequence[float] = (0.1, 0.1, 0.05), divergence_threshold: float = 1.0,
-        cache_dir: Optional[str] = None, **_: Any) -> dict:
+@experiment(TrackingConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
+        filter: Optional[Mapping[str, Any]] = None, models: Any, num_beams: Any, num_runs: int,
+        num_particles: Optional[int], waypoints: Any, step: float, turn_step_deg: float, max_steps: Optional[int],
+        motion_noise: Sequence[float], init_std: Sequence[float], divergence_threshold: float,
+        cache_dir: Optional[str]) -> dict:
     """Run the tracking study (module docstring); returns the results dict (also on disk)."""
     params = dict(locals())
     check_device(device)
