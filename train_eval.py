@@ -4,7 +4,8 @@ Composes ``conf/config.yaml`` with Hydra, builds the map with ``hydra.utils.inst
 the chosen experiment and writes its results and plots into Hydra's run directory under
 ``outputs/``. In a multirun (``-m``) a failing job is logged to ``error.txt`` in its folder and
 the sweep goes on with the next job; at the end the failed jobs are listed on stderr and the
-exit status is 1 (with Hydra's basic launcher, which runs the jobs in this process).
+exit status is 1, with any launcher (a parallel launcher's jobs are found by their ``error.txt``:
+``gbptorch/experiments/sweeps.py``).
 
 Each job first sets torch's (and Numba's) CPU thread count from the config's ``threads`` key
 (``auto``: 1 per job under a parallel launcher, else the cores available; see
@@ -103,12 +104,17 @@ def main(cfg: DictConfig) -> None:
 
 def cli() -> None:
     """``main()``, then a non-zero exit status when jobs of a multirun failed (listed on stderr)."""
+    from gbptorch.experiments.sweeps import FailedJobs
+
     _JOBS.clear()
     _FAILED_JOBS.clear()
+    FailedJobs.found, FailedJobs.num_jobs = [], 0
     main()
-    if _FAILED_JOBS:
-        sys.stderr.write(f"{len(_FAILED_JOBS)} of {len(_JOBS)} jobs failed:\n")
-        for line in _FAILED_JOBS:
+    # the basic launcher ran the jobs here; a parallel one elsewhere (the callback read their error.txt)
+    failed, total = (_FAILED_JOBS, len(_JOBS)) if _JOBS else (FailedJobs.found, FailedJobs.num_jobs)
+    if failed:
+        sys.stderr.write(f"{len(failed)} of {total} jobs failed:\n")
+        for line in failed:
             sys.stderr.write(f"  {line}\n")
         sys.exit(1)
 

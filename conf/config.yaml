@@ -33,6 +33,9 @@ hydra:
   sweep:
     dir: outputs/multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  callbacks:
+    failed_jobs:   # lists the jobs that left an error.txt, for any launcher (gbptorch/experiments/sweeps.py)
+      _target_: gbptorch.experiments.sweeps.FailedJobs
   job:
     chdir: false
     config:

@@ -230,3 +230,19 @@ def test_train_eval_model_group_when_models_null(tmp_path):
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert set(json.loads((run_dir / "results.json").read_text())["units"]) == {"uniform/31"}
+
+
+def test_summaries_describe_only_the_units_this_run_asked_for(room, sensor_cfg, library, tmp_path):
+    """A rerun with fewer runs in the same folder reuses the stored units but summarises only
+    the ones it asked for (results.json keeps the others for later reuse)."""
+    kw = dict(models=["likelihood_field"], model_library=library, num_beams=[9], max_steps=4, num_particles=50,
+              waypoints=WAYPOINTS)
+    tracking.run(room, sensor_cfg, tmp_path, num_runs=2, **kw)
+    res = tracking.run(room, sensor_cfg, tmp_path, num_runs=1, **kw)
+    assert set(res["units"]) == {"likelihood_field/9/0"}
+    assert set(json.loads((tmp_path / "results.json").read_text())["units"]) == {"likelihood_field/9/0",
+                                                                                 "likelihood_field/9/1"}
+    (row,) = res["summary"]
+    assert row["runs"] == 1
+    csv_text = (tmp_path / "tracking.csv").read_text().splitlines()
+    assert len(csv_text) == 2 and ",1," in csv_text[1]

@@ -66,6 +66,19 @@ def test_joblib_sweep_runs_each_job_with_one_torch_thread(tmp_path):
     _check_jobs(sweep, "JoblibLauncher, n_jobs=2")
 
 
+def test_joblib_sweep_with_a_failing_job_exits_1_and_names_it(tmp_path):
+    """The jobs run in joblib's worker processes: the failure is found by its error.txt."""
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, str(ROOT / "train_eval.py"), "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+           f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${hydra.job.num}", *TINY,
+           "experiment.num_particles=50,0"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=_env())
+    assert proc.returncode == 1, (proc.stdout[-2000:], proc.stderr[-3000:])
+    assert "1 of 2 jobs failed" in proc.stderr
+    assert "1: ValueError: experiment.num_particles must be >= 1, got 0" in proc.stderr
+    assert (sweep / "1" / "error.txt").exists() and not (sweep / "0" / "error.txt").exists()
+
+
 def test_submitit_local_sweep_runs_each_job_with_one_torch_thread(tmp_path):
     sweep = _sweep(tmp_path, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10")
     assert (sweep / ".submitit").is_dir()  # the jobs ran through submitit's executor

@@ -158,6 +158,11 @@ def check_floats(key: str, values: Any, length: Optional[int] = None, **bounds: 
 _NOT_RESULTS = ("grid", "output_dir", "cache_dir", "cache_casts", "_", "models", "model", "model_library")
 
 
+#: bumped when a change in gbptorch changes what an experiment computes for the same settings, so
+#: that resumed runs do not reuse units computed before it (part of every :func:`run_signature`)
+RESULTS_VERSION = 2
+
+
 def run_signature(params: Mapping[str, Any], grid: OccupancyGrid, exclude: Iterable[str] = (),
                   **resolved: Any) -> dict:
     """The settings an experiment's shared results depend on, for :class:`ResultsStore`.
@@ -167,13 +172,15 @@ def run_signature(params: Mapping[str, Any], grid: OccupancyGrid, exclude: Itera
     folder, cache locations, the model choice (each unit records its own model config,
     :func:`model_signature`) and ``exclude`` (the lists a unit key already names, such as beam or
     particle counts). The default torch dtype goes in too; ``resolved`` replaces entries by
-    their resolved values (the filter config actually used, the waypoints of ``auto``)."""
+    their resolved values (the filter config actually used, the waypoints of ``auto``), and
+    :data:`RESULTS_VERSION` names the code's results semantics."""
     skip = set(_NOT_RESULTS) | set(exclude)
     sig = {k: v for k, v in params.items() if k not in skip}
     sig.update(resolved)
     sig["map"] = {"name": grid.name, "fingerprint": grid.fingerprint()}
     sig["device"] = str(params.get("device", "cpu"))
     sig["dtype"] = str(torch.get_default_dtype())
+    sig["results_version"] = RESULTS_VERSION
     return to_jsonable(sig)
 
 
@@ -278,9 +285,10 @@ def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, ca
     fit_seed = int(fit.pop("seed", 0))
     key_src = json.dumps({"grid": grid_key(grid), "angles": [round(float(a), 9) for a in sensor.angles],
                           "range_max": sensor.range_max, "caster": type(sensor.caster).__name__,
+                          "unknown_is_occupied": bool(getattr(sensor.caster, "unknown_is_occupied", False)),
                           "sigma_x": sigma_x, "fit": fit, "seed": fit_seed,
                           "distance": model_kwargs.get("distance", "unwrapped"),
-                          "nu": model_kwargs.get("nu", 2.5), "fit_version": 2}, sort_keys=True)
+                          "nu": model_kwargs.get("nu", 2.5), "fit_version": 3}, sort_keys=True)
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     path = Path(cache_dir) / "gbp" / f"{key}.json" if cache_dir else None
     if path is not None and path.exists():
@@ -445,6 +453,7 @@ class ResultsStore:
         # threads: how this run was computed (not part of the signature: results do not depend on it)
         self.data: dict = {"signature": self.signature, "threads": thread_record(),
                            **to_jsonable(dict(header or {})), "units": {}, "unit_signatures": {}}
+        self._asked: set = set()  # the units this run asked for (has / put): :attr:`current`
         if self.path.exists():
             try:
                 old = json.loads(self.path.read_text())
@@ -459,6 +468,7 @@ class ResultsStore:
     def has(self, key: str, unit_signature: Optional[Mapping[str, Any]] = None) -> bool:
         """Whether unit ``key`` is stored and was computed with ``unit_signature`` (a stored unit
         with another unit signature is dropped, so it is recomputed)."""
+        self._asked.add(key)
         if key not in self.data["units"]:
             return False
         want = None if unit_signature is None else to_jsonable(dict(unit_signature))
@@ -478,9 +488,17 @@ class ResultsStore:
 
     @property
     def units(self) -> dict:
+        """Every stored unit (also those of earlier runs with other lists, kept for their reuse)."""
         return self.data["units"]
 
+    @property
+    def current(self) -> dict:
+        """The stored units this run asked for (:meth:`has` or :meth:`put`), in the order they
+        were stored: what the run's summaries, tables and plots describe."""
+        return {k: v for k, v in self.data["units"].items() if k in self._asked}
+
     def put(self, key: str, value: Any, unit_signature: Optional[Mapping[str, Any]] = None) -> None:
+        self._asked.add(key)
         self.data["units"][key] = to_jsonable(value)
         self.data["unit_signatures"][key] = None if unit_signature is None else to_jsonable(dict(unit_signature))
         self.save()

@@ -122,7 +122,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         header.update(kld_num_cells=kld_res["num_cells"], kld_uniform_exact=kld_res["uniform_kld_exact"])
     store.update(**header)
     write_csv(rows, out / "compare.csv")
-    _plot(rows, store.units, out / "compare.png", f"{grid.name}, {beams} beams")
+    _plot(rows, store.current, out / "compare.png", f"{grid.name}, {beams} beams")
     table = markdown_table(rows)
     store.update(table=table)
     log.info("compare (%d runs x %s steps, %d beams; %.0f s):\n%s", num_runs, max_steps, beams,

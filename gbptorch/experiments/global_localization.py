@@ -146,10 +146,10 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
             log.info("global %-16s %6d particles: success %d/%d (%.2f) in %.1f s", name, n, res["successes"],
                      res["trials"], res["success_rate"], res["seconds"])
     store.update(total_seconds=time.perf_counter() - t_start)
-    rows = [{k: v for k, v in u.items() if k not in ("fraction_within", "final_error")} for u in store.units.values()]
+    rows = [{k: v for k, v in u.items() if k not in ("fraction_within", "final_error")} for u in store.current.values()]
     write_csv(rows, out / "global_localization.csv")
-    _plot(store.units, out / "global_localization.png", grid.name, success_radius, success_fraction, integrations)
-    return store.data
+    _plot(store.current, out / "global_localization.png", grid.name, success_radius, success_fraction, integrations)
+    return dict(store.data, units=store.current)  # this run's units (results.json keeps earlier ones too)
 
 
 def _plot(units, path: Path, title: str, radius: float, fraction: float, k: int) -> None:

@@ -364,10 +364,10 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                  kld_ci_low=u["kld"]["ci_low"], kld_ci_high=u["kld"]["ci_high"], n=u["kld"]["n"],
                  neg_log_q_true_mean=u["neg_log_q_true"]["mean"], top1=u["top1"], seconds=u["seconds"],
                  **{f"kld_{k.replace('/', '_')}": v["kld"]["mean"] for k, v in u.get("variants", {}).items()})
-            for u in store.units.values()]
+            for u in store.current.values()]
     write_csv(rows, out / "kld.csv")
-    _plot(store.data, out / "kld.png")
-    return store.data
+    _plot(dict(store.data, units=store.current), out / "kld.png")
+    return dict(store.data, units=store.current)  # this run's units (results.json keeps earlier ones too)
 
 
 def _point_model(model) -> bool:

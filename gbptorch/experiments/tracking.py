@@ -148,12 +148,12 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                                            seconds_per_iteration=sec), usigs[name])
                 log.info("tracking %-16s %3d beams run %d: mean error %.3f m, final %.3f m (%.3f s/it)",
                          name, b, r, sum(pos) / len(pos), pos[-1], sec)
-    summary = summarize(store.units, divergence_threshold)
+    summary = summarize(store.current, divergence_threshold)
     store.update(summary=summary, total_seconds=time.perf_counter() - t_start)
     write_csv([{k: v for k, v in row.items() if k not in ("curve_mean", "curve_low", "curve_high")}
                for row in summary], out / "tracking.csv")
     _plot(summary, out / "tracking.png", grid.name)
-    return store.data
+    return dict(store.data, units=store.current)  # this run's units (results.json keeps earlier ones too)
 
 
 def summarize(units: Mapping[str, Any], threshold: float) -> list[dict]:
