@@ -26,11 +26,12 @@ from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast import RayCaster, make_caster
 from gbptorch.scans import beam_angles
 from gbptorch.sim import ScanSimulator
+from gbptorch.world import World, richer_world
 
 __all__ = ["Sensor", "canonical_angles"]
 
 #: keys of a sensor config (``conf/sensor/*.yaml``)
-SENSOR_KEYS = ("num_beams", "fov", "range_min", "range_max", "caster", "unknown_is_occupied", "noise")
+SENSOR_KEYS = ("num_beams", "fov", "range_min", "range_max", "caster", "unknown_is_occupied", "noise", "world")
 
 
 def canonical_angles(num_beams: int, fov: float = math.pi, dtype=torch.float32, device=None) -> torch.Tensor:
@@ -50,6 +51,7 @@ class Sensor:
     simulator: ScanSimulator
     range_min: float
     range_max: float
+    world: Optional[World] = None  # the simulator's world when it is richer than the map
 
     @property
     def num_beams(self) -> int:
@@ -60,7 +62,9 @@ class Sensor:
                     caster: Optional[RayCaster] = None, num_beams: Optional[int] = None) -> "Sensor":
         """Build from a ``conf/sensor`` mapping (``num_beams``, ``fov``, ``range_min``,
         ``range_max``, ``caster``, ``unknown_is_occupied``, ``noise``: the simulator's error
-        sources). ``caster`` reuses an existing caster (it must match the map and
+        sources, ``world``: ``None`` to simulate in the map, or the arguments of
+        :func:`gbptorch.world.richer_world` (``{}``: its defaults) to simulate scans in a world
+        the models' map does not know). ``caster`` reuses an existing caster (it must match the map and
         ``range_max``); ``num_beams`` overrides the config's beam count. Unknown keys raise
         ``ValueError`` naming them."""
         unknown = sorted(set(cfg) - set(SENSOR_KEYS))
@@ -73,7 +77,16 @@ class Sensor:
             caster = make_caster(str(cfg.get("caster", "exact")), grid, range_max,
                                  unknown_is_occupied=bool(cfg.get("unknown_is_occupied", False)))
         noise = dict(cfg.get("noise", {}) or {})
-        sim = ScanSimulator(caster, range_min=float(cfg.get("range_min", 0.0)), **noise)
+        world, sim_caster, objects = None, caster, None
+        if cfg.get("world") is not None:
+            if not isinstance(cfg["world"], Mapping):
+                raise ValueError(f"sensor config: 'world' must be null or a mapping of richer_world arguments, "
+                                 f"got {cfg['world']!r}")
+            world = richer_world(grid, **dict(cfg["world"]))
+            sim_caster = make_caster(str(cfg.get("caster", "exact")), world.grid.to(grid.device), range_max,
+                                     unknown_is_occupied=bool(cfg.get("unknown_is_occupied", False)))
+            objects = world.objects
+        sim = ScanSimulator(sim_caster, range_min=float(cfg.get("range_min", 0.0)), people=objects, **noise)
         b = int(cfg["num_beams"] if num_beams is None else num_beams)
         angles = canonical_angles(b, float(cfg.get("fov", math.pi)), dtype=dtype, device=device)
-        return cls(angles, caster, sim, float(cfg.get("range_min", 0.0)), range_max)
+        return cls(angles, caster, sim, float(cfg.get("range_min", 0.0)), range_max, world)

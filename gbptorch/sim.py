@@ -55,11 +55,14 @@ class People:
         radius: a scalar or ``(K,)`` radii (m), default 0.25.
         velocities: optional ``(K, 2)`` m per step; :meth:`at` moves the people linearly (they
             are not stopped by walls: choose paths in free space).
+        solid: a sensor inside a circle sees 0 (default); ``False``: it sees through that
+            circle (unmapped objects of a simulated world that a planned path may cross).
     """
 
     centres: Tensor
     radius: Union[float, Tensor] = 0.25
     velocities: Optional[Tensor] = None
+    solid: bool = True
 
     def __post_init__(self) -> None:
         self.centres = torch.as_tensor(self.centres, dtype=torch.float32)
@@ -83,10 +86,11 @@ class People:
             cs = c[None].expand(steps.shape[0], -1, -1)
         else:
             cs = c[None] + steps[:, None, None] * self.velocities[None]
-        return People(cs, self.radius)
+        return People(cs, self.radius, solid=self.solid)
 
 
-def ray_circle_ranges(origins: Tensor, directions: Tensor, centres: Tensor, radius: Tensor) -> Tensor:
+def ray_circle_ranges(origins: Tensor, directions: Tensor, centres: Tensor, radius: Tensor,
+                      solid: bool = True) -> Tensor:
     """Distance along each ray to the first circle it meets.
 
     Args:
@@ -97,7 +101,8 @@ def ray_circle_ranges(origins: Tensor, directions: Tensor, centres: Tensor, radi
 
     Returns:
         ``(P, B)``: the smallest ``t >= 0`` with ``|o + t d - c| = r`` over the circles, ``0`` for
-        an origin inside a circle, ``+inf`` for a ray that misses every circle.
+        an origin inside a circle (``solid=False``: that circle is ignored), ``+inf`` for a ray
+        that misses every circle.
     """
     dt = origins.dtype
     centres = centres.to(device=origins.device, dtype=dt)
@@ -114,6 +119,8 @@ def ray_circle_ranges(origins: Tensor, directions: Tensor, centres: Tensor, radi
     inside = dist2 <= r[None, None, :] ** 2
     t = torch.where(inside, torch.zeros_like(near), near)
     ok = (disc >= 0) & (far >= 0) & (inside | (near >= 0))
+    if not solid:
+        ok = ok & ~inside
     t = torch.where(ok, t, torch.full_like(t, math.inf))
     return t.min(dim=-1).values
 
@@ -189,7 +196,7 @@ class ScanSimulator:
                 raise ValueError(f"people centres (P, K, 2) {tuple(people.centres.shape)} do not match "
                                  f"poses {tuple(poses.shape)}")
             directions = sensor[:, 2:3] + angles[None, :]
-            zp = ray_circle_ranges(sensor[:, :2], directions, people.centres, people.radius)
+            zp = ray_circle_ranges(sensor[:, :2], directions, people.centres, people.radius, people.solid)
             z = torch.minimum(z, zp.clamp(max=self.range_max))
         return z
 

@@ -15,3 +15,7 @@ noise:
   lambda_short: 0.5
   p_max: 0.01        # failures: max-range readings (reported as +Inf, REP 117)
   p_rand: 0.01       # random readings, uniform on [0, range_max]
+# null: scans are simulated in the map the models use. A mapping simulates them in a richer world
+# (gbptorch/world.py: unmapped objects, a misaligned map, glass panes), e.g. sensor.world={} for the
+# defaults or 'sensor.world={objects: 8, glass: 3, misalignment: [0.05, 0.05, 0.01]}'
+world: null
