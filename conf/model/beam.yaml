@@ -13,3 +13,7 @@ max_bin: 0.0
 learn: false
 learn_poses: 50
 learn_iters: 200
+# Fair tuning on validation data the evaluation never sees (gbptorch/experiments/tuning.py);
+# model_library.<name>.tune.enabled=true; the result is written as tuned_<name>.json next to results.json
+tune:
+  enabled: false

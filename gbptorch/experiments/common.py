@@ -47,7 +47,7 @@ __all__ = [
 
 log = logging.getLogger("gbptorch")
 
-_MODEL_KEYS = ("name", "learn", "learn_poses", "learn_iters", "fit", "cache_dir")
+_MODEL_KEYS = ("name", "learn", "learn_poses", "learn_iters", "fit", "tune", "cache_dir")
 
 
 def build_sensor(grid: OccupancyGrid, cfg: Mapping[str, Any], device="cpu", dtype=torch.float32,
@@ -229,13 +229,17 @@ def _locate(target: str):
 
 
 def build_model(model_cfg: Mapping[str, Any], grid: OccupancyGrid, sensor: Sensor,
-                generator: Optional[torch.Generator] = None, cache_dir: Optional[str] = None):
+                generator: Optional[torch.Generator] = None, cache_dir: Optional[str] = None,
+                record_dir: Optional[Any] = None):
     """Instantiate the measurement model of ``model_cfg`` for ``grid`` and ``sensor``.
 
     Injects ``caster`` / ``grid`` by the constructor's parameter names, learns the beam model's
-    parameters when ``learn: true`` and fits (or loads the cached fit of) the GBP's
-    hyper-parameters when its ``fit.enabled`` is true. ``generator`` drives the learning data;
-    ``cache_dir`` overrides the config's ``cache_dir``. Returns the model in eval mode."""
+    parameters when ``learn: true``, fits (or loads the cached fit of) the GBP's
+    hyper-parameters when its ``fit.enabled`` is true, and tunes the model on validation data
+    when ``tune.enabled`` is true (:mod:`gbptorch.experiments.tuning`; the record is
+    ``model.tuning`` and, with ``record_dir``, ``record_dir/tuned_<name>.json``). ``generator``
+    drives the learning data; ``cache_dir`` overrides the config's ``cache_dir``. Returns the
+    model in eval mode."""
     cfg = dict(model_cfg)
     target = cfg.pop("_target_")
     special = {k: cfg.pop(k) for k in _MODEL_KEYS if k in cfg}
@@ -252,14 +256,26 @@ def build_model(model_cfg: Mapping[str, Any], grid: OccupancyGrid, sensor: Senso
         kwargs.update(_learn_beam(grid, sensor, gen, int(special.get("learn_poses", 50)),
                                   int(special.get("learn_iters", 200))))
     fit = dict(special.get("fit") or {})
-    if fit.pop("enabled", False):
-        kwargs.update(_fit_gbp_cached(grid, sensor, fit, kwargs, gen,
-                                      cache_dir if cache_dir is not None else special.get("cache_dir",
-                                                                                        "outputs/cache")))
+    cache = cache_dir if cache_dir is not None else special.get("cache_dir", "outputs/cache")
+    fitting = bool(fit.pop("enabled", False))
+    if fitting:
+        kwargs.update(_fit_gbp_cached(grid, sensor, dict(fit), kwargs, gen, cache))
+    record = None
+    tune = dict(special.get("tune") or {})
+    if tune.get("enabled"):
+        from gbptorch.experiments.tuning import tune_kwargs
+
+        fit_fn = (lambda kw: _fit_gbp_cached(grid, sensor, dict(fit), kw, gen, cache)) if fitting else None
+        kwargs, record = tune_kwargs(cls, kwargs, grid, sensor, tune, fit_fn)
+        log.info("%s tuned on validation data: %s (score %.3f nats per scan)", name, record["tuned"],
+                 record["score"])
     model = cls(**kwargs)
     if isinstance(model, torch.nn.Module):
         model.eval()
     model.label = name  # type: ignore[attr-defined]
+    model.tuning = record  # type: ignore[attr-defined]
+    if record is not None and record_dir is not None:
+        write_json(dict(record, model=name), Path(record_dir) / f"tuned_{name}.json")
     return model
 
 

@@ -129,7 +129,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
             if store.has(key, usigs[name]):
                 continue
             if m is None:
-                m = build_model(mcfg, grid, s, make_generator(seed, "model", name, s.num_beams), cache_dir=cache_dir)
+                m = build_model(mcfg, grid, s, make_generator(seed, "model", name, s.num_beams), cache_dir=cache_dir, record_dir=out)
             tu = time.perf_counter()
             fracs, errs = [], []
             for k, trial in enumerate(trials):

@@ -341,7 +341,8 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                 if store.has(key, usigs[name]):
                     continue
                 tu = time.perf_counter()
-                m = build_model(mcfg, grid, s, make_generator(seed, "kld", "model", name, b), cache_dir=cache_dir)
+                m = build_model(mcfg, grid, s, make_generator(seed, "kld", "model", name, b), cache_dir=cache_dir,
+                                record_dir=out)
                 if region == "centre" and _point_model(m):  # the baselines at the cell centre only
                     ll = region_scores(m, scans, centres, centre_casts[..., cols])
                 else:

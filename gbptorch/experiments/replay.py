@@ -308,7 +308,8 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         if store.has(name, usig):
             _LOG.info("replay %s: stored in %s", name, store.path)
             continue
-        mdl = build_model(mcfg, the_map, sens, make_generator(seed, "model", name), cache_dir=cache_dir)
+        mdl = build_model(mcfg, the_map, sens, make_generator(seed, "model", name), cache_dir=cache_dir,
+                          record_dir=out)
         filt = build_filter(fcfg, mdl, the_map, make_generator(seed, "filter", name), num_particles)
         first = steps[0]
         std = torch.as_tensor(init_std, dtype=torch.float64)

@@ -141,7 +141,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                     continue
                 if name not in built:
                     built[name] = build_model(mcfg, grid, s, make_generator(seed, "model", name, b),
-                                              cache_dir=cache_dir)
+                                              cache_dir=cache_dir, record_dir=out)
                 filt = build_filter(fcfg, built[name], grid, make_generator(seed, "filter", name, b, r), num_particles)
                 pos, head, sec = track(filt, sim_run, init_std)
                 store.put(keys[name], dict(model=name, num_beams=b, run=r, position_error=pos, heading_error=head,
