@@ -175,7 +175,7 @@ def test_failed_pose_is_retried_by_a_rerun(tmp_path, monkeypatch):
 
 
 def test_yaml_config_equals_the_dataclass_and_run_takes_exactly_its_settings(hydra_conf):
-    """conf/experiment/hetero_fit.yaml (what Hydra composes) and HeteroFitConfig (the library call's
+    """experiment=hetero_fit (what Hydra composes) and HeteroFitConfig (the library call's
     defaults) are the same settings; run() has no defaults of its own and rejects unknown ones."""
     import dataclasses
     import inspect

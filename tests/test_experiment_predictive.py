@@ -132,7 +132,7 @@ def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, tmp_path, over
 
 
 def test_yaml_config_equals_the_dataclass_and_run_takes_exactly_its_settings(hydra_conf):
-    """conf/experiment/predictive.yaml (what Hydra composes) and PredictiveConfig (the library call's
+    """experiment=predictive (what Hydra composes) and PredictiveConfig (the library call's
     defaults) are the same settings; run() has no defaults of its own and rejects unknown ones."""
     import dataclasses
     import inspect

@@ -197,7 +197,7 @@ def test_global_localization_end_to_end(room, sensor_cfg, library, particle_cfg,
 
 def test_timing_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path):
     res = timing.run(room, sensor_cfg, tmp_path, models=["likelihood_field", "gbp"], model_library=library,
-                     filter=particle_cfg, num_beams=8, num_particles=[10, 40], repeats=1, warmup=0)
+                     filter=particle_cfg, num_beams=8, num_particles=[10, 40], repeats=1, warmup=0, likelihood=None)
     assert set(res["units"]) == {"likelihood_field/10", "likelihood_field/40", "gbp/10", "gbp/40"}
     for u in res["units"].values():  # repeats=1: the unit's time is its one iteration, split in its parts
         assert u["all_seconds"] == [u["seconds"]]

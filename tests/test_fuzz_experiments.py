@@ -112,7 +112,7 @@ def _tiny_run(name: str, setup: dict, out: Path, **change):
         run, args = global_localization.run, dict(filter=filt, num_beams=6, num_particles=[30], num_trials=1,
                                                   waypoints=WAYPOINTS, integrations=2)
     elif name == "timing":
-        run, args = timing.run, dict(filter=filt, num_beams=6, num_particles=[10], repeats=1, warmup=0)
+        run, args = timing.run, dict(filter=filt, num_beams=6, num_particles=[10], repeats=1, warmup=0, likelihood=None)
     else:
         run, args = kld.run, dict(num_beams=[6], bounds=[1.0, 4.0, 1.0, 3.0], cell_size=1.0, heading_bins=2,
                                   samples=3, num_true_cells=2, test_scans=1, cache_casts=False)

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional
 
 __all__ = ["experiment", "register_configs", "EXPERIMENT_CONFIGS", "SimulateConfig", "TrackingConfig",
-           "GlobalLocalizationConfig", "KLDConfig", "CompareConfig", "ReplayConfig"]
+           "GlobalLocalizationConfig", "KLDConfig", "CompareConfig", "ReplayConfig", "PredictiveConfig",
+           "HeteroFitConfig", "TimingConfig"]
 
 _MOTION_NOISE = [0.0025, 0.0025, 0.0025, 0.0025]  # odometry corruption of the simulated runs (alphas)
 
@@ -166,9 +167,79 @@ class ReplayConfig:
     cache_dir: Optional[str] = None
 
 
+@dataclass
+class PredictiveConfig:
+    """The GBP's predictive distribution of the range over the beam angle at one pose (paper
+    Fig. 1); gbptorch/experiments/predictive.py. ``experiment=predictive experiment.pose=[x,y,theta]``."""
+
+    name: str = "predictive"
+    _target_: str = "gbptorch.experiments.predictive.run"
+    models: Any = "gbp"                     # GBP configs of the model library: a name, a list or a mapping
+    pose: Optional[List[float]] = field(default_factory=lambda: [3.0, 7.0, 0.3])  # free; null: seeded random
+    clearance: float = 0.5                  # m, for the random pose
+    sigma_x: Optional[List[float]] = field(default_factory=lambda: [0.0, 0.0, 0.0872665])  # heading +-5 deg; null: the model's
+    samples: Optional[int] = 32             # S casts of the local model; null: the model's
+    num_beams: Optional[int] = 31           # training beams; null: the sensor's
+    num_test_angles: int = 361              # dense prediction grid over the field of view
+    test_scans: int = 20                    # held-out simulated scans at poses drawn like the casts
+    band: float = 2.0                       # +- band sigma
+    cache_dir: Optional[str] = None         # override the models' cache_dir (GBP fits)
+
+
+@dataclass
+class HeteroFitConfig:
+    """Most likely heteroscedastic GP vs a constant-noise GP on ray-cast scans from an uncertain
+    heading (paper Fig. 3); gbptorch/experiments/hetero_fit.py. ``experiment=hetero_fit``."""
+
+    name: str = "hetero_fit"
+    _target_: str = "gbptorch.experiments.hetero_fit.run"
+    num_poses: int = 10                     # seeded random free poses
+    samples: int = 10                       # S training scans per pose (S x B points per fit)
+    test_scans: int = 10                    # held-out scans per pose
+    num_beams: Optional[int] = 31           # null: the sensor's
+    sigma_x: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0872665])  # heading sigma 5 deg
+    noise_std: Optional[float] = None       # m, Gaussian range noise on the casts; null: the sensor's noise.sigma_hit
+    nu: float = 2.5                         # Matern smoothness of the range kernel
+    distance: str = "unwrapped"             # angular distance of both kernels: unwrapped | arc | chordal
+    max_iter: int = 20                      # heteroscedastic rounds at most (stops when the marginal likelihood stops improving)
+    max_steps: int = 100                    # L-BFGS steps per GP fit
+    num_test_angles: int = 181              # prediction curves in the plot
+    band: float = 2.0                       # +- band sigma in the plot
+    clearance: float = 0.3                  # m from obstacles for the random poses
+    plot_pose: Optional[int] = None         # pose index to plot; null: the pose with the largest noise contrast
+
+
+def _timing_likelihood() -> Dict[str, Any]:
+    return dict(solvers=["full", "covariance", "precision", "state_space"], beams=[31, 61, 121, 241, 481],
+                samples=16, particles=100, full_particles=2, repeats=5, warmup=1, full_max_points=2000,
+                reference="covariance", model={})
+
+
+@dataclass
+class TimingConfig:
+    """Run time vs problem size (paper Fig. 4; gbptorch/experiments/timing.py): (1) a full filter
+    iteration (simulate, predict, build + evaluate) vs particles per model; (2) the GBP likelihood
+    vs the number of training points S x B per solver (the paper's full S*B GP, the replicate-
+    reduced dense solvers, the O(B) state-space solver; ``likelihood`` keys: solvers, beams (B),
+    samples (S), particles per timed call, full_particles scored by the full GP, repeats (the
+    minimum is reported), warmup, full_max_points (the full GP is skipped above, logged),
+    reference (max_rel_diff of every solver to it), model (GBPModel arguments))."""
+
+    name: str = "timing"
+    _target_: str = "gbptorch.experiments.timing.run"
+    models: Optional[List[str]] = _list("beam", "likelihood_field", "gbp")  # [] skips the filter part
+    num_beams: Optional[int] = 31
+    num_particles: List[int] = _list(100, 300, 1000, 3000)
+    repeats: int = 3
+    warmup: int = 1
+    likelihood: Any = field(default_factory=_timing_likelihood)  # null skips the solver part
+    cache_dir: Optional[str] = None
+
+
 #: experiment name -> its config class (registered as ``experiment/<name>``)
 EXPERIMENT_CONFIGS: Dict[str, type] = {cls().name: cls for cls in (
-    SimulateConfig, TrackingConfig, GlobalLocalizationConfig, KLDConfig, CompareConfig, ReplayConfig)}
+    SimulateConfig, TrackingConfig, GlobalLocalizationConfig, KLDConfig, CompareConfig, ReplayConfig,
+    PredictiveConfig, HeteroFitConfig, TimingConfig)}
 
 _PASSED = ("model", "model_library", "filter")  # configs handed over by train_eval.py, not settings
 

@@ -44,9 +44,8 @@ import math
 import statistics
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, List, Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import gpytorch
 import matplotlib.pyplot as plt
@@ -60,7 +59,7 @@ from gbptorch.experiments.common import (
     ResultsStore, build_sensor, check_device, check_float, check_floats, check_int, make_generator, mean_ci,
     run_signature, write_csv,
 )
-from gbptorch.experiments.configs import experiment
+from gbptorch.experiments.configs import HeteroFitConfig, experiment
 from gbptorch.geometry import wrap_angle
 from gbptorch.gp.heteroscedastic import MostLikelyHeteroscedasticGP
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
@@ -73,29 +72,6 @@ log = logging.getLogger("gbptorch")
 
 FIVE_DEGREES = math.radians(5.0)
 DISTANCES = ("unwrapped", "arc", "chordal")
-
-
-@dataclass
-class HeteroFitConfig:
-    """Most likely heteroscedastic GP vs a constant-noise GP on ray-cast scans from an uncertain
-    heading (paper Fig. 3); gbptorch/experiments/hetero_fit.py. ``experiment=hetero_fit``."""
-
-    name: str = "hetero_fit"
-    _target_: str = "gbptorch.experiments.hetero_fit.run"
-    num_poses: int = 10                     # seeded random free poses
-    samples: int = 10                       # S training scans per pose (S x B points per fit)
-    test_scans: int = 10                    # held-out scans per pose
-    num_beams: Optional[int] = 31           # null: the sensor's
-    sigma_x: List[float] = field(default_factory=lambda: [0.0, 0.0, 0.0872665])  # heading sigma 5 deg
-    noise_std: Optional[float] = None       # m, Gaussian range noise on the casts; null: the sensor's noise.sigma_hit
-    nu: float = 2.5                         # Matern smoothness of the range kernel
-    distance: str = "unwrapped"             # angular distance of both kernels: unwrapped | arc | chordal
-    max_iter: int = 20                      # heteroscedastic rounds at most (stops when the marginal likelihood stops improving)
-    max_steps: int = 100                    # L-BFGS steps per GP fit
-    num_test_angles: int = 181              # prediction curves in the plot
-    band: float = 2.0                       # +- band sigma in the plot
-    clearance: float = 0.3                  # m from obstacles for the random poses
-    plot_pose: Optional[int] = None         # pose index to plot; null: the pose with the largest noise contrast
 
 
 def nlpd(y: Tensor, mean: Tensor, var: Tensor) -> Tensor:

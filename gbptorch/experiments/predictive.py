@@ -38,9 +38,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, List, Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -50,7 +49,7 @@ from gbptorch.experiments.common import (
     ResultsStore, build_model, build_sensor, check_device, check_float, check_floats, check_int, make_generator,
     mean_ci, model_configs, model_signature, run_signature, write_csv,
 )
-from gbptorch.experiments.configs import experiment
+from gbptorch.experiments.configs import PredictiveConfig, experiment
 from gbptorch.geometry import wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.gbp import GBPModel
@@ -61,25 +60,6 @@ __all__ = ["run", "predict_at_pose", "resolve_pose", "PredictiveConfig"]
 log = logging.getLogger("gbptorch")
 
 FIVE_DEGREES = math.radians(5.0)
-
-
-@dataclass
-class PredictiveConfig:
-    """The GBP's predictive distribution of the range over the beam angle at one pose (paper
-    Fig. 1); gbptorch/experiments/predictive.py. ``experiment=predictive experiment.pose=[x,y,theta]``."""
-
-    name: str = "predictive"
-    _target_: str = "gbptorch.experiments.predictive.run"
-    models: Any = "gbp"                     # GBP configs of the model library: a name, a list or a mapping
-    pose: Optional[List[float]] = field(default_factory=lambda: [3.0, 7.0, 0.3])  # free; null: seeded random
-    clearance: float = 0.5                  # m, for the random pose
-    sigma_x: Optional[List[float]] = field(default_factory=lambda: [0.0, 0.0, 0.0872665])  # heading +-5 deg; null: the model's
-    samples: Optional[int] = 32             # S casts of the local model; null: the model's
-    num_beams: Optional[int] = 31           # training beams; null: the sensor's
-    num_test_angles: int = 361              # dense prediction grid over the field of view
-    test_scans: int = 20                    # held-out simulated scans at poses drawn like the casts
-    band: float = 2.0                       # +- band sigma
-    cache_dir: Optional[str] = None         # override the models' cache_dir (GBP fits)
 
 
 def resolve_pose(grid: OccupancyGrid, pose: Optional[Sequence[float]], seed: int, clearance: float,

@@ -64,6 +64,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from gbptorch.experiments.configs import TimingConfig, experiment
 from gbptorch.experiments.common import (
     ResultsStore, build_filter, build_model, build_sensor, check_device, check_int, check_ints, make_generator,
     model_configs, model_signature, run_signature, write_csv,
@@ -82,10 +83,7 @@ log = logging.getLogger("gbptorch")
 #: the solvers of the likelihood part (module docstring)
 LIKELIHOOD_SOLVERS = ("full", "covariance", "precision", "state_space")
 #: the likelihood part's settings and their defaults (``experiment.likelihood``)
-LIKELIHOOD_DEFAULTS: dict[str, Any] = dict(solvers=list(LIKELIHOOD_SOLVERS), beams=[31, 61, 121, 241, 481],
-                                           samples=16, particles=100, full_particles=2, repeats=5, warmup=1,
-                                           full_max_points=2000,
-                                           reference="covariance", model={})
+LIKELIHOOD_DEFAULTS: dict[str, Any] = TimingConfig().likelihood
 #: GBPModel arguments the full S·B GP does not implement (it is the paper's model)
 _FULL_UNSUPPORTED = dict(outlier_probability=0.0, range_offset=0.0, moments="samples", backend="batched")
 
@@ -310,22 +308,17 @@ def _likelihood_summary(units: Mapping[str, Any], cfg: dict) -> tuple[dict, dict
     return slopes, diffs
 
 
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu",
-        models: Any = None, model: Optional[Mapping[str, Any]] = None,
-        model_library: Optional[Mapping[str, Any]] = None, filter: Optional[Mapping[str, Any]] = None,
-        num_beams: Optional[int] = 31, num_particles: Sequence[int] = (100, 300, 1000, 3000), repeats: int = 3,
-        warmup: int = 1, likelihood: Optional[Mapping[str, Any]] = None, cache_dir: Optional[str] = None,
-        **unknown: Any) -> dict:
+@experiment(TimingConfig)
+def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+        model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
+        filter: Optional[Mapping[str, Any]] = None, models: Any, num_beams: Optional[int],
+        num_particles: Sequence[int], repeats: int, warmup: int, likelihood: Optional[Mapping[str, Any]],
+        cache_dir: Optional[str]) -> dict:
     """Run the timing study (module docstring); returns the results dict (also on disk;
     ``units``: this run's).
 
-    ``models=[]`` skips the filter part; ``likelihood=None`` (the default of a library call;
-    ``conf/experiment/timing.yaml`` turns it on) skips the likelihood part. An unknown setting
-    is a ``ValueError`` naming it."""
-    if unknown:
-        raise ValueError(f"experiment timing: unknown settings {sorted(unknown)}")
+    ``models=[]`` skips the filter part; ``likelihood=None`` skips the likelihood part."""
     params = dict(locals())
-    params.pop("unknown")
     check_device(device)
     check_int("experiment.num_beams", num_beams, optional=True)
     counts = check_ints("experiment.num_particles", num_particles)
