@@ -26,17 +26,31 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from gbptorch.validation import integer, number
+
 __all__ = ["LaserScan", "beam_angles"]
 
 
 def beam_angles(num_beams: int, fov: float = math.pi, dtype=torch.float32, device=None) -> Tensor:
     """``(B,)`` evenly spaced angles covering ``fov`` symmetrically, e.g. 181 beams over 180°
     give -90°..90° in 1° steps (``fov`` includes both end beams)."""
-    if num_beams < 1:
-        raise ValueError(f"num_beams must be >= 1, got {num_beams}")
+    num_beams = integer(num_beams, "num_beams", low=1)
+    fov = number(fov, "fov (radians)", low=0.0, low_open=num_beams > 1)
     if num_beams == 1:
         return torch.zeros(1, dtype=dtype, device=device)
     return torch.linspace(-fov / 2, fov / 2, num_beams, dtype=dtype, device=device)
+
+
+def _real_tensor(value, name: str, device=None) -> Tensor:
+    """``value`` as a tensor of real numbers: bool (True is not 1 m) and complex values (the
+    imaginary part would be dropped) are rejected, as are strings and other objects."""
+    try:
+        t = value if isinstance(value, Tensor) else torch.as_tensor(value, device=device)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise TypeError(f"{name} must be an array of real numbers, got {type(value).__name__}: {exc}") from None
+    if t.dtype == torch.bool or t.is_complex():
+        raise TypeError(f"{name} must be real numbers (a floating-point tensor), got dtype {t.dtype}")
+    return t if device is None else t.to(device)
 
 
 @dataclass
@@ -62,10 +76,10 @@ class LaserScan:
     range_max: float = 30.0
 
     def __post_init__(self) -> None:
-        self.ranges = torch.as_tensor(self.ranges)
+        self.ranges = _real_tensor(self.ranges, "ranges")
         if not self.ranges.is_floating_point():
             self.ranges = self.ranges.to(torch.get_default_dtype())
-        self.angles = torch.as_tensor(self.angles, device=self.ranges.device)
+        self.angles = _real_tensor(self.angles, "angles", device=self.ranges.device)
         if not self.angles.is_floating_point():
             self.angles = self.angles.to(self.ranges.dtype)
         self.validate()
@@ -100,9 +114,11 @@ class LaserScan:
             raise ValueError(f"angles must be finite: angle {i} is {float(self.angles[i])}")
         if self.angles.numel() > 1 and not bool((self.angles[1:] > self.angles[:-1]).all()):
             raise ValueError("angles must be strictly increasing")
-        if not (math.isfinite(self.range_max) and self.range_max > 0):
+        range_max = number(self.range_max, "range_max", finite=False)
+        range_min = number(self.range_min, "range_min", finite=False)
+        if not (math.isfinite(range_max) and range_max > 0):
             raise ValueError(f"range_max must be a positive finite number, got {self.range_max}")
-        if not (math.isfinite(self.range_min) and 0 <= self.range_min < self.range_max):
+        if not (math.isfinite(range_min) and 0 <= range_min < range_max):
             raise ValueError(f"need 0 <= range_min < range_max, got {self.range_min}, {self.range_max}")
 
     # ----------------------------------------------------------------- REP 117 masks

@@ -26,6 +26,7 @@ from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast import RayCaster, make_caster
 from gbptorch.scans import beam_angles
 from gbptorch.sim import ScanSimulator
+from gbptorch.validation import boolean, integer, number
 from gbptorch.world import World, richer_world
 
 __all__ = ["Sensor", "canonical_angles"]
@@ -38,7 +39,8 @@ def canonical_angles(num_beams: int, fov: float = math.pi, dtype=torch.float32, 
     """``(B,)`` beam angles: :func:`gbptorch.scans.beam_angles` computed in float64 and rounded
     to 1e-9 rad before the cast to ``dtype``, so beams that coincide in two beam counts (31 beams
     are every 6th of 181) get bit-identical angles and shared casts reproduce exactly."""
-    a = beam_angles(int(num_beams), float(fov), dtype=torch.float64)
+    a = beam_angles(integer(num_beams, "num_beams", low=1), number(fov, "fov", low=0.0, low_open=True),
+                    dtype=torch.float64)
     return (torch.round(a * 1e9) / 1e9).to(dtype=dtype, device=device)
 
 
@@ -72,10 +74,14 @@ class Sensor:
             raise ValueError(f"sensor config: unknown keys {unknown}; expected some of {list(SENSOR_KEYS)}")
         if "range_max" not in cfg:
             raise ValueError("sensor config: 'range_max' is required")
-        range_max = float(cfg["range_max"])
+        range_max = number(cfg["range_max"], "sensor.range_max", low=0.0, low_open=True)
+        range_min = number(cfg.get("range_min", 0.0), "sensor.range_min", low=0.0)
+        unknown_is_occupied = boolean(cfg.get("unknown_is_occupied", False), "sensor.unknown_is_occupied")
+        b = integer(cfg["num_beams"] if num_beams is None else num_beams, "sensor.num_beams", low=1)
+        fov = number(cfg.get("fov", math.pi), "sensor.fov (radians)", low=0.0, low_open=True)
         if caster is None:
             caster = make_caster(str(cfg.get("caster", "exact")), grid, range_max,
-                                 unknown_is_occupied=bool(cfg.get("unknown_is_occupied", False)))
+                                 unknown_is_occupied=unknown_is_occupied)
         noise = dict(cfg.get("noise", {}) or {})
         world, sim_caster, objects = None, caster, None
         if cfg.get("world") is not None:
@@ -84,9 +90,8 @@ class Sensor:
                                  f"got {cfg['world']!r}")
             world = richer_world(grid, **dict(cfg["world"]))
             sim_caster = make_caster(str(cfg.get("caster", "exact")), world.grid.to(grid.device), range_max,
-                                     unknown_is_occupied=bool(cfg.get("unknown_is_occupied", False)))
+                                     unknown_is_occupied=unknown_is_occupied)
             objects = world.objects
-        sim = ScanSimulator(sim_caster, range_min=float(cfg.get("range_min", 0.0)), people=objects, **noise)
-        b = int(cfg["num_beams"] if num_beams is None else num_beams)
-        angles = canonical_angles(b, float(cfg.get("fov", math.pi)), dtype=dtype, device=device)
-        return cls(angles, caster, sim, float(cfg.get("range_min", 0.0)), range_max, world)
+        sim = ScanSimulator(sim_caster, range_min=range_min, people=objects, **noise)
+        angles = canonical_angles(b, fov, dtype=dtype, device=device)
+        return cls(angles, caster, sim, range_min, range_max, world)

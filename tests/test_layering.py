@@ -12,8 +12,8 @@ ROOT = Path(__file__).resolve().parents[1] / "gbptorch"
 
 #: package (or top-level module) -> layer
 LAYERS = {
-    "_jit": 0, "geometry": 0, "scans": 0, "threads": 0,
-    "motion": 1,
+    "_jit": 0, "geometry": 0, "threads": 0, "validation": 0,
+    "motion": 1, "scans": 1,  # scans checks its range limits with validation
     "maps": 1, "gp": 1,
     "raycast": 2, "data": 2, "plotting": 2,
     "mapping": 3, "sim": 3,

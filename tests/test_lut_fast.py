@@ -288,20 +288,21 @@ def test_grad_and_half_inputs_use_torch_path(monkeypatch):
 
 @needs_numba
 def test_nan_input_behaves_as_reference(monkeypatch):
-    """Non-finite inputs are left to the torch path: a NaN start raises there (an index out of
-    range) and therefore here too, instead of reading out of bounds in the kernel."""
+    """Non-finite inputs never reach the kernel: ``cast`` rejects NaN / infinite poses and angles
+    with a ValueError naming them (both paths); the flat ``cast_rays`` is left to the torch path,
+    where a NaN start raises (an index out of range) instead of reading out of bounds."""
     lut = caster("office")
     poses = mixed_poses(lut.grid, 20, seed=10)
     angles = torch.linspace(-1.0, 1.0, 7)
     bad = poses.clone()
     bad[3, 0] = float("nan")
-    with pytest.raises((IndexError, RuntimeError)):
+    with pytest.raises(ValueError, match="poses must be finite"):
         reference(monkeypatch, lut.cast, bad, angles)
-    with pytest.raises((IndexError, RuntimeError)):
+    with pytest.raises(ValueError, match="poses must be finite"):
         lut.cast(bad, angles)
     bad_angles = angles.clone()
     bad_angles[2] = float("inf")
-    with pytest.raises((IndexError, RuntimeError)):
+    with pytest.raises(ValueError, match="angles must be finite"):
         lut.cast(poses, bad_angles)
     x, y, th = poses[:, 0].clone(), poses[:, 1].clone(), poses[:, 2].clone()
     th[5] = float("nan")

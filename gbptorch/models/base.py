@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from gbptorch.geometry import sensor_to_world, wrap_angle
 from gbptorch.raycast.base import accepts_poses, as_poses
 from gbptorch.scans import LaserScan
+from gbptorch.validation import integer, tensor
 
 __all__ = ["MeasurementModel", "check_finite_poses", "sample_region_poses", "scan_beams"]
 
@@ -53,10 +54,9 @@ def sample_region_poses(
     size ``(dx, dy, dtheta)``); ``region="gaussian"``: ``pose + extent * N(0, I)`` (``extent`` =
     standard deviations). A scalar ``extent`` applies to x and y, with the heading unchanged.
     """
-    if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}")
+    samples = integer(samples, "samples", low=1)
     poses = as_poses(poses)
-    ext = torch.as_tensor(extent, dtype=poses.dtype, device=poses.device)
+    ext = tensor(extent, "extent", dtype=poses.dtype, device=poses.device)  # finite
     if ext.dim() == 0:
         ext = torch.stack([ext, ext, torch.zeros_like(ext)])
     if ext.shape[-1] != 3:
@@ -114,9 +114,8 @@ class MeasurementModel(nn.Module, ABC):
 
     def __init__(self, sensor_offset: Optional[Sequence[float]] = None) -> None:
         super().__init__()
-        offset = torch.zeros(3) if sensor_offset is None else torch.as_tensor(sensor_offset, dtype=torch.float32)
-        if offset.shape != (3,):
-            raise ValueError(f"sensor_offset must be (x, y, theta), got shape {tuple(offset.shape)}")
+        offset = (torch.zeros(3) if sensor_offset is None else
+                  tensor(sensor_offset, "sensor_offset (x, y, theta)", shape=(3,), dtype=torch.float32))
         self.register_buffer("sensor_offset", offset)
 
     @_pose_method

@@ -31,8 +31,8 @@ The max-range reading, exactly:
 Numerics:
     Everything is in log space (``logaddexp``; ``log eta`` from two non-negative ``erf`` terms,
     so no cancellation). For ``z* -> 0`` (a pose inside a wall) ``p_short`` would collapse to a
-    point mass at 0: its support is floored at ``short_floor`` (1 mm), which keeps it normalised
-    and finite. Far-tail beams give large negative but finite log-densities (``p_rand`` floors
+    point mass at 0: its support is floored at ``short_floor`` (1 mm, or ``range_max`` if that is
+    smaller), which keeps it normalised and finite. Far-tail beams give large negative but finite log-densities (``p_rand`` floors
     them when ``w_rand > 0``). With ``max_bin = 0``, ``w_rand > 0`` and no parameter gradient
     requested, :class:`BeamModel` evaluates the mixture in linear space with in-place ops (its
     log cannot underflow since the density is at least ``w_rand / range_max``); it matches the
@@ -50,6 +50,7 @@ from torch import Tensor, nn
 from gbptorch.models.base import MeasurementModel, scan_beams
 from gbptorch.raycast.base import RayCaster
 from gbptorch.scans import LaserScan
+from gbptorch.validation import integer, number
 
 __all__ = [
     "BeamModel",
@@ -111,7 +112,7 @@ def beam_component_log_densities(
     s2 = sigma_hit * math.sqrt(2.0)
     # log(1/eta): two non-negative erf terms (z* in [0, range_max]) -> no cancellation
     log_norm = torch.log(0.5 * (torch.erf(zs / s2) + torch.erf((range_max - zs) / s2)))
-    zs_short = zs.clamp(min=short_floor)
+    zs_short = zs.clamp(min=min(short_floor, range_max))  # the floor never reaches past range_max
     log_short_norm = torch.log(lambda_short) - _log1mexp(-lambda_short * zs_short)
     neg_inf = torch.tensor(-math.inf, dtype=z.dtype, device=z.device)
     if max_bin > 0.0:
@@ -173,7 +174,7 @@ def _fast_beam_log_density(z: Tensor, z_star: Tensor, is_max: Tensor, range_max:
     norm = torch.erf(zs * k).add_(torch.erf((range_max - zs) * k))  # 2 / eta
     res = (z - zs).mul_(k)
     p = res.square_().neg_().exp_().mul_(2.0 * w[0] / (sigma_hit * math.sqrt(2.0 * math.pi))).div_(norm)
-    top = zs.clamp(min=short_floor)
+    top = zs.clamp(min=min(short_floor, range_max))
     p_short = torch.expm1(-lambda_short * top).neg_().reciprocal_().mul_(torch.exp(-lambda_short * z))
     p_short.mul_(w[1] * lambda_short)
     p.add_(p_short.masked_fill_(z > top, 0.0)).add_(w[3] / range_max)
@@ -181,7 +182,14 @@ def _fast_beam_log_density(z: Tensor, z_star: Tensor, is_max: Tensor, range_max:
 
 
 def _check_weights(weights: Sequence[float]) -> Tensor:
-    w = torch.as_tensor([float(v) for v in weights], dtype=torch.float64)
+    names = _COMPONENTS if len(weights) == 4 else [f"weight {i}" for i in range(len(weights))]
+    vals = []
+    for n, v in zip(names, weights):
+        try:
+            vals.append(number(v, n, finite=False))  # a string or None: TypeError naming the weight
+        except ValueError:
+            vals.append(math.nan)  # NaN: reported below, with all four weights
+    w = torch.as_tensor(vals, dtype=torch.float64)
     if w.shape != (4,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) <= 0:
         raise ValueError(f"mixture weights (w_hit, w_short, w_max, w_rand) must be 4 finite non-negative numbers "
                          f"with a positive sum, got {list(weights)}")
@@ -189,10 +197,13 @@ def _check_weights(weights: Sequence[float]) -> Tensor:
 
 
 def _check_positive(value: float, name: str) -> float:
-    value = float(value)
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value}")
-    return value
+    return number(value, name, low=0.0, low_open=True)
+
+
+def _check_max_bin(max_bin: float, range_max: float, where: str = "range_max") -> None:
+    if max_bin >= range_max:
+        raise ValueError(f"max_bin must lie in [0, range_max): got max_bin={max_bin:g} >= {where}={range_max:g} "
+                         f"(the max-range bin would hold more than the whole range)")
 
 
 class BeamModel(MeasurementModel):
@@ -262,12 +273,12 @@ class BeamModel(MeasurementModel):
                                           requires_grad=trainable)
         self.raw_lambda_short = nn.Parameter(
             torch.tensor(math.log(_check_positive(lambda_short, "lambda_short"))), requires_grad=trainable)
-        if not (math.isfinite(max_bin) and max_bin >= 0):
-            raise ValueError(f"max_bin must be >= 0, got {max_bin}")
-        self.max_bin = float(max_bin)
+        self.max_bin = number(max_bin, "max_bin", low=0.0)
         self.range_max = None if range_max is None else _check_positive(range_max, "range_max")
-        self.chunk_beams = int(chunk_beams)
-        self.cast_chunk_beams = int(cast_chunk_beams)
+        if self.range_max is not None:
+            _check_max_bin(self.max_bin, self.range_max)
+        self.chunk_beams = integer(chunk_beams, "chunk_beams", low=1)
+        self.cast_chunk_beams = integer(cast_chunk_beams, "cast_chunk_beams", low=1)
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -326,6 +337,8 @@ class BeamModel(MeasurementModel):
         if z_star is None:
             z_star = self.expected_ranges(poses, scan.angles)
         range_max = scan.range_max if self.range_max is None else self.range_max
+        if self.max_bin > 0.0 and self.range_max is None:
+            _check_max_bin(self.max_bin, range_max, "the scan's range_max")
         lw = self.log_weights.to(poses.dtype)
         sigma, lam = self.sigma_hit.to(poses.dtype), self.lambda_short.to(poses.dtype)
         is_max = is_max | (ranges >= range_max)
@@ -346,6 +359,8 @@ class BeamModel(MeasurementModel):
         z_star = casts.float()
         s = casts.shape[1]
         range_max = scans.range_max if self.range_max is None else self.range_max
+        if self.max_bin > 0.0 and self.range_max is None:
+            _check_max_bin(self.max_bin, range_max, "the scans' range_max")
         lw, sigma, lam = self.log_weights.float(), self.sigma_hit.float(), self.lambda_short.float()
         out = torch.empty(scans.ranges.shape[0], casts.shape[0], dtype=torch.float64, device=casts.device)
         for t in range(scans.ranges.shape[0]):
@@ -410,7 +425,7 @@ def sample_beam_ranges(
     b = torch.special.ndtr((range_max - zs) / sigma_hit)
     hit = (zs + sigma_hit * torch.special.ndtri(a + u * (b - a))).clamp(0.0, range_max * (1 - 1e-12))
     # short: truncated exponential on [0, max(z*, floor)]
-    top = zs.clamp(min=_SHORT_FLOOR)
+    top = zs.clamp(min=min(_SHORT_FLOOR, range_max))
     short = -torch.log1p(u * torch.expm1(-lambda_short * top)) / lambda_short
     rand = u * range_max
     out = torch.where(comp == 0, hit, torch.where(comp == 1, short, torch.where(comp == 2, torch.full_like(u, range_max),

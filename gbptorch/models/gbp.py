@@ -122,6 +122,7 @@ from gbptorch.gp.state_space import (
     state_space_exact,
 )
 from gbptorch.models.base import Extent, MeasurementModel, sample_region_poses
+from gbptorch.validation import integer, number, optional_number, tensor
 from gbptorch.raycast.base import RayCaster
 from gbptorch.scans import LaserScan
 
@@ -279,7 +280,7 @@ class GBPModel(MeasurementModel):
         _dtype_name(dtype)
         if distance not in ("chordal", "arc", "unwrapped"):
             raise ValueError(f"distance must be 'unwrapped', 'arc' or 'chordal', got {distance!r}")
-        if float(nu) not in (0.5, 1.5, 2.5):
+        if number(nu, "nu") not in (0.5, 1.5, 2.5):
             raise ValueError(f"nu must be 0.5, 1.5 or 2.5, got {nu}")
         if backend not in ("batched", "gpytorch"):
             raise ValueError(f"backend must be 'batched' or 'gpytorch', got {backend!r}")
@@ -291,27 +292,29 @@ class GBPModel(MeasurementModel):
             raise ValueError(f"outlier_test must be one of {OUTLIER_TESTS}, got {outlier_test!r}")
         if max_range_readings not in MAX_RANGE_READINGS:
             raise ValueError(f"max_range_readings must be one of {MAX_RANGE_READINGS}, got {max_range_readings!r}")
-        if int(samples) < 1:
-            raise ValueError(f"samples must be >= 1, got {samples}")
-        if int(chunk_size) < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-        if int(max_work_bytes) < 1:
-            raise ValueError(f"max_work_bytes must be >= 1, got {max_work_bytes}")
-        if outlier_density is not None and not (math.isfinite(float(outlier_density)) and float(outlier_density) > 0):
-            raise ValueError(f"outlier_density must be positive (or None), got {outlier_density}")
+        samples = integer(samples, "samples", low=1)
+        chunk_size = integer(chunk_size, "chunk_size", low=1)
+        max_work_bytes = integer(max_work_bytes, "max_work_bytes", low=1)
+        outlier_density = optional_number(outlier_density, "outlier_density (or None)", low=0.0, low_open=True)
+        seed = integer(seed, "seed", low=0, high=2**63 - 1)
+        if priors is not None and not isinstance(priors, Mapping):
+            raise TypeError(f"priors must be a mapping of hyper-parameter name -> prior (or None), "
+                            f"got {type(priors).__name__}")
+        if not isinstance(moments, (str, Mapping)) and not all(hasattr(moments, a) for a in ("sigma_x", "range_max", "grid")):
+            raise TypeError(f"moments must be one of {MOMENT_SOURCES} or a MomentTable, got {moments!r}")
         self.caster = caster
-        self.samples = int(samples)
+        self.samples = samples
         self.nu = float(nu)
         self.distance = distance
         self.dtype = dtype
-        self.seed = int(seed)
+        self.seed = seed
         self.antithetic = bool(antithetic)
         self.common_random_numbers = bool(common_random_numbers)
         self.backend = backend
         self.solver = solver
-        self.chunk_size = int(chunk_size)
-        self.max_work_bytes = int(max_work_bytes)
-        self.outlier_density = None if outlier_density is None else float(outlier_density)
+        self.chunk_size = chunk_size
+        self.max_work_bytes = max_work_bytes
+        self.outlier_density = outlier_density
         self.outlier_method = outlier_method
         self.outlier_test = outlier_test
         self.max_range_readings = max_range_readings
@@ -417,43 +420,27 @@ class GBPModel(MeasurementModel):
         checked: dict[str, Any] = {}
         for k, val in values.items():
             if k in HYPERPARAMETERS:
-                try:
-                    x = float(val)
-                except (TypeError, ValueError):
-                    raise ValueError(f"GBPModel: {k} must be a number, got {val!r}") from None
-                if not math.isfinite(x) or (k != "noise_mean" and x <= 0):
-                    need = "finite" if k == "noise_mean" else "positive and finite"
-                    raise ValueError(f"GBPModel: {k} must be {need}, got {val}")
+                x = (number(val, f"GBPModel: {k}") if k == "noise_mean" else
+                     number(val, f"GBPModel: {k}", low=0.0, low_open=True))
                 lo, hi = self._bounds[k]
                 if not lo < x < hi:
                     raise ValueError(f"GBPModel: {k} = {x:g} is outside its physical bounds ({lo:g}, {hi:g}) "
                                      f"(caster max range {self.caster.range_max:g} m)")
                 checked[k] = x
             elif k == "variance_floor":
-                x = float(val)
-                if not (math.isfinite(x) and x > 0):
-                    raise ValueError(f"GBPModel: variance_floor must be positive and finite, got {val}")
-                checked[k] = x
+                checked[k] = number(val, "GBPModel: variance_floor", low=0.0, low_open=True)
             elif k == "range_offset":
-                x = float(val)
-                if not (math.isfinite(x) and abs(x) < 1.0):
-                    raise ValueError(f"GBPModel: range_offset must be finite and below 1 m in size, got {val}")
-                checked[k] = x
+                checked[k] = number(val, "GBPModel: range_offset (m)", low=-1.0, high=1.0, low_open=True,
+                                    high_open=True)
             elif k == "sigma_x":
-                sx = torch.as_tensor(val, dtype=torch.float64)
-                if sx.shape != (3,) or bool((sx < 0).any()) or not bool(torch.isfinite(sx).all()):
+                sx = tensor(val, "GBPModel: sigma_x (three non-negative numbers)", shape=(3,), dtype=torch.float64)
+                if bool((sx < 0).any()):
                     raise ValueError(f"GBPModel: sigma_x must be three non-negative finite numbers, got {val}")
                 checked[k] = sx
             elif k in ("outlier_probability", "outlier_short_fraction"):
-                x = float(val)
-                if not (math.isfinite(x) and 0.0 <= x < 1.0):
-                    raise ValueError(f"GBPModel: {k} must be in [0, 1), got {val}")
-                checked[k] = x
+                checked[k] = number(val, f"GBPModel: {k}", low=0.0, high=1.0, high_open=True)
             elif k == "outlier_short_rate":
-                x = float(val)
-                if not (math.isfinite(x) and 0.0 < x <= 1e3):
-                    raise ValueError(f"GBPModel: outlier_short_rate must be in (0, 1000] 1/m, got {val}")
-                checked[k] = x
+                checked[k] = number(val, "GBPModel: outlier_short_rate (1/m)", low=0.0, high=1e3, low_open=True)
             else:
                 raise KeyError(f"unknown GBP hyper-parameter {k!r}; known: "
                                f"{HYPERPARAMETERS + ('variance_floor', 'range_offset', 'sigma_x', 'outlier_probability', 'outlier_short_fraction', 'outlier_short_rate')}")
@@ -838,7 +825,7 @@ class GBPModel(MeasurementModel):
     def sample_poses(self, poses: Tensor, generator: Optional[torch.Generator] = None,
                      samples: Optional[int] = None) -> Tensor:
         """The ``S`` poses ``x_s ~ N(x, diag(sigma_x^2))`` behind each local model: ``(P, 3) -> (P, S, 3)``."""
-        s = self.samples if samples is None else int(samples)
+        s = self.samples if samples is None else integer(samples, "samples", low=1)
         e = self._unit_offsets(s, "gaussian", generator, poses.shape[0]).to(poses)
         out = poses[:, None, :] + e * self.sigma_x.to(poses)
         return torch.cat([out[..., :2], wrap_angle(out[..., 2:])], dim=-1)
@@ -1166,12 +1153,11 @@ class GBPModel(MeasurementModel):
         self.check_inputs(scan, poses)
         if region not in ("uniform", "gaussian"):
             raise ValueError(f"region must be 'uniform' or 'gaussian', got {region!r}")
-        if samples < 1:
-            raise ValueError(f"samples must be >= 1, got {samples}")
+        samples = integer(samples, "samples", low=1)
         if generator is not None and not self.common_random_numbers and not self.antithetic:
             xs = sample_region_poses(poses, extent, samples, region, generator)
         else:
-            ext = torch.as_tensor(extent, dtype=poses.dtype, device=poses.device)
+            ext = tensor(extent, "extent", dtype=poses.dtype, device=poses.device)  # finite
             if ext.dim() == 0:
                 ext = torch.stack([ext, ext, torch.zeros_like(ext)])
             if ext.shape[-1] != 3:

@@ -37,6 +37,7 @@ from torch import Tensor
 from gbptorch.geometry import wrap_angle
 from gbptorch.models.base import MeasurementModel, check_finite_poses
 from gbptorch.raycast.base import as_poses
+from gbptorch.validation import number, optional_number, tensor
 
 __all__ = ["LandmarkObservation", "LandmarkModel"]
 
@@ -64,7 +65,10 @@ class LandmarkObservation:
         if not self.ranges.is_floating_point():
             self.ranges = self.ranges.to(torch.get_default_dtype())
         self.bearings = torch.as_tensor(self.bearings, dtype=self.ranges.dtype, device=self.ranges.device)
-        self.correspondences = torch.as_tensor(self.correspondences, device=self.ranges.device).long()
+        corr = torch.as_tensor(self.correspondences, device=self.ranges.device)
+        if not corr.is_floating_point() or bool((corr == corr.round()).all()):  # whole numbers only
+            corr = corr.long()
+        self.correspondences = corr  # 1.5 stays float: validate() rejects it
         if self.signatures is None:
             self.signatures = torch.zeros_like(self.ranges)
         self.signatures = torch.as_tensor(self.signatures, dtype=self.ranges.dtype, device=self.ranges.device)
@@ -155,23 +159,23 @@ class LandmarkModel(MeasurementModel):
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
-        lm = torch.as_tensor(landmarks, dtype=torch.float32)
+        lm = tensor(landmarks, "landmarks", dtype=torch.float32, finite=False)
         if lm.dim() != 2 or lm.shape[1] not in (2, 3) or lm.shape[0] == 0:
             raise ValueError(f"landmarks must be (L, 3) (x, y, signature) or (L, 2), got {tuple(lm.shape)}")
         if lm.shape[1] == 2:
             lm = torch.cat([lm, torch.zeros(lm.shape[0], 1, dtype=lm.dtype, device=lm.device)], dim=1)
         if not bool(torch.isfinite(lm).all()):
             raise ValueError("landmarks must be finite")
-        for name, v in (("sigma_r", sigma_r), ("sigma_phi", sigma_phi)) + ((("sigma_s", sigma_s),) if sigma_s is not None else ()):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be positive, got {v}")
-        if not (0.0 < z_det <= 1.0):
-            raise ValueError(f"z_det must be in (0, 1], got {z_det}")
+        sigma_r = number(sigma_r, "sigma_r", low=0.0, low_open=True)
+        sigma_phi = number(sigma_phi, "sigma_phi", low=0.0, low_open=True)
+        sigma_s = optional_number(sigma_s, "sigma_s", low=0.0, low_open=True)
+        z_det = number(z_det, "z_det", low=0.0, high=1.0, low_open=True)
         self.use_signatures = sigma_s is not None
         log_fp = -math.inf
         if z_det < 1.0:
-            if r_max is None or not (math.isfinite(r_max) and r_max > 0):
-                raise ValueError(f"z_det < 1 needs a positive r_max for the false-positive density, got {r_max}")
+            if r_max is None:
+                raise ValueError("z_det < 1 needs a positive r_max for the false-positive density, got None")
+            r_max = number(r_max, "r_max (of the false-positive density)", low=0.0, low_open=True)
             log_fp = -math.log(r_max) - math.log(2 * math.pi)
             if self.use_signatures:
                 if signature_range is None or not float(signature_range[1]) > float(signature_range[0]):

@@ -45,6 +45,7 @@ from torch import Tensor
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.models.base import MeasurementModel, scan_beams
 from gbptorch.scans import LaserScan
+from gbptorch.validation import integer, number, optional_number
 
 __all__ = ["LikelihoodFieldModel"]
 
@@ -103,27 +104,23 @@ class LikelihoodFieldModel(MeasurementModel):
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
-        for name, v in (("w_hit", w_hit), ("w_rand", w_rand)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite non-negative number, got {v}")
+        w_hit = number(w_hit, "w_hit", low=0.0)
+        w_rand = number(w_rand, "w_rand", low=0.0)
         if w_hit + w_rand <= 0:
             raise ValueError("w_hit and w_rand cannot both be 0")
-        if not (math.isfinite(sigma_hit) and sigma_hit > 0):
-            raise ValueError(f"sigma_hit must be positive, got {sigma_hit}")
-        if not (math.isfinite(max_dist) and max_dist > 0):
-            raise ValueError(f"max_dist must be a positive finite number, got {max_dist}")
+        sigma_hit = number(sigma_hit, "sigma_hit", low=0.0, low_open=True)
+        max_dist = number(max_dist, "max_dist", low=0.0, low_open=True)
         if interpolation not in ("bilinear", "nearest"):
             raise ValueError(f"interpolation must be 'bilinear' or 'nearest', got {interpolation!r}")
         if off_map not in ("max_dist", "clamp"):
             raise ValueError(f"off_map must be 'max_dist' or 'clamp', got {off_map!r}")
-        if range_max is not None and not (math.isfinite(range_max) and range_max > 0):
-            raise ValueError(f"range_max must be a positive finite number, got {range_max}")
+        range_max = optional_number(range_max, "range_max", low=0.0, low_open=True)
         self.grid = grid
         self.max_dist = float(max_dist)
         self.interpolation = interpolation
         self.off_map = off_map
         self.range_max = None if range_max is None else float(range_max)
-        self.chunk_beams = int(chunk_beams)
+        self.chunk_beams = integer(chunk_beams, "chunk_beams", low=1)
         self.register_buffer("w_hit", torch.tensor(float(w_hit)))
         self.register_buffer("w_rand", torch.tensor(float(w_rand)))
         self.register_buffer("sigma_hit", torch.tensor(float(sigma_hit)))
@@ -143,7 +140,14 @@ class LikelihoodFieldModel(MeasurementModel):
         sigma = float(self.sigma_hit)
         w_hit, w_rand = float(self.w_hit), float(self.w_rand)
         log_a = math.log(w_hit) - math.log(sigma) - _LOG_SQRT_2PI if w_hit > 0 else -math.inf
-        return log_a, 0.5 / (sigma * sigma), w_rand / range_max
+        k = 0.5 / (sigma * sigma)
+        top = torch.finfo(dtype).max
+        if w_hit > 0 and not (k < top and log_a < math.log(top)):
+            # 1 / sigma^2 overflows in dtype: 0 * inf = NaN at distance 0, inf * 0 far away
+            raise ValueError(f"sigma_hit = {sigma:g} m is too small to evaluate in {dtype}: 1 / sigma_hit^2 "
+                             f"overflows (need sigma_hit > {math.sqrt(0.5 / top):.2g} m; float64 poses allow "
+                             f"down to {math.sqrt(0.5 / torch.finfo(torch.float64).max):.2g} m)")
+        return log_a, k, w_rand / range_max
 
     def _bilinear_coefficients(self, dist_flat: Tensor) -> Tensor:
         """``(Hp * Wp, 4)`` per padded cell ``(i, j)``: the patch ``d = a + b fu + fv (c + e fu)``

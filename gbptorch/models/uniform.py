@@ -20,6 +20,7 @@ from torch import Tensor
 
 from gbptorch.models.base import MeasurementModel, scan_beams
 from gbptorch.scans import LaserScan
+from gbptorch.validation import optional_number
 
 __all__ = ["UniformModel"]
 
@@ -39,9 +40,7 @@ class UniformModel(MeasurementModel):
 
     def __init__(self, range_max: Optional[float] = None, sensor_offset: Optional[Sequence[float]] = None) -> None:
         super().__init__(sensor_offset)
-        if range_max is not None and not (math.isfinite(range_max) and range_max > 0):
-            raise ValueError(f"range_max must be a positive finite number, got {range_max}")
-        self.range_max = None if range_max is None else float(range_max)
+        self.range_max = optional_number(range_max, "range_max", low=0.0, low_open=True)
 
     def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:
         """``log p(z | x)`` for robot poses ``poses (P, 3)`` (world) -> ``(P,)`` in the poses' dtype."""

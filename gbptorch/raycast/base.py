@@ -30,8 +30,9 @@ Gradients:
 from __future__ import annotations
 
 import functools
-import warnings
 import inspect
+import math
+import warnings
 from abc import ABC, abstractmethod
 from typing import Any, Callable, Optional
 
@@ -40,6 +41,7 @@ import torch
 from torch import Tensor
 
 from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.validation import boolean, check_finite, number
 
 __all__ = ["RayCaster", "as_poses", "accepts_poses"]
 
@@ -149,10 +151,28 @@ def _cast_inputs(fn: Callable) -> Callable:
             poses = as_poses(poses, "poses", _grid_device(self), allow_half=True)
         if not (isinstance(angles, Tensor) and angles.is_floating_point()):
             angles = as_poses(angles, "angles", poses.device, allow_half=True)
-        return fn(self, poses, angles)
+        return fn(self, *_finite_cast_inputs(self, poses, angles))
 
     cast._accepts_poses = True  # type: ignore[attr-defined]
     return cast
+
+
+def _finite_cast_inputs(caster: "RayCaster", poses: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
+    """``ValueError`` for NaN / infinite poses or angles (they have no map cell); positions so far
+    off the map that their grid coordinates could overflow (3e38 m in float32) are clamped to a
+    distance still beyond ``range_max`` of the map, which leaves their ranges unchanged. One
+    reduction each for poses and angles."""
+    if poses.numel():
+        top = float(poses.detach().abs().amax())  # NaN / inf propagate
+        if not math.isfinite(top):
+            check_finite(poses.detach(), "poses")
+        far = caster._far_bound()
+        if top > far:
+            xy = poses[..., :2].clamp(-far, far)
+            poses = torch.cat([xy, poses[..., 2:]], dim=-1)
+    if angles.numel() and not math.isfinite(float(angles.detach().abs().amax())):
+        check_finite(angles.detach(), "angles")
+    return poses, angles
 
 
 class RayCaster(ABC):
@@ -169,11 +189,20 @@ class RayCaster(ABC):
     """
 
     def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False) -> None:
-        if not range_max > 0:
-            raise ValueError(f"range_max must be positive, got {range_max}")
+        if not isinstance(grid, OccupancyGrid):
+            raise TypeError(f"grid must be an OccupancyGrid (see gbptorch.maps.load_map), got {type(grid).__name__}")
+        # finite: a march to infinity gives NaN ranges (use the largest range the laser reports)
+        self.range_max = number(range_max, "range_max (m)", low=0.0, low_open=True)
         self.grid = grid
-        self.range_max = float(range_max)
-        self.unknown_is_occupied = bool(unknown_is_occupied)
+        self.unknown_is_occupied = boolean(unknown_is_occupied, "unknown_is_occupied")
+
+    def _far_bound(self) -> float:
+        """A coordinate bound (m): a world position with ``|x|`` or ``|y|`` beyond it lies more than
+        ``range_max`` from every map cell, so no ray from it reaches the map."""
+        h, w = self.grid.shape
+        res = self.grid.resolution
+        ox, oy = float(self.grid.origin[0]), float(self.grid.origin[1])
+        return math.hypot(ox, oy) + math.hypot(w * res, h * res) + self.range_max + 1.0
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)

@@ -70,6 +70,7 @@ from gbptorch.geometry import inverse
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast.base import RayCaster
 from gbptorch.raycast.marching import MarchingCaster
+from gbptorch.validation import boolean, integer
 
 __all__ = ["LookupTableCaster"]
 
@@ -377,10 +378,9 @@ class LookupTableCaster(RayCaster):
                  offset_correction: bool = False, cache_dir: Optional[str | os.PathLike] = None,
                  build_chunk: int = 1 << 21) -> None:
         super().__init__(grid, range_max, unknown_is_occupied)
-        if theta_bins < 1:
-            raise ValueError(f"theta_bins must be >= 1, got {theta_bins}")
-        if stride < 1:
-            raise ValueError(f"stride must be >= 1, got {stride}")
+        theta_bins = integer(theta_bins, "theta_bins", low=1)
+        stride = integer(stride, "stride", low=1)
+        build_chunk = integer(build_chunk, "build_chunk", low=1)
         if region not in ("auto", "all", "free"):
             raise ValueError(f"region must be 'auto', 'all' or 'free', got {region!r}")
         if region == "auto":
@@ -388,8 +388,8 @@ class LookupTableCaster(RayCaster):
         self.theta_bins = int(theta_bins)
         self.stride = int(stride)
         self.region = region
-        self.interpolate = bool(interpolate)
-        self.offset_correction = bool(offset_correction)
+        self.interpolate = boolean(interpolate, "interpolate")
+        self.offset_correction = boolean(offset_correction, "offset_correction")
         self.build_chunk = int(build_chunk)
         self.builder = MarchingCaster(grid, range_max, unknown_is_occupied)
         # decode scale rounded up in float32, so the stored max range decodes to >= range_max and

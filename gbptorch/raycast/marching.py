@@ -42,6 +42,7 @@ from torch import Tensor
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast.base import RayCaster
 from gbptorch.raycast.exact import clip_rays_to_box, safe_direction
+from gbptorch.validation import integer
 
 __all__ = ["MarchingCaster", "safe_step_table"]
 
@@ -88,8 +89,8 @@ class MarchingCaster(RayCaster):
     def __init__(self, grid: OccupancyGrid, range_max: float, unknown_is_occupied: bool = False,
                  chunk_size: int = 1 << 17, compact_every: int = 6) -> None:
         super().__init__(grid, range_max, unknown_is_occupied)
-        self.chunk_size = int(chunk_size)
-        self.compact_every = max(1, int(compact_every))
+        self.chunk_size = integer(chunk_size, "chunk_size", low=1)
+        self.compact_every = max(1, integer(compact_every, "compact_every"))
         h, w = grid.shape
         obstacles = self.obstacle_mask().cpu().numpy()
         if obstacles.any():
