@@ -45,6 +45,7 @@ import torch
 from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
+from gbptorch.validation import number
 
 __all__ = ["OdometryMotionModel", "decompose_odometry", "compose_increment", "check_odometry", "MAX_ODOMETRY"]
 
@@ -139,13 +140,10 @@ class OdometryMotionModel:
     def __init__(self, alpha1: float = 0.01, alpha2: float = 0.01, alpha3: float = 0.01,
                  alpha4: float = 0.01, eps: float = 0.01, min_var: float = 0.0) -> None:
         alphas = (alpha1, alpha2, alpha3, alpha4)
-        if any((not math.isfinite(a)) or a < 0 for a in alphas):
-            raise ValueError(f"alphas must be finite and >= 0, got {alphas}")
-        if eps < 0 or min_var < 0:
-            raise ValueError(f"eps and min_var must be >= 0, got eps={eps}, min_var={min_var}")
-        self.alpha1, self.alpha2, self.alpha3, self.alpha4 = (float(a) for a in alphas)
-        self.eps = float(eps)
-        self.min_var = float(min_var)
+        self.alpha1, self.alpha2, self.alpha3, self.alpha4 = (
+            number(a, f"alpha{i + 1}", low=0.0) for i, a in enumerate(alphas))
+        self.eps = number(eps, "eps", low=0.0)
+        self.min_var = number(min_var, "min_var", low=0.0)  # NaN / inf would make every particle NaN
 
     def __repr__(self) -> str:
         return (f"OdometryMotionModel(alpha1={self.alpha1}, alpha2={self.alpha2}, alpha3={self.alpha3}, "

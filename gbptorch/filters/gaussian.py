@@ -50,10 +50,11 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, gaussian_fraction_within, psd_factor
+from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, gaussian_fraction_within, psd_factor, run_steps
 from gbptorch.geometry import wrap_angle
 from gbptorch.models.landmark import LandmarkModel, LandmarkObservation
 from gbptorch.motion import OdometryMotionModel, check_odometry
+from gbptorch.validation import number
 
 __all__ = ["ExtendedKalmanFilter", "UnscentedKalmanFilter"]
 
@@ -285,10 +286,7 @@ class _GaussianFilter:
         Returns:
             the means after each update: ``(len(index), 3)``, or ``(len(index), R, 3)``.
         """
-        if len(observations) != len(odometry):
-            raise ValueError(f"run needs one observation per odometry pose, got {len(observations)} and "
-                             f"{len(odometry)}")
-        steps = range(len(odometry)) if index is None else [int(i) for i in index]
+        steps = run_steps(odometry, observations, index, "observations")
         est = []
         for k, i in enumerate(steps):
             if k:
@@ -307,8 +305,9 @@ class _GaussianFilter:
     def fraction_within(self, pose, radius: float):
         """``P(|position - pose[:2]| <= radius)`` under the belief (exact up to quadrature,
         ``~1e-6``): a float, or ``(R,)`` when batched (``pose (3,)`` or ``(R, 3)``)."""
+        radius = number(radius, "radius (m)", finite=False)
         pose = torch.as_tensor(pose, dtype=torch.float64, device=self.device)
-        frac = gaussian_fraction_within(self.mean[:, :2], self.cov[:, :2, :2], pose[..., :2], float(radius))
+        frac = gaussian_fraction_within(self.mean[:, :2], self.cov[:, :2, :2], pose[..., :2], radius)
         return frac if self.batched else float(frac[0])
 
     def nees(self, true_poses) -> Tensor:

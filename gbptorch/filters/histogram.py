@@ -45,14 +45,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gbptorch.filters.particle import warn_invalid_log_likelihoods
-from gbptorch.filters.protocol import UpdateInfo, check_mean_cov
+from gbptorch.filters.particle import check_log_likelihoods, warn_invalid_log_likelihoods
+from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, run_steps
 from gbptorch.filters.resampling import log_normalize
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.base import MeasurementModel
 from gbptorch.motion import OdometryMotionModel, check_odometry, decompose_odometry
 from gbptorch.scans import LaserScan
+from gbptorch.validation import integer, number
 
 __all__ = ["HistogramFilter"]
 
@@ -96,6 +97,21 @@ def _circular_blur(p: Tensor, sigma: float) -> Tensor:
     return out[:, 0, :].T.reshape(t, *rest)
 
 
+def _check_bounds(bounds, grid: OccupancyGrid) -> tuple[float, float, float, float]:
+    """``bounds`` as ``(xmin, xmax, ymin, ymax)``: four finite numbers, ``xmin < xmax``,
+    ``ymin < ymax``, and a box that overlaps the map (cells off the map are never free)."""
+    if isinstance(bounds, (str, bytes)) or not hasattr(bounds, "__len__") or len(bounds) != 4:
+        raise ValueError(f"bounds must be four numbers (xmin, xmax, ymin, ymax), got {bounds!r}")
+    xmin, xmax, ymin, ymax = (number(v, f"bounds {k}") for k, v in zip(("xmin", "xmax", "ymin", "ymax"), bounds))
+    if not (xmin < xmax and ymin < ymax):
+        raise ValueError(f"bounds (xmin, xmax, ymin, ymax) need xmin < xmax and ymin < ymax, got {tuple(bounds)}")
+    mx0, mx1, my0, my1 = grid.world_bounds()
+    if xmax <= mx0 or xmin >= mx1 or ymax <= my0 or ymin >= my1:
+        raise ValueError(f"bounds {(xmin, xmax, ymin, ymax)} lie outside the map, whose extent is "
+                         f"x in [{mx0:g}, {mx1:g}], y in [{my0:g}, {my1:g}]")
+    return xmin, xmax, ymin, ymax
+
+
 class HistogramFilter:
     """Grid-based Bayes filter over ``(x, y, theta)``.
 
@@ -117,15 +133,18 @@ class HistogramFilter:
                  belief_threshold: float = 0.0, bounds: Optional[tuple[float, float, float, float]] = None,
                  chunk_size: int = 8192, generator: Optional[torch.Generator] = None,
                  dtype: torch.dtype = torch.float32) -> None:
-        if cell_size <= 0 or heading_bins < 1 or samples < 1:
-            raise ValueError("cell_size must be > 0, heading_bins and samples >= 1")
-        if not 0.0 <= belief_threshold < 1.0:
-            raise ValueError(f"belief_threshold must be in [0, 1), got {belief_threshold}")
+        cell_size = number(cell_size, "cell_size (m)", low=0.0, low_open=True)
+        heading_bins = integer(heading_bins, "heading_bins", low=1)
+        samples = integer(samples, "samples", low=1)
+        chunk_size = integer(chunk_size, "chunk_size", low=1)
+        belief_threshold = number(belief_threshold, "belief_threshold", low=0.0, high=1.0, high_open=True)
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
         self.model, self.motion, self.grid = model, motion, grid
-        self.cell_size, self.samples = float(cell_size), int(samples)
-        self.belief_threshold, self.chunk_size, self.generator = belief_threshold, int(chunk_size), generator
+        self.cell_size, self.samples = cell_size, samples
+        self.belief_threshold, self.chunk_size, self.generator = belief_threshold, chunk_size, generator
         dev = grid.device
-        xmin, xmax, ymin, ymax = bounds if bounds is not None else grid.world_bounds()
+        xmin, xmax, ymin, ymax = _check_bounds(bounds, grid) if bounds is not None else grid.world_bounds()
         nx = max(1, int(math.floor((xmax - xmin) / cell_size)))
         ny = max(1, int(math.floor((ymax - ymin) / cell_size)))
         self.xs = xmin + (torch.arange(nx, device=dev, dtype=dtype) + 0.5) * cell_size
@@ -136,7 +155,8 @@ class HistogramFilter:
         free = grid.state_at(torch.stack([xx, yy], -1), off_map=CellState.UNKNOWN) == CellState.FREE
         self.free = free  # (Y, X)
         if not bool(free.any()):
-            raise ValueError("no histogram cell centre lies in free space; use a smaller cell_size")
+            raise ValueError(f"no histogram cell centre lies in free space within bounds "
+                             f"{(xmin, xmax, ymin, ymax)}; use a smaller cell_size")
         self.log_belief = torch.empty(heading_bins, ny, nx, device=dev, dtype=dtype)
         self.last_update: dict = {}
         self.last_log_likelihood: Optional[Tensor] = None
@@ -285,8 +305,9 @@ class HistogramFilter:
         idx = torch.nonzero(active).squeeze(1)
         poses = self.cell_poses()[idx]
         extent = torch.tensor([self.cell_size, self.cell_size, self.dtheta], dtype=poses.dtype, device=poses.device)
-        parts = [self.model.region_log_likelihood(scan, poses[i:i + self.chunk_size], extent, self.samples,
-                                                  generator=self.generator, region="uniform")
+        parts = [check_log_likelihoods(self.model.region_log_likelihood(
+                     scan, poses[i:i + self.chunk_size], extent, self.samples, generator=self.generator,
+                     region="uniform"), min(self.chunk_size, poses.shape[0] - i), "model.region_log_likelihood")
                  for i in range(0, poses.shape[0], self.chunk_size)]
         ll_active = torch.cat(parts).to(torch.float64) if parts else flat.new_empty(0, dtype=torch.float64)
         warn_invalid_log_likelihoods(ll_active, "cells")
@@ -318,7 +339,7 @@ class HistogramFilter:
         """Filter along a log from the current belief, as :meth:`ParticleFilter.run`: update with
         scan ``index[0]``, then for each next index predict with the odometry between the two
         indices and update. Returns the ``(len(index), 3)`` float64 estimates."""
-        steps = range(len(odometry)) if index is None else [int(i) for i in index]
+        steps = run_steps(odometry, scans, index, "scans")
         est = []
         for k, i in enumerate(steps):
             if k:
@@ -343,6 +364,7 @@ class HistogramFilter:
         """Belief mass of the cells whose centre lies within ``radius`` m of ``pose``."""
         cells = self.cell_poses()
         p = self.probabilities().reshape(-1)
+        radius = number(radius, "radius (m)", finite=False)
         pose = torch.as_tensor(pose).to(cells)
         d = torch.linalg.vector_norm(cells[:, :2] - pose[:2], dim=-1)
         return float((p * (d <= radius).to(p.dtype)).sum())

@@ -47,11 +47,12 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, psd_factor
+from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, psd_factor, run_steps
 from gbptorch.filters.resampling import effective_sample_size, log_normalize, normalize_log_weights, resample
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.motion import OdometryMotionModel, check_odometry
+from gbptorch.validation import device_of, dtype_of, integer, number
 
 __all__ = ["ParticleFilter", "UpdateInfo", "kld_bound", "NonFiniteLikelihoodWarning"]
 
@@ -60,6 +61,18 @@ class NonFiniteLikelihoodWarning(RuntimeWarning):
     """A measurement model returned NaN or ``+inf`` log-likelihoods; the filters treat them as
     invalid (weight 0). ``warnings.simplefilter("error", NonFiniteLikelihoodWarning)`` makes it
     an error."""
+
+
+def check_log_likelihoods(value, n: int, what: str) -> Tensor:
+    """A measurement model's output: a real tensor of shape ``(n,)`` (one log-likelihood per
+    pose), else ``TypeError`` / ``ValueError`` naming ``what`` and the shape."""
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{what} must return a tensor of shape ({n},), got {type(value).__name__}")
+    if value.dtype == torch.bool or value.is_complex():
+        raise TypeError(f"{what} must return real log-likelihoods, got dtype {value.dtype}")
+    if value.shape != (n,):
+        raise ValueError(f"{what} returned shape {tuple(value.shape)}, expected ({n},)")
+    return value
 
 
 def warn_invalid_log_likelihoods(ll: Tensor, what: str = "poses") -> None:
@@ -221,10 +234,10 @@ class ParticleFilter:
                  kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
                  grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,
                  clearance: float = 0.0, map_prior: Optional[str] = None) -> None:
-        if num_particles < 1:
-            raise ValueError(f"num_particles must be >= 1, got {num_particles}")
-        if not 0.0 <= ess_threshold <= 1.0:
-            raise ValueError(f"ess_threshold must be in [0, 1], got {ess_threshold}")
+        num_particles = integer(num_particles, "num_particles", low=1)
+        ess_threshold = number(ess_threshold, "ess_threshold", low=0.0, high=1.0)
+        dtype = dtype_of(dtype, "dtype (of the particles)")
+        device = device_of(device, "device")
         resample(torch.zeros(1), resampling)  # validates the name
         if map_prior not in (None, "occupied", "not_free"):
             raise ValueError(f"map_prior must be None, 'occupied' or 'not_free', got {map_prior!r}")
@@ -237,11 +250,14 @@ class ParticleFilter:
         self.ess_threshold = float(ess_threshold)
         self.generator = generator
         self.grid = grid
-        self.clearance = float(clearance)
-        self.device = torch.device(device) if device is not None else (grid.device if grid is not None else torch.device("cpu"))
+        self.clearance = number(clearance, "clearance", low=0.0)
+        self.device = device if device is not None else (grid.device if grid is not None else torch.device("cpu"))
         self.dtype = dtype
         if augmented is not None:
-            a_slow, a_fast = (float(a) for a in augmented)
+            if isinstance(augmented, (str, bytes)) or not hasattr(augmented, "__len__") or len(augmented) != 2:
+                raise ValueError(f"augmented must be (alpha_slow, alpha_fast), two numbers in (0, 1), got {augmented!r}")
+            a_slow = number(augmented[0], "augmented alpha_slow", low=0.0, high=1.0, low_open=True, high_open=True)
+            a_fast = number(augmented[1], "augmented alpha_fast", low=0.0, high=1.0, low_open=True, high_open=True)
             if not (0 < a_slow < 1 and 0 < a_fast < 1):
                 raise ValueError(f"augmented needs 0 < alpha_slow, alpha_fast < 1, got {augmented}")
             if grid is None:
@@ -367,9 +383,8 @@ class ParticleFilter:
         poses = self.particles if scored is None else self.particles[scored]
         with torch.no_grad():  # the filter never differentiates through the model
             part = self.model.log_likelihood(scan, poses) if poses.shape[0] else poses.new_zeros(0)
-        part = part.to(device=self.device, dtype=torch.float64)
-        if part.shape != (poses.shape[0],):
-            raise ValueError(f"model.log_likelihood returned shape {tuple(part.shape)}, expected ({poses.shape[0]},)")
+        part = check_log_likelihoods(part, poses.shape[0], "model.log_likelihood").to(device=self.device,
+                                                                                      dtype=torch.float64)
         if scored is None:
             ll, bad = part, ~torch.isfinite(part)
         else:
@@ -440,7 +455,7 @@ class ParticleFilter:
             >>> est, infos = pf.run(odometry, scans, return_info=True)  # doctest: +SKIP
             >>> [i.ess for i in infos], sum(i.reinitialized for i in infos)  # doctest: +SKIP
         """
-        steps = range(len(odometry)) if index is None else [int(i) for i in index]
+        steps = run_steps(odometry, scans, index, "scans")
         est, infos = [], []
         for k, i in enumerate(steps):
             if k:
@@ -521,6 +536,7 @@ class ParticleFilter:
 
     def fraction_within(self, pose: Tensor, radius: float) -> float:
         """Weighted fraction of particles whose position lies within ``radius`` m of ``pose``."""
+        radius = number(radius, "radius (m)", finite=False)
         pose = torch.as_tensor(pose, dtype=self.dtype, device=self.device)
         d = torch.linalg.vector_norm(self.particles[:, :2] - pose[:2], dim=-1)
         return float((self.weights * (d <= radius).to(self.dtype)).sum())

@@ -41,7 +41,9 @@ from typing import Any, Optional, Protocol, Union, runtime_checkable
 import torch
 from torch import Tensor
 
-__all__ = ["Filter", "UpdateInfo", "check_mean_cov"]
+from gbptorch.validation import integer
+
+__all__ = ["Filter", "UpdateInfo", "check_mean_cov", "run_steps"]
 
 
 @dataclass
@@ -204,3 +206,25 @@ def _gauss_legendre(n: int) -> tuple[Tensor, Tensor]:
 
     x, w = np.polynomial.legendre.leggauss(n)
     return torch.as_tensor(x, dtype=torch.float64), torch.as_tensor(w, dtype=torch.float64)
+
+
+def run_steps(odometry, observations, index=None, what: str = "scans") -> list[int]:
+    """The time steps of a filter's ``run``: checks that there is one observation per odometry
+    pose and that every index lies in ``[0, T)``; returns ``index`` (default: all ``T``) as ints.
+
+    Raises:
+        ValueError: the lengths differ, or an index is out of range or not an integer.
+    """
+    try:
+        t, n = len(odometry), len(observations)
+    except TypeError as exc:
+        raise TypeError(f"run needs odometry (T, 3) and T {what}: {exc}") from None
+    if t != n:
+        raise ValueError(f"run needs one of the {what} per odometry pose: got {n} {what} and {t} odometry poses")
+    if index is None:
+        return list(range(t))
+    steps = [integer(i, "index", low=0) for i in index]
+    bad = [i for i in steps if i >= t]
+    if bad:
+        raise ValueError(f"run index {bad[0]} is out of range for {t} odometry poses and {what}")
+    return steps

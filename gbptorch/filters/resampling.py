@@ -27,6 +27,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from gbptorch.validation import integer
+
 __all__ = ["log_normalize", "normalize_log_weights", "effective_sample_size", "systematic", "stratified", "multinomial",
            "resample", "SCHEMES"]
 
@@ -135,4 +137,6 @@ def resample(log_weights: Tensor, method: str = "systematic", n: Optional[int] =
         fn = SCHEMES[method]
     except KeyError:
         raise ValueError(f"unknown resampling method {method!r}; choose from {sorted(SCHEMES)}") from None
+    if n is not None:
+        n = integer(n, "n", low=0)  # the number of indices to draw (0: none)
     return fn(log_weights, n, generator)

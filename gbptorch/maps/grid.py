@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from gbptorch.geometry import compose, inverse, wrap_angle
+from gbptorch.validation import number
 
 __all__ = ["CellState", "OccupancyGrid"]
 
@@ -59,9 +60,11 @@ class OccupancyGrid:
         states = torch.as_tensor(states)
         if states.dim() != 2 or states.shape[0] == 0 or states.shape[1] == 0:
             raise ValueError(f"map {name!r}: states must be a non-empty (H, W) grid, got {tuple(states.shape)}")
-        if not (math.isfinite(resolution) and resolution > 0):
-            raise ValueError(f"map {name!r}: resolution must be a positive number, got {resolution}")
-        origin = [float(v) for v in origin]
+        resolution = number(resolution, f"map {name!r}: resolution", low=0.0, low_open=True)
+        try:
+            origin = [number(v, "origin", finite=False) for v in origin]
+        except (TypeError, ValueError):
+            raise TypeError(f"map {name!r}: origin must be three finite numbers (x, y, yaw), got {origin!r}") from None
         if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
             raise ValueError(f"map {name!r}: origin must be three finite numbers (x, y, yaw), got {origin}")
         bad = (states != CellState.FREE) & (states != CellState.OCCUPIED) & (states != CellState.UNKNOWN)
