@@ -47,8 +47,12 @@ def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
     """Instantiate the map and the experiment from ``cfg`` and run it in ``output_dir``."""
     # the experiments check their own settings; the device is checked before the map is built
     from gbptorch.experiments.common import check_device
+    from gbptorch.validation import integer
 
     check_device(cfg.device)
+    # one seed for every generator: a non-negative integer that fits torch's 64-bit seeds (1.5 or
+    # 2**70 would be truncated or overflow)
+    seed = integer(cfg.seed, "seed", low=0, high=2**63 - 1)
     output_dir.mkdir(parents=True, exist_ok=True)
     (output_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     grid = instantiate(cfg.map)
@@ -63,7 +67,7 @@ def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
         if key in params and key in cfg:
             extra[key] = OmegaConf.to_container(cfg[key], resolve=True)
     log.info("experiment %s on map %s (%s)", name, grid.name, grid)
-    results = experiment(grid=grid, sensor=sensor, output_dir=output_dir, seed=cfg.seed, device=cfg.device,
+    results = experiment(grid=grid, sensor=sensor, output_dir=output_dir, seed=seed, device=cfg.device,
                          **extra)
     log.info("results written to %s", output_dir)
     return results

@@ -2186,8 +2186,10 @@ def _write_bag(path: Path, ros: int, scans: int = 10, ranges=(1.0, 2.5, math.inf
                          for k in range(2 * scans + 3)]
     ser = ts.serialize_ros1 if ros == 1 else ts.serialize_cdr
     with (Writer1(path) if ros == 1 else Writer2(path, version=9)) as w:
-        for topic, items in msgs.items():
-            conn = w.add_connection(topic, items[0][2], typestore=ts)
+        types = {scan_topic: "sensor_msgs/msg/LaserScan", "/tf_static": "tf2_msgs/msg/TFMessage",
+                 "/odom": "nav_msgs/msg/Odometry"}
+        for topic, items in msgs.items():  # a topic without messages still gets its connection
+            conn = w.add_connection(topic, types[topic], typestore=ts)
             for ns, m, mt in items:
                 w.write(conn, ns, ser(m, mt))
     return path

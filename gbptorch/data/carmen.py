@@ -59,6 +59,7 @@ from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
 from gbptorch.scans import LaserScan
+from gbptorch.validation import number
 
 __all__ = [
     "LaserRecords",
@@ -211,6 +212,14 @@ def _floats(tokens: list[str], what: str) -> list[float]:
         raise _Fail(f"non-numeric {what}: {exc}") from None
 
 
+def _finite_floats(tokens: list[str], what: str) -> list[float]:
+    """:func:`_floats` for values that have no NaN / Inf meaning (poses): such a value is an error."""
+    vals = _floats(tokens, what)
+    if not all(math.isfinite(v) for v in vals):
+        raise _Fail(f"non-finite {what}: {' '.join(tokens)}")
+    return vals
+
+
 def _count(tok: str, what: str) -> int:
     try:
         n = int(tok)
@@ -230,7 +239,7 @@ def _parse_flaser(tok: list[str]) -> tuple:
     if len(tok) != 2 + n + 9:
         raise _Fail(f"FLASER with {n} beams needs {2 + n + 9} fields, got {len(tok)}")
     r = _floats(tok[2:2 + n], "FLASER range")
-    p = _floats(tok[2 + n:2 + n + 6], "FLASER pose")
+    p = _finite_floats(tok[2 + n:2 + n + 6], "FLASER pose")
     ts = _floats([tok[2 + n + 6], tok[2 + n + 8]], "FLASER timestamp")
     return r, p[:3], p[3:6], ts[0], ts[1]
 
@@ -238,7 +247,7 @@ def _parse_flaser(tok: list[str]) -> tuple:
 def _parse_odom(tok: list[str]) -> tuple:
     if len(tok) != 10:
         raise _Fail(f"ODOM needs 10 fields (ODOM x y theta tv rv accel ts host logger_ts), got {len(tok)}")
-    v = _floats(tok[1:7], "ODOM field")
+    v = _finite_floats(tok[1:4], "ODOM pose") + _floats(tok[4:7], "ODOM field")
     ts = _floats([tok[7], tok[9]], "ODOM timestamp")
     return v[:3], v[3:6], ts[0], ts[1]
 
@@ -264,7 +273,7 @@ def _parse_robotlaser(tok: list[str]) -> tuple:
     start, fov, res, range_max, n, ranges, i = _parse_laser_header(tok, "ROBOTLASER1")
     if len(tok) != i + 14:
         raise _Fail(f"ROBOTLASER1 needs {i + 14} fields, got {len(tok)}")
-    p = _floats(tok[i:i + 6], "ROBOTLASER1 pose")
+    p = _finite_floats(tok[i:i + 6], "ROBOTLASER1 pose")
     ts = _floats([tok[i + 11], tok[i + 13]], "ROBOTLASER1 timestamp")
     return (start, res, range_max), ranges, p[:3], p[3:6], ts[0], ts[1]
 
@@ -425,9 +434,11 @@ def to_laser_scan(
             where = f"{records.path or '<records>'}" + (f":{int(lines[0])}" if lines is not None and len(lines) else "")
             raise ValueError(f"{where}: the {kind} records state range_max {stated}, not a positive range; "
                              f"pass the sensor's range_max to to_laser_scan explicitly")
+    range_max = number(range_max, "range_max (m)", low=0.0, low_open=True)
     if range_min is None:
         stated_min = getattr(records, "range_min", None)
         range_min = 0.0 if stated_min is None else float(stated_min)
+    range_min = number(range_min, "range_min (m)", low=0.0)
     a = records.angles if angles is None else torch.as_tensor(angles, dtype=torch.float32)
     try:
         return LaserScan(records.ranges, a, range_min=range_min, range_max=float(range_max))

@@ -37,6 +37,7 @@ from tqdm.auto import tqdm
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast import RayCaster
 from gbptorch.sensor import Sensor, canonical_angles  # noqa: F401  (canonical_angles: re-exported for the experiments)
+from gbptorch.validation import integer, number
 
 __all__ = [
     "Sensor", "build_sensor", "write_json", "to_jsonable", "build_model", "build_filter", "build_motion",
@@ -60,7 +61,8 @@ def build_sensor(grid: OccupancyGrid, cfg: Mapping[str, Any], device="cpu", dtyp
 def derive_seed(seed: int, *parts: Any) -> int:
     """A 63-bit seed from ``seed`` and labels (stable across runs and Python versions), so each
     unit of an experiment has its own stream whatever else ran before it."""
-    h = hashlib.sha256(repr((int(seed),) + tuple(str(p) for p in parts)).encode()).digest()
+    seed = integer(seed, "seed", low=0, high=2**63 - 1)
+    h = hashlib.sha256(repr((seed,) + tuple(str(p) for p in parts)).encode()).digest()
     return int.from_bytes(h[:8], "little") & ((1 << 63) - 1)
 
 
@@ -333,7 +335,11 @@ def build_motion(cfg: Optional[Mapping[str, Any]]):
     from gbptorch.motion import OdometryMotionModel
 
     cfg = dict(cfg or {})
-    return OdometryMotionModel(*(float(cfg.get(f"alpha{i}", 0.01)) for i in range(1, 5)))
+    keys = [f"alpha{i}" for i in range(1, 5)]
+    unknown = sorted(set(cfg) - set(keys))
+    if unknown:
+        raise ValueError(f"filter.motion: unknown keys {unknown}; its keys are {keys}")
+    return OdometryMotionModel(*(number(cfg.get(k, 0.01), f"filter.motion.{k}", low=0.0) for k in keys))
 
 
 def build_filter(filter_cfg: Mapping[str, Any], model, grid: OccupancyGrid, generator: torch.Generator,
@@ -351,7 +357,13 @@ def build_filter(filter_cfg: Mapping[str, Any], model, grid: OccupancyGrid, gene
     for k in ("augmented",):
         if cfg.get(k) is not None:
             cfg[k] = tuple(cfg[k])
-    return cls(model=model, motion=motion, grid=grid, generator=generator, **cfg)
+    try:
+        return cls(model=model, motion=motion, grid=grid, generator=generator, **cfg)
+    except (TypeError, ValueError) as exc:  # name the config key: filter.clearance, not clearance
+        msg = str(exc)
+        if not any(msg.startswith(k) for k in cfg):
+            raise
+        raise type(exc)(f"filter.{msg}") from None
 
 
 def filter_estimate(filt) -> torch.Tensor:

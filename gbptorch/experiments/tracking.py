@@ -68,7 +68,19 @@ def resolve_waypoints(grid: OccupancyGrid, waypoints: Any) -> list:
         from gbptorch.maps.synthetic import office_waypoints
 
         return [list(p) for p in office_waypoints(int(m.group(1)))]
-    return [[float(v) for v in p] for p in waypoints]
+    if isinstance(waypoints, (str, bytes)) or not isinstance(waypoints, (list, tuple)) or not waypoints:
+        raise ValueError(f"experiment.waypoints must be 'auto' or a list of [x, y] points, got {waypoints!r}")
+    x0, x1, y0, y1 = grid.world_bounds()
+    out = []
+    for p in waypoints:
+        if isinstance(p, (str, bytes)) or not isinstance(p, (list, tuple)) or len(p) != 2:
+            raise ValueError(f"experiment.waypoints must be a list of [x, y] points, got the entry {p!r}")
+        x, y = (check_float("experiment.waypoints", v) for v in p)
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            raise ValueError(f"experiment.waypoints: the point [{x:g}, {y:g}] lies outside the map "
+                             f"{grid.name!r} (x in [{x0:g}, {x1:g}], y in [{y0:g}, {y1:g}])")
+        out.append([x, y])
+    return out
 
 
 def track(filt, sim_run, init_std: Sequence[float]) -> tuple[list, list, float]:

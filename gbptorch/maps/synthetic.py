@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.validation import number
 
 __all__ = [
     "rectangular_room",
@@ -201,6 +202,10 @@ def rectangular_room(
         resolution: cell side in metres.
         wall_thickness: wall thickness in metres (at least one cell).
     """
+    width = number(width, "width (m)")  # 0 or negative: "too small" below
+    height = number(height, "height (m)")
+    resolution = number(resolution, "resolution (m)", low=0.0, low_open=True)
+    wall_thickness = number(wall_thickness, "wall_thickness (m)", low=0.0, low_open=True)
     h, w = _grid_shape(width, height, resolution)
     k = max(1, _cells(wall_thickness, resolution))
     if h <= 2 * k or w <= 2 * k:

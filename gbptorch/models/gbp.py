@@ -608,11 +608,17 @@ class GBPModel(MeasurementModel):
             got = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
             if got != want:
                 raise ValueError(f"{path}: GBPModel file is corrupted (checksum mismatch)")
-        try:
-            config = dict(body["config"])
-            hyper = dict(body["hyperparameters"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{path}: GBPModel file lacks {exc}") from None
+        for field in ("config", "hyperparameters"):
+            if field not in body:
+                raise ValueError(f"{path}: GBPModel file lacks the field {field!r}")
+            if not isinstance(body[field], dict):
+                raise ValueError(f"{path}: GBPModel field {field!r} must be a mapping, got "
+                                 f"{type(body[field]).__name__} {body[field]!r:.60}")
+        config = dict(body["config"])
+        hyper = dict(body["hyperparameters"])
+        missing = [k for k in HYPERPARAMETERS if k not in hyper]
+        if missing:
+            raise ValueError(f"{path}: GBPModel field 'hyperparameters' lacks {missing}")
         config.update(overrides)
         try:
             model = cls(caster, **config, **{k: hyper[k] for k in hyper})
