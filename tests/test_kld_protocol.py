@@ -117,3 +117,11 @@ def test_unknown_setting_is_named(room, setting, tmp_path):
     sensor, lib = setting
     with pytest.raises(ValueError, match=r"unknown settings \['num_cels'\]"):
         kld.run(room, sensor, tmp_path, models=["uniform"], model_library=lib, num_cels=3, **TINY)
+
+
+def test_top1_does_not_count_ties(room, setting, tmp_path):
+    """The uniform model ties every cell: its top-1 rate is 0, not 1."""
+    sensor, lib = setting
+    res = kld.run(room, sensor, tmp_path, models=["uniform", "beam"], model_library=lib, **TINY)
+    assert res["units"]["uniform/7"]["top1"] == 0.0
+    assert 0.0 <= res["units"]["beam/7"]["top1"] <= 1.0

@@ -352,11 +352,14 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                 kl, nlq = variants[f"{direction}/{aggregation}"]
                 scores = [aggregate(per_scan[k], aggregation) for k in range(true_idx.numel())]
                 rank = [int((scores[k] > scores[k][j]).sum()) for k, j in enumerate(true_idx.tolist())]
+                # top-1: the true cell is the unique best (a tie, e.g. the uniform model's, is not)
+                unique = [int((scores[k] == scores[k][j]).sum()) == 1 for k, j in enumerate(true_idx.tolist())]
                 res = dict(model=name, num_beams=b, kld=mean_ci(kl), neg_log_q_true=mean_ci(nlq),
                            kld_per_true_cell=kl, neg_log_q_true_per_cell=nlq, rank_of_true_cell=rank,
                            variants={k: dict(kld=mean_ci(v[0]), neg_log_q_true=mean_ci(v[1]))
                                      for k, v in variants.items()},
-                           top1=sum(r == 0 for r in rank) / len(rank), seconds=time.perf_counter() - tu)
+                           top1=sum(r == 0 and u for r, u in zip(rank, unique)) / len(rank),
+                           seconds=time.perf_counter() - tu)
                 store.put(key, res, usigs[name])
                 log.info("kld %-16s %3d beams: KL-D %.3f (+- %.3f) in %.1f s", name, b, res["kld"]["mean"],
                          res["kld"]["std"], res["seconds"])
