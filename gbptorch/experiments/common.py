@@ -162,7 +162,7 @@ _NOT_RESULTS = ("grid", "output_dir", "cache_dir", "cache_casts", "_", "models",
 
 #: bumped when a change in gbptorch changes what an experiment computes for the same settings, so
 #: that resumed runs do not reuse units computed before it (part of every :func:`run_signature`)
-RESULTS_VERSION = 2
+RESULTS_VERSION = 3
 
 
 def run_signature(params: Mapping[str, Any], grid: OccupancyGrid, exclude: Iterable[str] = (),
