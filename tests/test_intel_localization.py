@@ -170,17 +170,17 @@ def test_intel_gbp_median_error(intel_acceptance, beams):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("beams", [61, 180])
-@pytest.mark.xfail(reason="open (docs/real_data.md §6): single GBP runs still lose track on the "
-                          "Intel log (overconfident joint Gaussian where the map disagrees)", strict=False)
 def test_intel_gbp_no_divergence(intel_acceptance, beams):
-    """No GBP run with an error above 1 m after convergence (20 steps)."""
+    """No GBP run with an error above 1 m after convergence (20 steps): the corridor fix
+    (``INTEL_GBP_SCORING``: the unknown-cell mixture and 6 effective beams; docs/real_data.md
+    §6; worst after convergence 0.37 m at 61 beams, 0.40 m at 180)."""
     assert intel_acceptance("gbp", beams)["runs_over_1m"] == 0
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("beams", [61, 180])
-@pytest.mark.xfail(reason="open (docs/real_data.md §6): the likelihood field is still more "
-                          "accurate than the GBP on the Intel log", strict=False)
 def test_intel_gbp_at_least_as_good_as_likelihood_field(intel_acceptance, beams):
+    """On the same runs: a median no larger and no more seeds above 1 m (measured 0.046 vs
+    0.057 m at 61 beams, 0.045 vs 0.063 m at 180; docs/real_data.md §6)."""
     gbp, lf = intel_acceptance("gbp", beams), intel_acceptance("lf", beams)
     assert gbp["median"] <= lf["median"] and gbp["runs_over_1m"] <= lf["runs_over_1m"]

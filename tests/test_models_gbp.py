@@ -616,3 +616,79 @@ def test_short_outlier_component_is_normalised_and_helps_short_readings():
     uniform = GBPModel(model.caster, samples=8, outlier_probability=0.1)
     bad = _corrupt(scan, [7, 8, 9], 0.2)  # an unmapped obstacle in front of the wall
     assert float(short.log_likelihood(bad, poses[:1])) > float(uniform.log_likelihood(bad, poses[:1])) + 3.0
+
+
+def test_effective_beams_tempers_the_point_likelihood(tmp_path):
+    """``effective_beams = N``: log_likelihood is ``min(1, N / n)`` times the density's (n the
+    scored beams), saved and reloaded; the fit's objective and the responsibilities are not
+    tempered; bad values are rejected by name."""
+    model, scan, poses = _scan_and_poses(num_beams=31)
+    base = model.log_likelihood(scan, poses)
+    tempered = GBPModel(model.caster, samples=8, effective_beams=6.0)
+    assert float(tempered.tempering(scan)) == pytest.approx(6.0 / 31)
+    torch.testing.assert_close(tempered.log_likelihood(scan, poses), base * (6.0 / 31))
+    # fewer scored beams (NaN = REP-117 invalid): a larger power, still the same N_eff
+    r = scan.ranges.clone()
+    r[:7] = float("nan")
+    short = LaserScan(r, scan.angles, scan.range_min, scan.range_max)
+    torch.testing.assert_close(tempered.log_likelihood(short, poses), model.log_likelihood(short, poses) * (6.0 / 24))
+    # per-pose scans: one power per row
+    rows = LaserScan(torch.stack([scan.ranges, r]), scan.angles, scan.range_min, scan.range_max)
+    torch.testing.assert_close(tempered.tempering(rows), torch.tensor([6.0 / 31, 6.0 / 24], dtype=torch.float64))
+    # never above the density: N_eff >= n leaves it unchanged
+    torch.testing.assert_close(GBPModel(model.caster, samples=8, effective_beams=100.0).log_likelihood(scan, poses),
+                               base)
+    assert torch.equal(tempered.outlier_responsibilities(scan, poses), model.outlier_responsibilities(scan, poses))
+    path = tmp_path / "tempered.json"
+    tempered.save(path)
+    loaded = GBPModel.load(path, model.caster)
+    assert loaded.effective_beams == 6.0 and loaded.config == tempered.config
+    torch.testing.assert_close(loaded.log_likelihood(scan, poses), tempered.log_likelihood(scan, poses))
+    assert model.effective_beams is None and "effective_beams=6" in repr(tempered)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="effective_beams"):
+            GBPModel(model.caster, effective_beams=bad)
+
+
+def test_unknown_cells_mixture_is_the_two_hypotheses():
+    """``unknown_cells="mixture"``: log p = log(p_free / 2 + p_occupied / 2) with the moment tables
+    of the map with unknown cells free and occupied; it keeps a pose next to an unobserved gap in
+    a wall (the truth, where the scan sees the wall) from being penalised by the leaking casts."""
+    from gbptorch.maps.grid import OccupancyGrid
+
+    base = small_test_grid()
+    occ = base.occupied.clone()
+    unknown = torch.zeros_like(occ)
+    unknown[20:32, 45:78] = True      # an unobserved 0.6 m x 1.65 m block of the room ...
+    occ[20:32, 45:78] = False
+    occ[20:32, 44] = True             # ... behind a wall with a gap that was never seen
+    unknown[24:28, 44] = True
+    occ[24:28, 44] = False
+    grid = OccupancyGrid.from_occupancy(occ, base.resolution, origin=base.origin, unknown=unknown, name="gap")
+    sx = (0.05, 0.05, 0.02)
+    tables = dict(theta_bins=180)
+    mix = GBPModel(BruteForceCaster(grid, 5.0), samples=8, sigma_x=sx, moments="table", moment_table=tables,
+                   unknown_cells="mixture")
+    free = GBPModel(BruteForceCaster(grid, 5.0), samples=8, sigma_x=sx, moments="table", moment_table=tables)
+    occupied = GBPModel(BruteForceCaster(grid, 5.0, unknown_is_occupied=True), samples=8, sigma_x=sx,
+                        moments="table", moment_table=tables)
+    assert mix.unknown_table(False).unknown_is_occupied is False and mix.unknown_table(True).unknown_is_occupied
+    assert mix.unknown_table(False) is mix.moment_table
+    angles = beam_angles(61, 1.5 * math.pi, dtype=torch.float64)
+    true = torch.tensor([[1.45, 0.95, 0.0]], dtype=torch.float64)   # 0.25 m in front of the gap
+    g = torch.Generator().manual_seed(0)
+    seen = BruteForceCaster(grid, 5.0, unknown_is_occupied=True).cast(true, angles)[0]  # the wall is there
+    scan = LaserScan(seen + 0.01 * torch.randn(seen.shape, generator=g, dtype=torch.float64), angles, 0.02, 5.0)
+    poses = torch.cat([true, true + torch.tensor([[0.0, 0.4, 0.0]], dtype=torch.float64)])
+    lf, lo, lm = free.log_likelihood(scan, poses), occupied.log_likelihood(scan, poses), mix.log_likelihood(scan, poses)
+    torch.testing.assert_close(lm, torch.logaddexp(lf, lo) - math.log(2.0))
+    assert float(lo[0] - lf[0]) > 5.0        # the leaking casts cost the true pose under "free"
+    assert float(lm[0]) >= float(lo[0]) - math.log(2.0)
+    # config round trip and argument checks
+    assert mix.config["unknown_cells"] == "mixture" and "unknown_cells='mixture'" in repr(mix)
+    with pytest.raises(ValueError, match="unknown_cells"):
+        GBPModel(BruteForceCaster(grid, 5.0), unknown_cells="occupied")
+    with pytest.raises(ValueError, match="moments='table'"):
+        GBPModel(BruteForceCaster(grid, 5.0), unknown_cells="mixture")
+    with pytest.raises(ValueError, match="keyword arguments"):
+        GBPModel(BruteForceCaster(grid, 5.0), sigma_x=sx, moments=mix.moment_table, unknown_cells="mixture")

@@ -48,7 +48,8 @@ from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.motion import OdometryMotionModel
 from gbptorch.scans import LaserScan
 
-__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "build_model", "track_errors", "summarize", "MODELS", "SPLITS", "INTEL_MAP_PRIOR"]
+__all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "INTEL_GBP_SCORING", "build_model", "track_errors", "summarize",
+           "MODELS", "SPLITS", "INTEL_MAP_PRIOR"]
 
 MODELS = ("lf", "beam", "gbp", "gbp_paper", "gbp_drop")
 SPLITS = ("eval", "val")
@@ -60,6 +61,15 @@ SPLITS = ("eval", "val")
 #: keeps them in the outlier EM), moment tables, the sequential outlier mixture with the rate and
 #: the range offset fitted on validation scans.
 INTEL_GBP = dict(sigma_x=(0.05, 0.05, 0.01), samples=2, max_range_readings="score", moments="table")
+
+#: How the tracking GBP scores scans on the Intel log (on top of :data:`INTEL_GBP`; the fit is
+#: untouched): ``unknown_cells="mixture"``: half the prior mass on the map's unknown cells being
+#: free, half on their being occupied (the maps' walls have unobserved gaps, and a pose near one
+#: was penalised by the moments of casts that leak through it); ``effective_beams=6``: the
+#: log-likelihood tempered to the evidence of 6 independent beams (0.1 at 61 beams, 0.033 at 180:
+#: real scans' residuals are correlated across beams, and the untempered product collapsed the
+#: filter onto one pose). Both chosen on the validation split (docs/real_data.md §6).
+INTEL_GBP_SCORING = dict(unknown_cells="mixture", effective_beams=6.0)
 
 #: The particle filter's map prior on the Intel log: particles in occupied or unknown cells get
 #: weight 0 and are not scored (the robot drives in mapped free space; AMCL's semantics). On the
@@ -108,7 +118,7 @@ def _gbp(setup: IntelSetup, grid: OccupancyGrid, cache_dir, **kw):
     from gbptorch.raycast import make_caster
 
     caster = make_caster("lut", grid, float(setup.scans.range_max), cache_dir=cache_dir)
-    cfg = dict(INTEL_GBP)
+    cfg = dict(INTEL_GBP, **INTEL_GBP_SCORING)
     cfg.update(kw)
     table = dict(region="free", cache_dir=cache_dir)
     return GBPModel(caster, moment_table=table, **cfg)
@@ -127,12 +137,12 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
 
     * ``"lf"``: likelihood field, ``sigma_hit = 0.1``, ``z_hit 0.9 / z_rand 0.1``, 2 m cap;
     * ``"beam"``: beam mixture, lookup-table caster, ``sigma_hit = 0.1``;
-    * ``"gbp"``: :data:`INTEL_GBP` fitted by :func:`~gbptorch.models.gbp_fit.fit_gbp` on the
-      validation map and every ``fit_scans``-th validation scan: the GP hyper-parameters on 16
-      casts around each scan's corrected pose, then the outlier rate (EM) and the range offset
+    * ``"gbp"``: :data:`INTEL_GBP`, scored with :data:`INTEL_GBP_SCORING`, fitted by
+      :func:`~gbptorch.models.gbp_fit.fit_gbp` on the validation map and every ``fit_scans``-th
+      validation scan: the GP hyper-parameters on 16 casts around each scan's corrected pose, then the outlier rate (EM) and the range offset
       on the scans themselves;
-    * ``"gbp_paper"``: the paper's model (no outlier term, max-range readings dropped), range
-      offset fitted the same way;
+    * ``"gbp_paper"``: the paper's model (no outlier term, max-range readings dropped, unknown
+      cells free, untempered), range offset fitted the same way;
     * ``"gbp_drop"``: ``"gbp"`` with max-range readings dropped instead of scored as
       ``range_max`` (the paper's choice; the evidence for the default, docs/real_data.md).
     """
@@ -167,7 +177,9 @@ def build_model(setup: IntelSetup, name: str, beams: int, cache_dir: Optional[st
                          moment_table=dict(region="free", cache_dir=cache_dir), **cfg)
         hp = fitted.hyperparameters()
         setup.cache[key] = dict(hp, samples=samples, **extra)
-    return _gbp(setup, grid, cache_dir, **setup.cache[key])
+    # the paper's model is scored as the paper does: unknown cells as the caster has them, untempered
+    scoring = dict(unknown_cells="caster", effective_beams=None) if name == "gbp_paper" else {}
+    return _gbp(setup, grid, cache_dir, **setup.cache[key], **scoring)
 
 
 def track_errors(setup: IntelSetup, model, beams: int, seed: int, particles: int = 500,

@@ -136,6 +136,7 @@ SOLVERS = ("auto", "state_space", "precision", "covariance")
 OUTLIER_METHODS = ("sequential", "hard")
 MAX_RANGE_READINGS = ("score", "drop")
 MOMENT_SOURCES = ("samples", "table")
+UNKNOWN_CELLS = ("caster", "mixture")
 FORMAT = "gbptorch.GBPModel"
 FORMAT_VERSION = 2
 
@@ -232,6 +233,27 @@ class GBPModel(MeasurementModel):
             :class:`~gbptorch.raycast.moments.MomentTable` built for this caster and ``sigma_x``.
         priors: optional GPyTorch priors by hyper-parameter name (see :func:`default_priors`),
             registered on the modules; :meth:`log_prior` sums them.
+        unknown_cells: ``"caster"`` (default): unknown cells are what the caster makes of them
+            (free, unless ``unknown_is_occupied``); ``"mixture"``: the scan's density is the
+            mixture ``1/2 p(z | x, unknown cells free) + 1/2 p(z | x, unknown cells occupied)``
+            (an unknown cell's occupancy prior), from two moment tables (``moments="table"``
+            only). On maps built from scans the walls have unobserved gaps: with unknown cells
+            free, the pose blur sends a share of the casts through them, and the moments of
+            that bimodal cast (variances of metres where the reading matches the wall) penalise
+            every pose near a gap by the log-determinant; with unknown cells occupied, readings
+            into space the map has not seen become outliers. The mixture takes whichever
+            hypothesis explains the scan (docs/real_data.md §6). Point likelihoods from the
+            tables only: fresh ``generator`` draws and region likelihoods cast with the caster.
+        effective_beams: ``N_eff``: :meth:`log_likelihood` returns ``min(1, N_eff / n)`` times
+            the log-density of the scan, ``n`` its scored beams (a composite-likelihood power, as
+            if the scan carried the evidence of ``N_eff`` independent beams). The GBP's predictive
+            covariance is nearly diagonal, so the density treats the beams as independent, but
+            real scans' residuals are correlated across beams (map errors, unmodelled objects,
+            the pose blur's shared structure) and the product is overconfident: a particle filter
+            collapses onto one pose on evidence that a few correlated beams carry
+            (docs/real_data.md §6). ``None`` (default): the density itself; the tempered value is
+            no longer a normalised density of the scan (only :meth:`log_likelihood` is scaled;
+            fitting, region likelihoods and :meth:`outlier_responsibilities` are not).
     """
 
     def __init__(
@@ -268,6 +290,8 @@ class GBPModel(MeasurementModel):
         moments: Any = "samples",
         moment_table: Any = None,
         priors: Optional[Mapping[str, Any]] = None,
+        unknown_cells: str = "caster",
+        effective_beams: Optional[float] = None,
     ) -> None:
         super().__init__(sensor_offset)
         if not isinstance(caster, RayCaster):
@@ -315,6 +339,13 @@ class GBPModel(MeasurementModel):
         self.outlier_method = outlier_method
         self.outlier_test = outlier_test
         self.max_range_readings = max_range_readings
+        if effective_beams is not None and not (math.isfinite(float(effective_beams)) and float(effective_beams) > 0):
+            raise ValueError(f"effective_beams must be positive (or None), got {effective_beams}")
+        self.effective_beams = None if effective_beams is None else float(effective_beams)
+        if unknown_cells not in UNKNOWN_CELLS:
+            raise ValueError(f"unknown_cells must be one of {UNKNOWN_CELLS}, got {unknown_cells!r}")
+        self.unknown_cells = unknown_cells
+        self._tables_unknown: dict[bool, Any] = {}
         #: what the hyper-parameters were fitted for (set by fit_gbp; saved with the model)
         self.fitted_for: dict[str, Any] = {}
 
@@ -367,6 +398,12 @@ class GBPModel(MeasurementModel):
             self._check_table(moment_table)
         elif moment_table is not None:
             self._table_kwargs = dict(moment_table)
+        if unknown_cells == "mixture":
+            if self.moments != "table":
+                raise ValueError("unknown_cells='mixture' needs moments='table' (it scores with two moment tables)")
+            if self._table is not None:
+                raise ValueError("unknown_cells='mixture' builds its two moment tables itself: pass moment_table "
+                                 "keyword arguments, not a table")
 
         self._cache: "OrderedDict[Any, Any]" = OrderedDict()
         self._offset_cache: dict[Any, Tensor] = {}
@@ -482,6 +519,8 @@ class GBPModel(MeasurementModel):
                     setattr(self, k, x)
         if "sigma_x" in checked and getattr(self, "_table", None) is not None and getattr(self, "_table_kwargs", None):
             self._table = None  # a table built by the model for the old sigma_x
+        if "sigma_x" in checked and getattr(self, "_tables_unknown", None):
+            self._tables_unknown = {}
         if hasattr(self, "_cache"):
             self._cache.clear()
 
@@ -567,6 +606,7 @@ class GBPModel(MeasurementModel):
                     max_work_bytes=self.max_work_bytes, outlier_density=self.outlier_density,
                     outlier_method=self.outlier_method, outlier_test=self.outlier_test,
                     max_range_readings=self.max_range_readings, moments=self.moments,
+                    unknown_cells=self.unknown_cells, effective_beams=self.effective_beams,
                     moment_table={k: (str(v) if isinstance(v, Path) else v) for k, v in self._table_kwargs.items()},
                     sensor_offset=[float(v) for v in self.sensor_offset])
 
@@ -677,7 +717,9 @@ class GBPModel(MeasurementModel):
 
     def extra_repr(self) -> str:
         return (self._describe() + f", outlier_probability={self.outlier_probability:g}, samples={self.samples}, "
-                f"nu={self.nu}, distance={self.distance!r}, moments={self.moments!r}, dtype={_dtype_name(self.dtype)}")
+                f"nu={self.nu}, distance={self.distance!r}, moments={self.moments!r}, dtype={_dtype_name(self.dtype)}"
+                + (f", effective_beams={self.effective_beams:g}" if self.effective_beams is not None else "")
+                + (f", unknown_cells={self.unknown_cells!r}" if self.unknown_cells != "caster" else ""))
 
     # ------------------------------------------------------------------ kernel matrices (cached)
     def _key(self, *parts) -> tuple:
@@ -797,6 +839,21 @@ class GBPModel(MeasurementModel):
                                       sigma_x=[float(v) for v in self.sigma_x], **kw)
             self._check_table(self._table)
         return self._table
+
+    def unknown_table(self, occupied: bool):
+        """The moment table with unknown cells free (``occupied=False``) or occupied (the two
+        hypotheses of ``unknown_cells="mixture"``; built on first use like :attr:`moment_table`,
+        which is one of them)."""
+        if bool(occupied) == bool(self._table_kwargs.get("unknown_is_occupied", self.caster.unknown_is_occupied)):
+            return self.moment_table
+        if bool(occupied) not in self._tables_unknown:
+            from gbptorch.raycast.moments import MomentTable
+
+            kw = dict(self._table_kwargs, unknown_is_occupied=bool(occupied))
+            table = MomentTable(self.caster.grid, self.caster.max_range, sigma_x=[float(v) for v in self.sigma_x], **kw)
+            self._check_table(table)
+            self._tables_unknown[bool(occupied)] = table
+        return self._tables_unknown[bool(occupied)]
 
     def _check_table(self, table) -> None:
         sx = [float(v) for v in torch.as_tensor(table.sigma_x, dtype=torch.float64)]
@@ -1054,8 +1111,8 @@ class GBPModel(MeasurementModel):
         ranges = self.cast_samples(self.sample_poses(poses), scan.angles, scan.range_max)
         return _replicate_mean_var(ranges)
 
-    def _table_moments(self, scan: LaserScan, poses: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
-        table = self.moment_table
+    def _table_moments(self, scan: LaserScan, poses: Tensor, angles: Tensor, table=None) -> tuple[Tensor, Tensor]:
+        table = self.moment_table if table is None else table
         top = min(float(scan.range_max), self.caster.max_range)
         if abs(top - float(table.max_range)) > 1e-9:
             raise ValueError(f"GBPModel: the moment table holds ranges clamped at {table.max_range} m but this scan "
@@ -1074,6 +1131,12 @@ class GBPModel(MeasurementModel):
         if index is not None and index.numel() == 0:
             return torch.zeros(p, dtype=poses.dtype, device=poses.device)
         angles = scan.angles if index is None else scan.angles[index]
+        if self.unknown_cells == "mixture":
+            ll = []
+            for occupied in (False, True):
+                mean, var = self._table_moments(scan, poses, angles, self.unknown_table(occupied))
+                ll.append(self._score(scan, mean, var, self.samples, index, mask))
+            return (torch.logaddexp(ll[0], ll[1]) - math.log(2.0)).to(poses.dtype)
         mean, var = self._table_moments(scan, poses, angles)
         return self._score(scan, mean, var, self.samples, index, mask).to(poses.dtype)
 
@@ -1085,8 +1148,24 @@ class GBPModel(MeasurementModel):
         common offsets, or the moment table, see the module docstring)."""
         self.check_inputs(scan, poses)
         if self.moments == "table" and generator is None:
-            return self._log_likelihood_table(scan, poses)
-        return self._log_likelihood_at(scan, self.sample_poses(poses, generator), poses.dtype)
+            ll = self._log_likelihood_table(scan, poses)
+        else:
+            ll = self._log_likelihood_at(scan, self.sample_poses(poses, generator), poses.dtype)
+        return self._temper(scan, ll)
+
+    def tempering(self, scan: LaserScan) -> Tensor:
+        """The power ``min(1, effective_beams / n)`` that :meth:`log_likelihood` applies for
+        ``scan`` (``n`` its scored beams; a scalar, or ``(P,)`` for per-pose scans); 1 when
+        ``effective_beams`` is ``None``."""
+        n = self.scored_beams(scan).sum(-1).to(torch.float64)
+        if self.effective_beams is None:
+            return torch.ones_like(n)
+        return (self.effective_beams / n.clamp_min(1.0)).clamp(max=1.0)
+
+    def _temper(self, scan: LaserScan, ll: Tensor) -> Tensor:
+        if self.effective_beams is None:
+            return ll
+        return ll * self.tempering(scan).to(device=ll.device, dtype=ll.dtype)
 
     def outlier_responsibilities(self, scan: LaserScan, poses: Tensor) -> Tensor:
         """``(P, B)`` posterior probability that each reading is an outlier under the current
