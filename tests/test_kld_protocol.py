@@ -125,3 +125,16 @@ def test_top1_does_not_count_ties(room, setting, tmp_path):
     res = kld.run(room, sensor, tmp_path, models=["uniform", "beam"], model_library=lib, **TINY)
     assert res["units"]["uniform/7"]["top1"] == 0.0
     assert 0.0 <= res["units"]["beam/7"]["top1"] <= 1.0
+
+
+def test_posterior_image_and_grid_plot(room, setting, tmp_path):
+    """Fig. 6c: the posterior image sums to 1 over the cells, and kld_grid.png is written."""
+    sensor, lib = setting
+    res = kld.run(room, sensor, tmp_path, models=["beam", "likelihood_field"], model_library=lib, **TINY)
+    cells = kld.make_cells(room, None, TINY["cell_size"], TINY["heading_bins"], TINY["samples"],
+                           kld.make_generator(0, "kld", "cells"))
+    u = res["units"]["beam/7"]
+    img = kld.posterior_image(u["example_scores"], cells, TINY["cell_size"])
+    assert img.shape == cells.shape[1:]
+    assert float(torch.nan_to_num(img).sum()) == pytest.approx(1.0, abs=1e-9)
+    assert (tmp_path / "kld_grid.png").stat().st_size > 5000

@@ -76,6 +76,7 @@ from gbptorch.plotting import plot_curves, save_figure
 from gbptorch.scans import LaserScan
 
 __all__ = ["run", "CellGrid", "make_cells", "region_scores", "kl_binary", "uniform_kld", "aggregate", "binary_truth",
+           "posterior_image",
            "kld_variants", "DIRECTIONS", "AGGREGATIONS", "REGIONS"]
 
 log = logging.getLogger("gbptorch")
@@ -359,6 +360,8 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
                            variants={k: dict(kld=mean_ci(v[0]), neg_log_q_true=mean_ci(v[1]))
                                      for k, v in variants.items()},
                            top1=sum(r == 0 and u for r, u in zip(rank, unique)) / len(rank),
+                           # the posterior over the cells for the first true cell (Fig. 6c images)
+                           example_true_cell=int(true_idx[0]), example_scores=scores[0].tolist(),
                            seconds=time.perf_counter() - tu)
                 store.put(key, res, usigs[name])
                 log.info("kld %-16s %3d beams: KL-D %.3f (+- %.3f) in %.1f s", name, b, res["kld"]["mean"],
@@ -371,6 +374,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
             for u in store.current.values()]
     write_csv(rows, out / "kld.csv")
     _plot(dict(store.data, units=store.current), out / "kld.png")
+    _plot_grids(store.current, cells, cell_size, out / "kld_grid.png")
     return dict(store.data, units=store.current)  # this run's units (results.json keeps earlier ones too)
 
 
@@ -406,6 +410,46 @@ def _load_or_cast(out: Path, cache: bool, sensor, cells: CellGrid, angles: torch
         torch.save(casts, tmp)
         tmp.replace(path)
     return casts
+
+
+def posterior_image(scores: Sequence[float], cells: CellGrid, cell_size: float) -> torch.Tensor:
+    """``(ny, nx)`` image of the posterior ``q = softmax(scores)`` over the cells, summed over the
+    heading bins (NaN where no cell of the state space is)."""
+    q = torch.softmax(torch.as_tensor(scores, dtype=torch.float64), 0)
+    _, ny, nx = cells.shape
+    xy = cells.centres[:, :2].double()
+    lo = xy.min(0).values - 0.5 * cell_size
+    idx = torch.floor((xy - lo) / cell_size + 1e-6).long()
+    img = torch.zeros(ny, nx, dtype=torch.float64)
+    seen = torch.zeros(ny, nx, dtype=torch.bool)
+    ix, iy = idx[:, 0].clamp(0, nx - 1), idx[:, 1].clamp(0, ny - 1)
+    img.index_put_((iy, ix), q, accumulate=True)
+    seen[iy, ix] = True
+    return torch.where(seen, img, torch.full_like(img, float("nan")))
+
+
+def _plot_grids(units: Mapping[str, Any], cells: CellGrid, cell_size: float, path: Path) -> None:
+    """Paper Fig. 6c: each model's posterior over the cells for one true cell (largest beam count)."""
+    have = [u for u in units.values() if "example_scores" in u]
+    if not have:
+        return
+    top = max(u["num_beams"] for u in have)
+    sel = [u for u in have if u["num_beams"] == top]
+    fig, axes = plt.subplots(1, len(sel), figsize=(3.2 * len(sel), 3.2), squeeze=False)
+    xy = cells.centres[:, :2].double()
+    lo = (xy.min(0).values - 0.5 * cell_size).tolist()
+    _, ny, nx = cells.shape
+    for ax, u in zip(axes[0], sel):
+        img = posterior_image(u["example_scores"], cells, cell_size).clamp(min=1e-12).log10()
+        ax.imshow(img.numpy(), origin="lower", cmap="viridis", vmin=-6, vmax=0,
+                  extent=(lo[0], lo[0] + nx * cell_size, lo[1], lo[1] + ny * cell_size))
+        t = cells.centres[u["example_true_cell"]]
+        ax.plot(float(t[0]), float(t[1]), marker="x", color="red", markersize=8)
+        ax.set_title(f"{u['model']} ({top} beams)", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("log10 posterior over the cells (x: true cell)", fontsize=10)
+    save_figure(fig, path)
 
 
 def _plot(data: Mapping[str, Any], path: Path) -> None:
