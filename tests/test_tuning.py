@@ -41,7 +41,7 @@ def test_likelihood_field_tuning_beats_the_hand_set_values(setup, tmp_path):
     assert validation_score(tuned, data) == pytest.approx(rec["score"])
     assert rec["score"] >= validation_score(hand, data)  # the hand-set values are among the candidates
     assert float(tuned.sigma_hit) == pytest.approx(rec["tuned"]["sigma_hit"])
-    saved = json.loads((tmp_path / "tuned_likelihood_field.json").read_text())
+    saved = json.loads((tmp_path / "tuned_likelihood_field_15beams.json").read_text())
     assert saved["tuned"] == rec["tuned"] and "criterion" in saved
 
 

@@ -30,6 +30,6 @@ fit:
   clearance: 0.3
   seed: 0
 # Fair tuning on validation data the evaluation never sees (gbptorch/experiments/tuning.py);
-# model_library.<name>.tune.enabled=true; the result is written as tuned_<name>.json next to results.json
+# model_library.<name>.tune.enabled=true; the result is written as tuned_<name>_<B>beams.json next to results.json
 tune:
   enabled: false

@@ -8,6 +8,6 @@ max_dist: 2.0
 interpolation: bilinear
 off_map: max_dist
 # Fair tuning on validation data the evaluation never sees (gbptorch/experiments/tuning.py);
-# model_library.<name>.tune.enabled=true; the result is written as tuned_<name>.json next to results.json
+# model_library.<name>.tune.enabled=true; the result is written as tuned_<name>_<B>beams.json next to results.json
 tune:
   enabled: false

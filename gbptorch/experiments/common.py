@@ -239,7 +239,7 @@ def build_model(model_cfg: Mapping[str, Any], grid: OccupancyGrid, sensor: Senso
     parameters when ``learn: true``, fits (or loads the cached fit of) the GBP's
     hyper-parameters when its ``fit.enabled`` is true, and tunes the model on validation data
     when ``tune.enabled`` is true (:mod:`gbptorch.experiments.tuning`; the record is
-    ``model.tuning`` and, with ``record_dir``, ``record_dir/tuned_<name>.json``). ``generator``
+    ``model.tuning`` and, with ``record_dir``, ``record_dir/tuned_<name>_<B>beams.json``). ``generator``
     drives the learning data; ``cache_dir`` overrides the config's ``cache_dir``. Returns the
     model in eval mode."""
     cfg = dict(model_cfg)
@@ -277,7 +277,8 @@ def build_model(model_cfg: Mapping[str, Any], grid: OccupancyGrid, sensor: Senso
     model.label = name  # type: ignore[attr-defined]
     model.tuning = record  # type: ignore[attr-defined]
     if record is not None and record_dir is not None:
-        write_json(dict(record, model=name), Path(record_dir) / f"tuned_{name}.json")
+        write_json(dict(record, model=name, num_beams=sensor.num_beams),
+                   Path(record_dir) / f"tuned_{name}_{sensor.num_beams}beams.json")
     return model
 
 

@@ -24,7 +24,7 @@ tunes the model before the experiment uses it:
   poses (:func:`gbptorch.models.gbp_fit.fit_outlier_probability`) when it has an outlier term.
 
 The tuned values and every candidate's score are returned (and written by the experiments as
-``tuned_<model>.json`` next to ``results.json``).
+``tuned_<model>_<B>beams.json`` next to ``results.json``).
 """
 
 from __future__ import annotations
