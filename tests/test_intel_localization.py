@@ -184,3 +184,22 @@ def test_intel_gbp_at_least_as_good_as_likelihood_field(intel_acceptance, beams)
     0.057 m at 61 beams, 0.045 vs 0.063 m at 180; docs/real_data.md §6)."""
     gbp, lf = intel_acceptance("gbp", beams), intel_acceptance("lf", beams)
     assert gbp["median"] <= lf["median"] and gbp["runs_over_1m"] <= lf["runs_over_1m"]
+
+
+@pytest.mark.slow
+def test_global_localization_protocol_on_the_intel_map(shared_file):
+    """The Intel global-localization trials (benchmarks/intel_global.py): seeded start scans
+    shared across models, a Wilson interval around the rate, one final error per trial."""
+    from gbptorch.experiments.real_log import build_model, global_localization, intel_setup
+
+    shared_file("intel", "intel-corrected.log.gz")
+    shared_file("intel", "intel-odometry-raw.csv")
+    setup = intel_setup()
+    model = build_model(setup, "lf", 61)
+    a = global_localization(setup, model, 61, 2000, trials=4, steps=4, seed=1)
+    b = global_localization(setup, model, 61, 2000, trials=4, steps=4, seed=1)
+    assert a["starts"] == b["starts"] and a["successes"] == b["successes"]
+    assert a["ci_low"] <= a["rate"] <= a["ci_high"] and len(a["final_errors"]) == 4
+    assert all(0.0 <= w <= 1.0 + 1e-9 for w in a["weight_within"])
+    with pytest.raises(ValueError, match="trials, steps and particles must be >= 1"):
+        global_localization(setup, model, 61, 2000, trials=0)

@@ -49,6 +49,7 @@ from gbptorch.motion import OdometryMotionModel
 from gbptorch.scans import LaserScan
 
 __all__ = ["IntelSetup", "intel_setup", "INTEL_GBP", "INTEL_GBP_SCORING", "build_model", "track_errors", "summarize",
+           "global_localization",
            "MODELS", "SPLITS", "INTEL_MAP_PRIOR"]
 
 MODELS = ("lf", "beam", "gbp", "gbp_paper", "gbp_drop")
@@ -200,6 +201,48 @@ def track_errors(setup: IntelSetup, model, beams: int, seed: int, particles: int
     pos = torch.linalg.vector_norm(est[:, :2] - g[:, :2], dim=-1)
     head = wrap_angle(est[:, 2] - g[:, 2]).abs()
     return dict(pos=pos, head=head, ms_per_step=1000.0 * secs / len(idx), reinit=pf.num_reinitializations)
+
+
+def global_localization(setup: IntelSetup, model, beams: int, particles: int, trials: int = 50, steps: int = 8,
+                        seed: int = 0, radius: float = 0.3, fraction: float = 0.95,
+                        map_prior: Optional[str] = INTEL_MAP_PRIOR, split: str = "eval") -> dict[str, Any]:
+    """Global localization on the Intel map (paper Fig. 5c on real data).
+
+    Each of ``trials`` trials starts at a seeded random position of the tracked scans (the odd
+    scans on the evaluation map; ``split="val"``: the scans 2 mod 4 on the validation map), draws
+    ``particles`` particles uniform over the map's free space and integrates ``steps``
+    consecutive tracked scans with the raw odometry between them. Success: at least
+    ``fraction`` of the weight within ``radius`` m of the corrected pose after the last scan.
+    Returns ``successes``, ``trials``, the Wilson 95 % interval of the rate, the final position
+    errors ``(trials,)`` and the weight within ``radius`` per trial; the same start scans for
+    every model (they depend on ``seed`` only)."""
+    from gbptorch.experiments.common import wilson_interval
+
+    if int(trials) < 1 or int(steps) < 1 or int(particles) < 1:
+        raise ValueError(f"global_localization: trials, steps and particles must be >= 1, got {trials}, {steps}, "
+                         f"{particles}")
+    grid, index = _split(setup, split)
+    sub = setup.scans.subsample(beams)
+    idx = [int(i) for i in index]
+    if len(idx) < steps:
+        raise ValueError(f"global_localization: {steps} steps need at least that many tracked scans, got {len(idx)}")
+    starts = torch.randint(0, len(idx) - steps + 1, (int(trials),), generator=torch.Generator().manual_seed(seed))
+    errors, within = [], []
+    t0 = time.perf_counter()
+    for t, s0 in enumerate(starts.tolist()):
+        pf = ParticleFilter(model, OdometryMotionModel(**INTEL_MOTION_NOISE), int(particles),
+                            generator=torch.Generator().manual_seed(seed * 100003 + t), grid=grid, map_prior=map_prior)
+        pf.initialize_global()
+        steps_idx = idx[s0:s0 + steps]
+        est = pf.run(setup.odometry, sub, steps_idx)
+        truth = setup.truth[steps_idx[-1]]
+        errors.append(float(torch.linalg.vector_norm(est[-1, :2] - truth[:2])))
+        within.append(float(pf.fraction_within(truth.to(torch.float64), radius)))
+    ok = sum(w >= fraction for w in within)
+    lo, hi = wilson_interval(ok, len(within))
+    return dict(successes=ok, trials=len(within), rate=ok / len(within), ci_low=lo, ci_high=hi,
+                final_errors=errors, weight_within=within, starts=starts.tolist(),
+                seconds_per_trial=(time.perf_counter() - t0) / len(within))
 
 
 def _bootstrap(values: Tensor, stat, n: int = 2000, seed: int = 0) -> tuple[float, float]:
