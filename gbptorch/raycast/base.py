@@ -163,16 +163,27 @@ def _finite_cast_inputs(caster: "RayCaster", poses: Tensor, angles: Tensor) -> t
     distance still beyond ``range_max`` of the map, which leaves their ranges unchanged. One
     reduction each for poses and angles."""
     if poses.numel():
-        top = float(poses.detach().abs().amax())  # NaN / inf propagate
+        top = _abs_max(poses)  # NaN / inf propagate
         if not math.isfinite(top):
             check_finite(poses.detach(), "poses")
         far = caster._far_bound()
         if top > far:
             xy = poses[..., :2].clamp(-far, far)
             poses = torch.cat([xy, poses[..., 2:]], dim=-1)
-    if angles.numel() and not math.isfinite(float(angles.detach().abs().amax())):
+    if angles.numel() and not math.isfinite(_abs_max(angles)):
         check_finite(angles.detach(), "angles")
     return poses, angles
+
+
+def _abs_max(t: Tensor) -> float:
+    """``max |t|`` as a float (NaN if any entry is NaN): through numpy for CPU float32 / float64
+    tensors (a few microseconds; a torch reduction costs ~10 us of dispatch per call, which is a
+    sixth of a 1000 x 61 lookup-table cast), torch otherwise."""
+    t = t.detach()
+    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
+        a = t.numpy()
+        return float(max(a.max(), -a.min()))
+    return float(t.abs().amax())
 
 
 class RayCaster(ABC):
