@@ -53,3 +53,11 @@ def test_hydra_rejects_bad_types_and_unknown_keys(hydra_conf, override, match):
     with pytest.raises(ConfigCompositionException) as info:
         compose("config", overrides=["experiment=tracking", override])
     assert match in str(info.value.__cause__ or info.value)
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENT_CONFIGS))
+def test_library_calls_reject_unknown_settings_by_name(name):
+    from gbptorch.maps.synthetic import rectangular_room
+
+    with pytest.raises(ValueError, match=rf"experiment {name}: unknown settings \['num_posez'\]"):
+        _run(EXPERIMENT_CONFIGS[name])(rectangular_room(5.0, 4.0), {}, "unused", num_posez=3)

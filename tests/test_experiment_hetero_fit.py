@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose
-from omegaconf import OmegaConf
 
 from gbptorch.experiments import common, hetero_fit
 from gbptorch.maps import synthetic
@@ -172,23 +171,3 @@ def test_failed_pose_is_retried_by_a_rerun(tmp_path, monkeypatch):
     monkeypatch.setattr(hetero_fit, "fit_and_score", real)
     res = hetero_fit.run(room, sensor, tmp_path, **args)
     assert "error" not in res["units"]["pose/0"] and res["summary"]["fitted_poses"] == 1
-
-
-def test_yaml_config_equals_the_dataclass_and_run_takes_exactly_its_settings(hydra_conf):
-    """experiment=hetero_fit (what Hydra composes) and HeteroFitConfig (the library call's
-    defaults) are the same settings; run() has no defaults of its own and rejects unknown ones."""
-    import dataclasses
-    import inspect
-
-    want = dataclasses.asdict(hetero_fit.HeteroFitConfig())
-    got = OmegaConf.to_container(compose(config_name="config", overrides=["experiment=hetero_fit"]).experiment,
-                                 resolve=True)
-    assert got == want
-    assert hetero_fit.run.config is hetero_fit.HeteroFitConfig
-    params = inspect.signature(hetero_fit.run.__wrapped__).parameters
-    settings = {k for k in params if k not in ("grid", "sensor", "output_dir", "seed", "device", "model",
-                                               "model_library")}
-    assert settings == set(want) - {"name", "_target_"}
-    assert all(params[k].default is inspect.Parameter.empty for k in settings)
-    with pytest.raises(ValueError, match=r"experiment hetero_fit: unknown settings \['num_posez'\]"):
-        hetero_fit.run(synthetic.rectangular_room(5.0, 4.0), {}, "unused", num_posez=3)

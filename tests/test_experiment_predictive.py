@@ -129,23 +129,3 @@ def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, tmp_path, over
     with pytest.raises(ValueError, match=message):
         _run_experiment(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()
-
-
-def test_yaml_config_equals_the_dataclass_and_run_takes_exactly_its_settings(hydra_conf):
-    """experiment=predictive (what Hydra composes) and PredictiveConfig (the library call's
-    defaults) are the same settings; run() has no defaults of its own and rejects unknown ones."""
-    import dataclasses
-    import inspect
-
-    want = dataclasses.asdict(predictive.PredictiveConfig())
-    got = OmegaConf.to_container(compose(config_name="config", overrides=["experiment=predictive"]).experiment,
-                                 resolve=True)
-    assert got == want
-    assert predictive.run.config is predictive.PredictiveConfig
-    params = inspect.signature(predictive.run.__wrapped__).parameters
-    settings = {k for k in params if k not in ("grid", "sensor", "output_dir", "seed", "device", "model",
-                                               "model_library")}
-    assert settings == set(want) - {"name", "_target_"}
-    assert all(params[k].default is inspect.Parameter.empty for k in settings)
-    with pytest.raises(ValueError, match=r"experiment predictive: unknown settings \['num_posez'\]"):
-        predictive.run(synthetic.rectangular_room(5.0, 4.0), {}, "unused", num_posez=3)
