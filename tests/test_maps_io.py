@@ -94,9 +94,9 @@ def test_threshold_overrides(tmp_path):
     grid = load_map(y, occupied_thresh=0.5, free_thresh=0.3)  # p(128) = 0.498, p(205) = 0.196
     assert grid.states[0].tolist() == [CellState.OCCUPIED, CellState.OCCUPIED, CellState.UNKNOWN,
                                        CellState.FREE, CellState.FREE]
-    with pytest.raises(ValueError, match="occupied_thresh must be a number in"):
+    with pytest.raises(ValueError, match="'occupied_thresh' must be a number in"):
         load_map(y, occupied_thresh=1.5)
-    with pytest.raises(ValueError, match="free_thresh .* must be below occupied_thresh"):
+    with pytest.raises(ValueError, match="'free_thresh' .* must be below 'occupied_thresh'"):
         load_map(y, free_thresh=0.7)
 
 

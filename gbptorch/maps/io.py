@@ -130,6 +130,21 @@ def _field(meta: dict, key: str, yaml_path: Path) -> Any:
     return meta[key]
 
 
+def _thresholds(values: dict, where: str) -> dict:
+    """``occupied_thresh`` / ``free_thresh`` checked: numbers in [0, 1], free below occupied
+    (``ValueError`` starting with ``where`` and naming the key otherwise)."""
+    out = {}
+    for key in ("occupied_thresh", "free_thresh"):
+        v = values[key]
+        if not _is_number(v) or not 0.0 <= float(v) <= 1.0:
+            raise ValueError(f"{where}{key!r} must be a number in [0, 1], got {v!r}")
+        out[key] = float(v)
+    if out["free_thresh"] >= out["occupied_thresh"]:
+        raise ValueError(f"{where}'free_thresh' ({out['free_thresh']}) must be below "
+                         f"'occupied_thresh' ({out['occupied_thresh']})")
+    return out
+
+
 def _parse_yaml(yaml_path: Path) -> dict:
     import yaml
 
@@ -158,15 +173,8 @@ def _parse_yaml(yaml_path: Path) -> dict:
     if not _is_number(negate) or float(negate) not in (0.0, 1.0):
         raise ValueError(f"{yaml_path}: field 'negate' must be 0 or 1, got {negate!r}")
 
-    thresh = {}
-    for key in ("occupied_thresh", "free_thresh"):
-        v = _field(meta, key, yaml_path)
-        if not _is_number(v) or not 0.0 <= float(v) <= 1.0:
-            raise ValueError(f"{yaml_path}: field {key!r} must be a number in [0, 1], got {v!r}")
-        thresh[key] = float(v)
-    if thresh["free_thresh"] >= thresh["occupied_thresh"]:
-        raise ValueError(f"{yaml_path}: field 'free_thresh' ({thresh['free_thresh']}) must be below "
-                         f"'occupied_thresh' ({thresh['occupied_thresh']})")
+    thresh = _thresholds({k: _field(meta, k, yaml_path) for k in ("occupied_thresh", "free_thresh")},
+                         f"{yaml_path}: field ")
 
     mode = meta.get("mode", "trinary")
     if mode is None:
@@ -229,14 +237,11 @@ def load_map(yaml_path: PathLike, name: str | None = None, occupied_thresh: floa
     if not yaml_path.is_file():
         raise FileNotFoundError(f"map yaml not found: {yaml_path}")
     meta = _parse_yaml(yaml_path)
-    for key, value in (("occupied_thresh", occupied_thresh), ("free_thresh", free_thresh)):
-        if value is not None:
-            if not _is_number(value) or not 0.0 <= float(value) <= 1.0:
-                raise ValueError(f"load_map({yaml_path}): {key} must be a number in [0, 1], got {value!r}")
-            meta[key] = float(value)
-    if meta["free_thresh"] >= meta["occupied_thresh"]:
-        raise ValueError(f"load_map({yaml_path}): free_thresh ({meta['free_thresh']}) must be below "
-                         f"occupied_thresh ({meta['occupied_thresh']})")
+    overrides = {k: v for k, v in (("occupied_thresh", occupied_thresh), ("free_thresh", free_thresh))
+                 if v is not None}
+    if overrides:
+        meta.update(_thresholds({**{k: meta[k] for k in ("occupied_thresh", "free_thresh")}, **overrides},
+                                f"load_map({yaml_path}): "))
     image_path = Path(os.path.expanduser(meta["image"]))
     if not image_path.is_absolute():
         image_path = yaml_path.parent / image_path
