@@ -34,22 +34,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import markdown_table, set_threads, write_results  # noqa: E402
-from gbptorch.data.datasets import shared_datasets_dir  # noqa: E402
+from gbptorch.data.datasets import reference_rays, shared_datasets_dir  # noqa: E402
 from gbptorch.maps.io import load_map  # noqa: E402
 from gbptorch.raycast import make_caster  # noqa: E402
 
 MAPS = {"stata": ("stata_basement.yaml", ""), "willow": ("willow-full-0.05.yaml", "willow_")}
-
-
-def reference_rays(prefix: str, npz, grid):
-    """The npz's rays in our grid frame (m) and the reference ranges (m)."""
-    res = float(npz[prefix + "resolution_m"])
-    h = grid.shape[0]
-    x = torch.from_numpy(npz[prefix + "x_px"].astype(np.float64) * res).float()
-    y = torch.from_numpy((h - npz[prefix + "y_px"].astype(np.float64)) * res).float()
-    th = torch.from_numpy(-npz[prefix + "theta"].astype(np.float64)).float()
-    ref = npz[prefix + "ref_dda"].astype(np.float64) * res
-    return x, y, th, ref, float(npz[prefix + "max_range_px"]) * res
 
 
 def map_rows(root: Path) -> list[dict]:
@@ -62,7 +51,7 @@ def map_rows(root: Path) -> list[dict]:
             if dark is None:
                 dark = torch.from_numpy(np.ascontiguousarray(npz[prefix + "occupied"][::-1]))
             unknown_dark = float((grid.unknown & dark).sum()) / float(dark.sum())
-            x, y, th, ref, range_max = reference_rays(prefix, npz, grid)
+            x, y, th, ref, range_max = reference_rays(npz, prefix)
             assert bool(grid.free[(y / grid.resolution).long(), (x / grid.resolution).long()].all())
             for stop in (False, True):
                 caster = make_caster("marching", grid, range_max, unknown_is_occupied=stop)

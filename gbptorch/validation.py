@@ -88,6 +88,18 @@ def number(value: Any, name: str, *, low: Optional[float] = None, high: Optional
     return v
 
 
+def positive_numbers(value: Any, name: str, length: int, units: str = "") -> tuple[float, ...]:
+    """``value`` as ``length`` finite numbers > 0 (e.g. a pose std ``(sx, sy, stheta)``);
+    ``ValueError`` naming ``name`` (and ``units``, e.g. ``" (m, m, rad)"``) otherwise."""
+    try:
+        out = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {length} numbers{units}, got {value!r}") from None
+    if len(out) != length or not all(math.isfinite(v) and v > 0 for v in out):
+        raise ValueError(f"{name} must be {length} finite numbers > 0{units}, got {value!r}")
+    return out
+
+
 def optional_number(value: Any, name: str, **kwargs) -> Optional[float]:
     """:func:`number`, or ``None`` for ``None``."""
     return None if value is None else number(value, name, **kwargs)

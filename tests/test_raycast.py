@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from gbptorch.data.datasets import reference_rays
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.maps.synthetic import cluttered, office
 from gbptorch.raycast import CASTERS, ExactCaster, RayCaster, make_caster
@@ -67,14 +68,9 @@ def load_reference(prefix: str):
     d = np.load(REF)
     occ = d[prefix + "occupied"]
     res = float(d[prefix + "resolution_m"])
-    h = occ.shape[0]
     grid = OccupancyGrid.from_occupancy(torch.from_numpy(occ[::-1].copy()), res, name=prefix or "stata")
     # image coords (row 0 at the top, theta toward +row) -> grid frame (row 0 at the bottom)
-    x = torch.from_numpy(d[prefix + "x_px"].astype(np.float64) * res).float()
-    y = torch.from_numpy((h - d[prefix + "y_px"].astype(np.float64)) * res).float()
-    th = torch.from_numpy(-d[prefix + "theta"].astype(np.float64)).float()
-    ref = d[prefix + "ref_dda"].astype(np.float64) * res
-    return grid, x, y, th, ref, float(d[prefix + "max_range_px"]) * res
+    return (grid, *reference_rays(d, prefix))
 
 
 # ----------------------------------------------------------------------------- API

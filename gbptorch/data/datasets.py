@@ -20,7 +20,7 @@ import csv
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import torch
 from torch import Tensor
@@ -174,3 +174,19 @@ def stata_map(occupied_thresh: Optional[float] = REAL_MAP_OCCUPIED_THRESH):
 def raycast_reference() -> Path:
     """Path of ``maps/raycast_reference_queries.npz`` (reference rays on both maps)."""
     return dataset_path("maps", "raycast_reference_queries.npz")
+
+
+def reference_rays(npz, prefix: str = "") -> tuple[Tensor, Tensor, Tensor, Any, float]:
+    """The reference queries of one map (``prefix`` ``""``: Stata, ``"willow_"``: Willow) of the
+    loaded npz in our grid frame: ``x, y, theta (N,)`` float32 (metres, radians; row 0 at the
+    bottom, so the image's y and angles flip), the reference ranges ``ref (N,)`` float64 (m) and
+    the max range (m)."""
+    import numpy as np
+
+    res = float(npz[prefix + "resolution_m"])
+    h = npz[prefix + "occupied"].shape[0]
+    x = torch.from_numpy(npz[prefix + "x_px"].astype(np.float64) * res).float()
+    y = torch.from_numpy((h - npz[prefix + "y_px"].astype(np.float64)) * res).float()
+    th = torch.from_numpy(-npz[prefix + "theta"].astype(np.float64)).float()
+    ref = npz[prefix + "ref_dda"].astype(np.float64) * res
+    return x, y, th, ref, float(npz[prefix + "max_range_px"]) * res

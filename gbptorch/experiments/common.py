@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast import RayCaster
-from gbptorch.sensor import Sensor, canonical_angles  # noqa: F401  (canonical_angles: re-exported for the experiments)
+from gbptorch.sensor import Sensor
 from gbptorch.validation import integer, number
 
 __all__ = [

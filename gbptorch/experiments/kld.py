@@ -67,13 +67,14 @@ import torch
 
 from gbptorch.experiments.configs import KLDConfig, experiment
 from gbptorch.experiments.common import (
-    ResultsStore, build_model, build_sensor, canonical_angles, check_device, check_float, check_floats, check_int,
+    ResultsStore, build_model, build_sensor, check_device, check_float, check_floats, check_int,
     check_ints, make_generator, mean_ci, model_configs, model_signature, run_signature, write_csv,
 )
 from gbptorch.geometry import wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.plotting import plot_curves, save_figure
 from gbptorch.scans import LaserScan
+from gbptorch.sensor import canonical_angles
 
 __all__ = ["run", "CellGrid", "make_cells", "region_scores", "kl_binary", "uniform_kld", "aggregate", "binary_truth",
            "posterior_image",

@@ -52,6 +52,7 @@ from torch import Tensor
 
 from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, gaussian_fraction_within, psd_factor, run_steps
 from gbptorch.geometry import wrap_angle
+from gbptorch.models.base import revalidate
 from gbptorch.models.landmark import LandmarkModel, LandmarkObservation
 from gbptorch.motion import OdometryMotionModel, check_odometry
 from gbptorch.validation import number
@@ -156,12 +157,7 @@ class _GaussianFilter:
 
     def _observation(self, obs) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """``ranges, bearings, signatures (R, K)``, ``valid (R, K)``, ``landmarks (K, 3)``."""
-        if not isinstance(obs, LandmarkObservation):
-            raise TypeError(f"{type(self).__name__}.update needs a LandmarkObservation, got {type(obs).__name__}")
-        try:
-            obs.validate()
-        except (TypeError, ValueError) as exc:
-            raise type(exc)(f"obs: {exc}") from None
+        revalidate(obs, LandmarkObservation, "obs", f"{type(self).__name__}.update needs a LandmarkObservation")
         k = obs.num_features
         if obs.ranges.dim() == 2 and obs.ranges.shape[0] != self._r:
             raise ValueError(f"per-run observations (R, K) need one row per run: ranges {tuple(obs.ranges.shape)}, "

@@ -53,7 +53,7 @@ from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.base import MeasurementModel
 from gbptorch.motion import OdometryMotionModel, check_odometry, decompose_odometry
 from gbptorch.scans import LaserScan
-from gbptorch.validation import integer, number
+from gbptorch.validation import integer, number, positive_numbers
 
 __all__ = ["HistogramFilter"]
 
@@ -204,12 +204,7 @@ class HistogramFilter:
         if (cov is None) == (std is None):
             raise ValueError("initialize_gaussian needs exactly one of cov (3, 3) / (3,) variances, or std=")
         if std is not None:
-            try:
-                std = tuple(float(v) for v in std)
-            except (TypeError, ValueError):
-                raise ValueError(f"std must be 3 numbers (m, m, rad), got {std!r}") from None
-            if len(std) != 3 or not all(math.isfinite(v) and v > 0 for v in std):
-                raise ValueError(f"std must be 3 finite numbers > 0 (m, m, rad), got {std!r}")
+            std = positive_numbers(std, "std", 3, " (m, m, rad)")
             cov = torch.diag(torch.tensor(std, dtype=torch.float64) ** 2)
         m, c = check_mean_cov(mean, cov)
         scale = float(c.abs().max())

@@ -52,7 +52,7 @@ from gbptorch.filters.resampling import effective_sample_size, log_normalize, no
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.motion import OdometryMotionModel, check_odometry
-from gbptorch.validation import device_of, dtype_of, integer, number
+from gbptorch.validation import device_of, dtype_of, integer, number, positive_numbers
 
 __all__ = ["ParticleFilter", "UpdateInfo", "kld_bound", "NonFiniteLikelihoodWarning"]
 
@@ -149,13 +149,7 @@ class _KLD:
         z = real("z", cls.z)
         if not (math.isfinite(z) and z > 0):
             raise ValueError(f"kld z (the upper 1 - delta normal quantile, e.g. 2.33) must be finite and > 0, got {z}")
-        bs = cfg.get("bin_size", cls.bin_size)
-        try:
-            bin_size = tuple(float(b) for b in bs)
-        except (TypeError, ValueError):
-            raise ValueError(f"kld bin_size must be 3 numbers (x m, y m, theta rad), got {bs!r}") from None
-        if len(bin_size) != 3 or not all(math.isfinite(b) and b > 0 for b in bin_size):
-            raise ValueError(f"kld bin_size must be 3 finite numbers > 0 (x m, y m, theta rad), got {bs!r}")
+        bin_size = positive_numbers(cfg.get("bin_size", cls.bin_size), "kld bin_size", 3, " (x m, y m, theta rad)")
         counts = {}
         for key, default in (("min_particles", cls.min_particles), ("max_particles", num_particles)):
             v = cfg.get(key, default)

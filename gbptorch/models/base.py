@@ -26,7 +26,7 @@ import functools
 import inspect
 import math
 from abc import ABC, abstractmethod
-from typing import Optional, Sequence, Union
+from typing import Any, Optional, Sequence, Union
 
 import torch
 from torch import Tensor, nn
@@ -36,7 +36,7 @@ from gbptorch.raycast.base import accepts_poses, as_poses
 from gbptorch.scans import LaserScan
 from gbptorch.validation import integer, tensor
 
-__all__ = ["MeasurementModel", "check_finite_poses", "sample_region_poses", "scan_beams"]
+__all__ = ["MeasurementModel", "check_finite_poses", "revalidate", "sample_region_poses", "scan_beams"]
 
 Extent = Union[float, Sequence[float], Tensor]
 
@@ -133,12 +133,7 @@ class MeasurementModel(nn.Module, ABC):
             TypeError: ``scan`` is not a LaserScan, or ``poses`` has an unsupported dtype.
             ValueError: a shape or value is wrong (the message names the argument).
         """
-        if not isinstance(scan, LaserScan):
-            raise TypeError(f"scan must be a LaserScan, got {type(scan).__name__}")
-        try:
-            scan.validate()
-        except (TypeError, ValueError) as exc:
-            raise type(exc)(f"scan: {exc}") from None
+        revalidate(scan, LaserScan, "scan")
         poses = as_poses(poses)
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
@@ -215,6 +210,18 @@ class MeasurementModel(nn.Module, ABC):
             ranges = scan.ranges[:, None, :].expand(num_poses, samples, -1).reshape(num_poses * samples, -1)
             return LaserScan(ranges, scan.angles, scan.range_min, scan.range_max)
         return scan
+
+
+def revalidate(obj: Any, cls: type, name: str, wrong_type: Optional[str] = None) -> None:
+    """Check that ``obj`` is a ``cls`` (``TypeError``: ``wrong_type``, default ``"<name> must be a
+    <cls>"``, plus the type found) and re-run its ``validate()`` (its fields may have been edited
+    since it was built): its ``TypeError`` / ``ValueError`` comes back prefixed with ``name``."""
+    if not isinstance(obj, cls):
+        raise TypeError(f"{wrong_type or f'{name} must be a {cls.__name__}'}, got {type(obj).__name__}")
+    try:
+        obj.validate()
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"{name}: {exc}") from None
 
 
 def scan_beams(scan: LaserScan, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:

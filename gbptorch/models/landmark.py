@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
-from gbptorch.models.base import MeasurementModel, check_finite_poses
+from gbptorch.models.base import MeasurementModel, check_finite_poses, revalidate
 from gbptorch.raycast.base import as_poses
 from gbptorch.validation import number, optional_number, tensor
 
@@ -193,12 +193,7 @@ class LandmarkModel(MeasurementModel):
 
     # ------------------------------------------------------------------ interface
     def check_inputs(self, obs: LandmarkObservation, poses: Tensor) -> None:  # type: ignore[override]
-        if not isinstance(obs, LandmarkObservation):
-            raise TypeError(f"obs must be a LandmarkObservation, got {type(obs).__name__}")
-        try:
-            obs.validate()
-        except (TypeError, ValueError) as exc:
-            raise type(exc)(f"obs: {exc}") from None
+        revalidate(obs, LandmarkObservation, "obs")
         poses = as_poses(poses)
         if poses.dim() != 2 or poses.shape[-1] != 3:
             raise ValueError(f"poses must be (P, 3), got {tuple(poses.shape)}")
