@@ -20,9 +20,15 @@ Math:
 
     States: ``p = 1 - 1 / (1 + exp(l))``; OCCUPIED when ``p > occupied_thresh``, FREE when
     ``p < free_thresh``, else UNKNOWN; cells no beam ever touched are UNKNOWN whatever the
-    thresholds. With the defaults (``l_occ = log(0.7 / 0.3)``, ``l_free = log(0.4 / 0.6)``,
-    thresholds 0.65 / 0.45) one observation decides a cell, and a cell seen occupied ``k`` times
-    stays occupied until more than ``2 k`` beams have passed through it.
+    thresholds. With the defaults (``l_occ = log(0.7 / 0.3)``, ``l_free = -0.2``, thresholds
+    0.65 / 0.45) one observation decides a cell, and a cell seen occupied ``k`` times stays
+    occupied until more than ``4 k`` beams have passed through it; max-range readings carve
+    nothing (``carve_max_range=False``: "no return" comes from glass and dark surfaces as much as
+    from open space). Chosen on the shared Intel, ACES and fr079 logs (map from the even scans,
+    the odd scans re-cast from their corrected poses, docs/real_data.md "Building maps"): the
+    share of hits whose cast runs more than 0.5 m beyond the reading (a wall carved open) is
+    2.6 / 11.2 / 2.8 % with these defaults against 12.0 / 21.7 / 13.4 % with the book's
+    ``l_free = log(0.4 / 0.6)`` and carving max-range readings (``L_FREE_BOOK``).
 
 Bad input (REP 117, via :class:`~gbptorch.scans.LaserScan`): NaN, ``-inf`` and too-close beams
 write nothing; ``+inf`` and ``>= range_max`` readings are max-range readings and only carve free
@@ -70,11 +76,13 @@ from gbptorch.raycast.exact import traverse_cells
 from gbptorch.scans import LaserScan
 
 __all__ = ["MappingResult", "build_map", "map_bounds", "states_from_log_odds", "log_odds_to_probability",
-           "L_OCC", "L_FREE"]
+           "L_OCC", "L_FREE", "L_FREE_BOOK"]
 
-#: Default inverse-sensor-model increments: ``log(0.7 / 0.3)`` and ``log(0.4 / 0.6)``.
+#: Default inverse-sensor-model increments of a hit and of a cell passed (module docstring).
 L_OCC = math.log(0.7 / 0.3)
-L_FREE = math.log(0.4 / 0.6)
+L_FREE = -0.2
+#: the inverse sensor model's free increment of Probabilistic Robotics' example, ``log(0.4 / 0.6)``
+L_FREE_BOOK = math.log(0.4 / 0.6)
 
 
 class MappingResult(NamedTuple):
@@ -174,7 +182,7 @@ def build_map(
     occupied_thresh: float = 0.65,
     free_thresh: float = 0.45,
     margin: float = 1.0,
-    carve_max_range: bool = True,
+    carve_max_range: bool = False,
     chunk_rays: int = 1 << 16,
     dtype: torch.dtype = torch.float32,
     num_threads: Optional[int] = 1,
@@ -197,7 +205,7 @@ def build_map(
             ``resolution``; beams are clipped to the map.
         occupied_thresh, free_thresh: probability thresholds of the trinary states.
         margin: free border (m) around the poses and end points when ``bounds`` is ``None``.
-        carve_max_range: max-range readings carve free space (default) or are ignored.
+        carve_max_range: max-range readings carve free space, or are ignored (default).
         chunk_rays: rays traversed together (bounds memory; about 13 tensors of this length).
         dtype: traversal dtype (float32; float64 for a tighter reference).
         num_threads: torch intra-op threads while the rays are traversed on the CPU (restored

@@ -47,7 +47,7 @@ from torch import Tensor
 from gbptorch.geometry import wrap_angle
 from gbptorch.validation import number
 
-__all__ = ["OdometryMotionModel", "decompose_odometry", "compose_increment", "check_odometry", "MAX_ODOMETRY"]
+__all__ = ["OdometryMotionModel", "fit_motion_noise", "decompose_odometry", "compose_increment", "check_odometry", "MAX_ODOMETRY"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -127,6 +127,11 @@ class OdometryMotionModel:
         eps: translations shorter than this (m) are rotations in place (``rot1 := 0``).
         min_var: variance floor added to every component (default 0: exact book model; the
             density clamps variances at ``1e-12`` so a noise-free model stays finite).
+        slip_probability: ``beta``: a step's noise comes, with this probability, from the same
+            model with every variance times ``slip_scale`` (a scale mixture: wheel slip, a bump,
+            an odometry that loses the sign when reversing; default 0, the book's model).
+            :func:`fit_motion_noise` learns both from a reference trajectory.
+        slip_scale: ``lambda >= 1``, the variance factor of the slip component.
 
     Example:
         >>> m = OdometryMotionModel(0.01, 0.01, 0.01, 0.01)
@@ -138,16 +143,25 @@ class OdometryMotionModel:
     """
 
     def __init__(self, alpha1: float = 0.01, alpha2: float = 0.01, alpha3: float = 0.01,
-                 alpha4: float = 0.01, eps: float = 0.01, min_var: float = 0.0) -> None:
+                 alpha4: float = 0.01, eps: float = 0.01, min_var: float = 0.0, slip_probability: float = 0.0,
+                 slip_scale: float = 1.0) -> None:
         alphas = (alpha1, alpha2, alpha3, alpha4)
         self.alpha1, self.alpha2, self.alpha3, self.alpha4 = (
             number(a, f"alpha{i + 1}", low=0.0) for i, a in enumerate(alphas))
         self.eps = number(eps, "eps", low=0.0)
         self.min_var = number(min_var, "min_var", low=0.0)  # NaN / inf would make every particle NaN
+        self.slip_probability = number(slip_probability, "slip_probability", low=0.0, high=1.0, high_open=True)
+        self.slip_scale = number(slip_scale, "slip_scale", low=1.0)
 
     def __repr__(self) -> str:
-        return (f"OdometryMotionModel(alpha1={self.alpha1}, alpha2={self.alpha2}, alpha3={self.alpha3}, "
-                f"alpha4={self.alpha4}, eps={self.eps})")
+        return (f"OdometryMotionModel(alpha1={self.alpha1:.4g}, alpha2={self.alpha2:.4g}, alpha3={self.alpha3:.4g}, "
+                f"alpha4={self.alpha4:.4g}, eps={self.eps}, min_var={self.min_var:.4g}, "
+                f"slip_probability={self.slip_probability:.4g}, slip_scale={self.slip_scale:.4g})")
+
+    def settings(self) -> dict[str, float]:
+        """The constructor arguments (for records)."""
+        return dict(alpha1=self.alpha1, alpha2=self.alpha2, alpha3=self.alpha3, alpha4=self.alpha4, eps=self.eps,
+                    min_var=self.min_var, slip_probability=self.slip_probability, slip_scale=self.slip_scale)
 
     @property
     def alphas(self) -> tuple[float, float, float, float]:
@@ -178,6 +192,9 @@ class OdometryMotionModel:
         dev = generator.device if generator is not None else poses.device
         shape = poses.shape[:-1] + (3,)
         noise = torch.randn(shape, generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
+        if self.slip_probability > 0:
+            u = torch.rand(poses.shape[:-1], generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
+            noise = noise * torch.where(u < self.slip_probability, math.sqrt(self.slip_scale), 1.0)[..., None]
         rot1 = inc.rot1 + noise[..., 0] * inc.var_rot1.sqrt()
         trans = inc.trans + noise[..., 1] * inc.var_trans.sqrt()
         rot2 = inc.rot2 + noise[..., 2] * inc.var_rot2.sqrt()
@@ -209,18 +226,121 @@ class OdometryMotionModel:
         r1a = wrap_angle(torch.atan2(dy, dx) - poses_prev[..., 2])
         r2a = wrap_angle(dth - r1a)
         # preimage A: forwards (rot1 = r1a, trans = d); preimage B: backwards.
-        lp_a = self._log_gauss3(inc, r1a, d, r2a)
-        lp_b = self._log_gauss3(inc, wrap_angle(r1a + math.pi), -d, wrap_angle(r2a - math.pi))
+        lp_a = self._log_mixture(inc, r1a, d, r2a)
+        lp_b = self._log_mixture(inc, wrap_angle(r1a + math.pi), -d, wrap_angle(r2a - math.pi))
         if space == "increment":
             return torch.maximum(lp_a, lp_b)
         return torch.logaddexp(lp_a, lp_b) - torch.log(d.clamp(min=1e-12))
 
+    def _log_mixture(self, inc: _Increment, rot1: Tensor, trans: Tensor, rot2: Tensor) -> Tensor:
+        lp = self._log_gauss3(inc, rot1, trans, rot2, 1.0)
+        if self.slip_probability == 0:
+            return lp
+        b = self.slip_probability
+        return torch.logaddexp(math.log1p(-b) + lp, math.log(b) + self._log_gauss3(inc, rot1, trans, rot2,
+                                                                                   self.slip_scale))
+
     @staticmethod
-    def _log_gauss3(inc: _Increment, rot1: Tensor, trans: Tensor, rot2: Tensor) -> Tensor:
+    def _log_gauss3(inc: _Increment, rot1: Tensor, trans: Tensor, rot2: Tensor, scale: float) -> Tensor:
         def lg(res: Tensor, var: Tensor) -> Tensor:
-            var = var.clamp(min=1e-12)
+            var = (var * scale).clamp(min=1e-12)
             return -0.5 * (res * res / var + torch.log(var) + _LOG_2PI)
 
         return (lg(wrap_angle(rot1 - inc.rot1), inc.var_rot1)
                 + lg(trans - inc.trans, inc.var_trans)
                 + lg(wrap_angle(rot2 - inc.rot2), inc.var_rot2))
+
+
+def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max_alpha: float = 10.0
+                     ) -> OdometryMotionModel:
+    """The odometry motion model whose noise best explains a reference trajectory.
+
+    Maximum likelihood of the reference increments ``reference[t-1] -> reference[t]`` given the
+    odometry increments ``(rot1, trans, rot2)`` of ``odometry[t-1] -> odometry[t]``, each reference
+    increment (in the frame of ``reference[t-1]``) split into its displacement *along* the
+    odometry's direction of motion ``rot1``, *across* it, and its rotation. To first order in the
+    sampler's noise ``(n1, n2, n3)`` (Table 5.6) these are ``trans + n2``, ``trans n1`` and
+    ``rot1 + rot2 + n1 + n3``: a Gaussian with
+
+    * ``Var(along) = v_trans``, ``Var(across) = trans^2 v_rot1 + min_var``,
+    * ``Var(rotation) = v_rot1 + v_rot2``, ``Cov(across, rotation) = trans v_rot1``,
+
+    (``v_*`` the model's component variances, each with the floor ``min_var``), well defined also
+    for rotations in place, where the book's ``rot1`` of the reference is the direction of a
+    vanishing translation; with probability ``slip_probability`` every variance is ``slip_scale``
+    times larger (the model's scale mixture). The four ``alpha``, ``min_var`` (the noise of a step
+    without motion: jitter of the reference, a sensor off the rotation centre), the slip
+    probability (in ``[1e-4, 0.5]``) and scale (in ``[1, 1e4]``) are fitted by L-BFGS-B
+    (``scipy.optimize.minimize``) on log (logit) scales, the alphas in ``[1e-6, max_alpha]``,
+    ``min_var`` in ``[1e-8, 1]``. Use poses the filter is not scored on (e.g. the corrected poses
+    of the scans a map is built from), at the step the filter runs at.
+
+    Args:
+        odometry: ``(T, 3)`` odometry poses (any frame), ``T >= 5``.
+        reference: ``(T, 3)`` reference poses at the same times (e.g. SLAM-corrected).
+        eps: as :class:`OdometryMotionModel`.
+        max_alpha: upper bound of every alpha.
+
+    Raises:
+        ValueError: shapes that differ, fewer than 5 poses, non-finite poses, or a fit that does
+            not converge (naming the alphas reached).
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> truth = OdometryMotionModel(0.02, 0.01, 0.03, 0.01, min_var=1e-4)
+        >>> odo = torch.zeros(400, 3); odo[:, 0] = torch.arange(400) * 0.5; odo[:, 2] = 0.3 * torch.sin(torch.arange(400.))
+        >>> ref = [torch.zeros(1, 3)]
+        >>> for t in range(1, 400):
+        ...     ref.append(truth.sample(ref[-1], odo[t - 1], odo[t], g))
+        >>> fit = fit_motion_noise(odo, torch.cat(ref))
+        >>> 0.015 < fit.alpha3 < 0.045
+        True
+    """
+    import numpy as np
+    from scipy.optimize import minimize
+
+    from gbptorch.geometry import relative
+
+    odo = check_odometry(odometry, "odometry").to(torch.float64)
+    ref = check_odometry(reference, "reference").to(torch.float64)
+    if odo.dim() != 2 or odo.shape != ref.shape:
+        raise ValueError(f"odometry and reference must both be (T, 3), got {tuple(odo.shape)} and {tuple(ref.shape)}")
+    if odo.shape[0] < 5:
+        raise ValueError(f"fit_motion_noise needs at least 5 poses, got {odo.shape[0]}")
+    rot1, trans, rot2 = decompose_odometry(odo[:-1], odo[1:], eps)
+    rel = relative(ref[:-1], ref[1:])
+    c, s = torch.cos(rot1), torch.sin(rot1)
+    e_along = c * rel[:, 0] + s * rel[:, 1] - trans
+    e_across = -s * rel[:, 0] + c * rel[:, 1]
+    e_rot = wrap_angle(rel[:, 2] - (rot1 + rot2))
+    r1s, ts, r2s = rot1 * rot1, trans * trans, rot2 * rot2
+
+    def log_gauss(a1, a2, a3, a4, min_var, scale) -> Tensor:
+        v1 = (a1 * r1s + a2 * ts + min_var) * scale
+        vt = (a3 * ts + a4 * (r1s + r2s) + min_var) * scale
+        v2 = (a1 * r2s + a2 * ts + min_var) * scale
+        saa, sar, srr = ts * v1 + min_var * scale, trans * v1, v1 + v2
+        det = saa * srr - sar * sar
+        quad = (srr * e_across ** 2 - 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + e_along ** 2 / vt
+        return -0.5 * (quad + torch.log(det) + torch.log(vt) + 3 * _LOG_2PI)
+
+    def unpack(x: np.ndarray) -> list[float]:
+        return np.exp(x[:5]).tolist() + [1.0 / (1.0 + math.exp(-x[5])), math.exp(x[6])]
+
+    def nll(x: np.ndarray) -> float:
+        a1, a2, a3, a4, min_var, beta, lam = unpack(x)
+        lp = torch.logaddexp(math.log1p(-beta) + log_gauss(a1, a2, a3, a4, min_var, 1.0),
+                             math.log(beta) + log_gauss(a1, a2, a3, a4, min_var, lam))
+        return -float(lp.mean())
+
+    lo, hi = math.log(1e-6), math.log(number(max_alpha, "max_alpha", low=1e-6, low_open=True))
+    logit = lambda p: math.log(p / (1 - p))  # noqa: E731
+    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), logit(0.05), math.log(10.0)])
+    res = minimize(nll, start, method="L-BFGS-B",
+                   bounds=[(lo, hi)] * 4 + [(math.log(1e-8), 0.0), (logit(1e-4), logit(0.5)), (0.0, math.log(1e4))])
+    values = unpack(res.x)
+    if not (res.success and all(math.isfinite(a) for a in values)):
+        raise ValueError(f"fit_motion_noise did not converge ({res.message}); alpha1..4, min_var, slip_probability, "
+                         f"slip_scale reached {values}")
+    return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], slip_probability=values[5],
+                               slip_scale=values[6])

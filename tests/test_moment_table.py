@@ -131,8 +131,10 @@ def test_pose_inside_a_wall_sees_its_neighbourhood(grid):
     mean, var = mt.moments(pose, ANGLES)
     ref_mean, ref_var = mc_moments(grid, pose, ANGLES, SIGMA, 2048)
     assert float(mean.min()) > 0.1
-    assert float((mean - ref_mean).abs().max()) < 0.1
-    assert float((var.sqrt() - ref_var.sqrt()).abs().max()) < 0.1
+    # 0.15 m: the lattice casts from cell centres at exact bin headings, whose rays meet the post's
+    # corners at ties that float32 and float64 marching break differently (0.4 % of entries)
+    assert float((mean - ref_mean).abs().max()) < 0.15
+    assert float((var.sqrt() - ref_var.sqrt()).abs().max()) < 0.15
     # an obstacle cell with only obstacles in its blur halo is row 0 (zeros, exact)
     occ = torch.zeros(30, 30, dtype=torch.bool)
     occ[10:20, 10:20] = True
@@ -204,13 +206,22 @@ def test_numba_equals_torch(mode, monkeypatch):
         m2, v2 = mt.moments_torch(poses.to(dt), angles)
         assert torch.equal(m1, m2) and torch.equal(v1, v2)
     monkeypatch.setenv("GBPTORCH_NUMBA", "0")
-    m3, v3 = mt.moments(poses, angles)            # the torch reference
-    assert torch.equal(m3, m2) and torch.equal(v3, v2)
+    m3, v3 = mt.moments(poses, angles)            # the torch reference, table and fallback caster
+    g = mt.grid.world_to_grid(poses)
+    col, row = torch.floor(g[:, 0] / mt.cell_size).long(), torch.floor(g[:, 1] / mt.cell_size).long()
+    h, w = mt.lattice_shape
+    inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    covered = torch.zeros_like(inside)
+    covered[inside] = mt.cell_row[row[inside], col[inside]] >= 0
+    assert 0 < int(covered.sum()) < covered.numel()
+    assert torch.equal(m3[covered], m2[covered]) and torch.equal(v3[covered], v2[covered])
+    # the fallback's casts: torch and Numba marching agree to float32 rounding
+    assert torch.allclose(m3, m2, atol=1e-3, rtol=0) and torch.allclose(v3, v2, atol=1e-3, rtol=0)
 
 
-def test_fallback_rows_are_monte_carlo():
+def test_fallback_rows_are_sigma_points_and_counted():
     grid = room(unknown=True)
-    mt = MomentTable(grid, MAX_RANGE, SIGMA, theta_bins=36, region="free", fallback_samples=32)
+    mt = MomentTable(grid, MAX_RANGE, SIGMA, theta_bins=36, region="free")
     assert mt.region == "free"
     assert int(mt.cell_row[50, 50]) == -1 and int(mt.cell_row[5, 5]) > 0
     unknown_pose = torch.cat([grid.cell_to_world(torch.tensor([50]), torch.tensor([50])),
@@ -219,14 +230,17 @@ def test_fallback_rows_are_monte_carlo():
     free_pose = torch.tensor([[0.52, 0.61, 0.2]], dtype=torch.float64)
     poses = torch.cat([unknown_pose, free_pose, off_map])
     mean, var = mt.moments(poses, ANGLES)
-    # the fallback: the builder caster at pose + e * sigma_x, fixed seeded offsets
-    e = torch.randn(32, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert mt.fallback_poses == 2
+    # the fallback: the builder caster at pose +- sqrt(3) sigma_k e_k, weights 1/6
+    e = torch.zeros(6, 3, dtype=torch.float64)
+    for k in range(3):
+        e[2 * k, k], e[2 * k + 1, k] = math.sqrt(3) * SIGMA[k], -math.sqrt(3) * SIGMA[k]
     for i in (0, 2):
-        xs = poses[i][None] + e * torch.tensor(SIGMA, dtype=torch.float64)
-        r = MarchingCaster(grid, MAX_RANGE).cast(xs, ANGLES).to(torch.float64)
-        assert torch.allclose(mean[i], r.mean(0)) and torch.allclose(var[i], r.var(0))
+        r = MarchingCaster(grid, MAX_RANGE).cast(poses[i][None] + e, ANGLES).to(torch.float64)
+        assert torch.allclose(mean[i], r.mean(0)) and torch.allclose(var[i], r.var(0, correction=0))
     m2, v2 = mt.moments(poses, ANGLES)
     assert torch.equal(mean, m2) and torch.equal(var, v2)           # deterministic
+    assert mt.fallback_poses == 4
     # region "all" covers the unknown corner
     assert int(MomentTable(grid, MAX_RANGE, SIGMA, theta_bins=8, region="all").cell_row[50, 50]) > 0
 

@@ -2,13 +2,13 @@
 and the shared reference data sets."""
 
 from gbptorch.data.carmen import (
-    INTEL_MAX_RANGE,
     CarmenLog,
     LaserRecords,
     OdometryRecords,
     RawLaserRecords,
     flaser_angles,
     interpolate_poses,
+    largest_reading,
     odometry_restarts,
     raw_odometry_from_corrected,
     read_carmen,
@@ -16,17 +16,18 @@ from gbptorch.data.carmen import (
     to_laser_scan,
 )
 from gbptorch.data.datasets import (
+    SHARED_LOGS,
     RawOdometry,
     dataset_path,
-    intel_log,
-    intel_raw_odometry,
-    read_intel,
+    read_raw_odometry,
+    read_shared_log,
     shared_datasets_dir,
+    shared_log_path,
 )
 from gbptorch.data.rosbag import RosbagLog, read_rosbag  # imports rosbags only when a bag is read
 
 __all__ = [
-    "INTEL_MAX_RANGE",
+    "largest_reading",
     "CarmenLog",
     "LaserRecords",
     "OdometryRecords",
@@ -42,8 +43,9 @@ __all__ = [
     "read_rosbag",
     "RawOdometry",
     "dataset_path",
-    "intel_log",
-    "intel_raw_odometry",
-    "read_intel",
+    "SHARED_LOGS",
+    "shared_log_path",
+    "read_shared_log",
+    "read_raw_odometry",
     "shared_datasets_dir",
 ]

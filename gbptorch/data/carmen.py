@@ -34,8 +34,9 @@ corrupt gzip file (naming the last line read).
 Max range: ROBOTLASER1 / RAWLASER1 records state the sensor's max range and
 :func:`to_laser_scan` uses it; a stated max range that is not a positive number (some loggers
 write 0) raises ``ValueError`` naming the file and the record's line, unless ``range_max`` is
-passed explicitly. FLASER records state none: :func:`to_laser_scan` then uses
-:data:`INTEL_MAX_RANGE` (the Intel log's), or the ``range_max`` passed.
+passed explicitly. FLASER records state none: :func:`to_laser_scan` then uses the largest finite
+reading of the records (:func:`largest_reading`: the no-return value of lasers that report one,
+81.83 m in the Intel log, 50 m in ACES), or the ``range_max`` passed.
 
 Example:
     >>> log = read_carmen("../shared/datasets/intel/intel-corrected.log.gz")  # doctest: +SKIP
@@ -69,7 +70,7 @@ __all__ = [
     "read_carmen",
     "flaser_angles",
     "to_laser_scan",
-    "INTEL_MAX_RANGE",
+    "largest_reading",
     "interpolate_poses",
     "odometry_restarts",
     "rebuild_raw_odometry",
@@ -78,8 +79,20 @@ __all__ = [
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-#: Max-range readings in the Intel log are 81.83 m; readings at or above this are max range.
-INTEL_MAX_RANGE = 81.8
+def largest_reading(records) -> float:
+    """The largest finite positive reading of laser records (m): the max range of a log whose
+    records state none. Lasers that report "no return" as a fixed value (the SICK LMS's 81.83 m
+    in CARMEN logs) have it as their largest reading, which then becomes the REP-117 max-range
+    reading; otherwise the one longest hit is.
+
+    Raises:
+        ValueError: no finite positive reading (naming the file)."""
+    r = records.ranges
+    ok = torch.isfinite(r) & (r > 0)
+    if not bool(ok.any()):
+        raise ValueError(f"{getattr(records, 'path', None) or '<records>'}: no finite positive range reading to take "
+                         f"the max range from; pass range_max")
+    return float(r[ok].max())
 
 
 def flaser_angles(num_beams: int, dtype: torch.dtype = torch.float32, device=None) -> Tensor:
@@ -402,10 +415,10 @@ def to_laser_scan(
         records: FLASER/ROBOTLASER1/RAWLASER1 records, or a :class:`CarmenLog` (its FLASER records,
             else its ROBOTLASER1 records).
         range_max: the max-range reading (m). Readings ``>= range_max`` are max-range readings
-            (REP 117: clamped to ``range_max``); the Intel log's 81.83 m readings with
-            ``range_max = INTEL_MAX_RANGE`` (81.8). Default: the max range the records state
-            (ROBOTLASER1 / RAWLASER1), or :data:`INTEL_MAX_RANGE` for records that state none
-            (FLASER). A smaller value (e.g. 40 m) treats long returns as max range.
+            (REP 117: clamped to ``range_max``). Default: the max range the records state
+            (ROBOTLASER1 / RAWLASER1), or for records that state none (FLASER) their largest
+            reading (:func:`largest_reading`). A smaller value (e.g. 40 m) treats long returns as
+            max range.
         range_min: readings below it are invalid (too close). Default: the records'
             ``range_min`` (ROS bags state it), else ``0.0``. CARMEN logs write 0 for no
             return on some lasers; with the default ``0.0`` such zeros stay valid hits, pass e.g.
@@ -425,7 +438,7 @@ def to_laser_scan(
     if range_max is None:
         stated = records.range_max
         if stated is None:
-            range_max = INTEL_MAX_RANGE
+            range_max = largest_reading(records)
         elif math.isfinite(stated) and stated > 0:
             range_max = stated
         else:

@@ -5,8 +5,10 @@ Convention:
     ``../shared/datasets`` next to the repository (``<repo>/../shared/datasets``). Layout (see
     that folder's README.md)::
 
-        intel/intel-corrected.log.gz     CARMEN log, 910 FLASER 180 records, corrected poses
-        intel/intel-odometry-raw.csv     raw wheel odometry for each FLASER record
+        intel/intel-corrected.log.gz     CARMEN logs with corrected poses (:data:`SHARED_LOGS`)
+        aces/aces-corrected.log.gz
+        fr079/freiburg-079-corrected.log.gz
+        intel/intel-odometry-raw.csv     raw wheel odometry for each Intel FLASER record
         maps/willow-full-0.05.{yaml,pgm} maps/stata_basement.{yaml,png}
         maps/raycast_reference_queries.npz
 
@@ -29,21 +31,22 @@ from gbptorch.geometry import wrap_angle
 
 __all__ = [
     "ENV_VAR",
-    "INTEL_MOTION_NOISE",
-    "INTEL_INIT_STD",
-    "INTEL_MAP_SETTINGS",
-    "INTEL_RANGE_MAX",
+    "SHARED_LOGS",
     "shared_datasets_dir",
     "dataset_path",
-    "intel_log",
-    "read_intel",
-    "intel_raw_odometry",
+    "shared_log_path",
+    "read_shared_log",
+    "read_raw_odometry",
     "RawOdometry",
     "willow_map",
     "REAL_MAP_OCCUPIED_THRESH",
     "stata_map",
     "raycast_reference",
 ]
+
+#: the shared CARMEN logs by name: (folder, file) in the shared data folder
+SHARED_LOGS = {"intel": ("intel", "intel-corrected.log.gz"), "aces": ("aces", "aces-corrected.log.gz"),
+               "fr079": ("fr079", "freiburg-079-corrected.log.gz")}
 
 ENV_VAR = "GBPTORCH_DATASETS"
 _REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -75,24 +78,26 @@ def dataset_path(*parts: str) -> Path:
     return p
 
 
-def intel_log() -> Path:
-    """Path of the Intel Research Lab CARMEN log (``intel/intel-corrected.log.gz``)."""
-    return dataset_path("intel", "intel-corrected.log.gz")
+def shared_log_path(name: str) -> Path:
+    """Path of the shared CARMEN log called ``name`` (:data:`SHARED_LOGS`)."""
+    if name not in SHARED_LOGS:
+        raise ValueError(f"unknown shared log {name!r}; the shared logs are {sorted(SHARED_LOGS)}")
+    return dataset_path(*SHARED_LOGS[name])
 
 
-def read_intel():
-    """The parsed Intel log (:func:`gbptorch.data.carmen.read_carmen` of :func:`intel_log`)."""
+def read_shared_log(name: str):
+    """The parsed shared log ``name`` (:func:`gbptorch.data.carmen.read_carmen`)."""
     from gbptorch.data.carmen import read_carmen
 
-    return read_carmen(intel_log())
+    return read_carmen(shared_log_path(name))
 
 
 @dataclass
 class RawOdometry:
-    """Raw wheel odometry per FLASER record of the Intel log.
+    """Raw wheel odometry per laser record of a log.
 
     Attributes:
-        flaser_index: ``(T,)`` long, the FLASER record each row belongs to (0 .. 909).
+        flaser_index: ``(T,)`` long, the laser record each row belongs to.
         logger_timestamps: ``(T,)`` float64 (s), equal to the FLASER records' logger timestamps.
         poses: ``(T, 3)`` float64 raw odometry poses (theta wrapped to ``[-pi, pi)``).
     """
@@ -105,27 +110,10 @@ class RawOdometry:
         return int(self.poses.shape[0])
 
 
-#: Odometry motion-model noise for the Intel log's raw odometry (``OdometryMotionModel(**...)``),
-#: set from the measured per-step gap between raw and corrected odometry (median 5 cm / 0.045 rad).
-INTEL_MOTION_NOISE = dict(alpha1=0.03, alpha2=0.01, alpha3=0.01, alpha4=0.02, min_var=1e-4)
-#: Initial particle spread (m, m, rad) around the first corrected pose for tracking on the log.
-INTEL_INIT_STD = (0.1, 0.1, 0.05)
-#: :func:`gbptorch.mapping.build_map` settings for maps built from the Intel log: its 81.8 m
-#: "no return" readings do not carve free space (they come from glass and dark surfaces as much
-#: as from open space) and a beam's pass through a cell counts less (``l_free = -0.2``), so walls
-#: seen at grazing angles are not carved open. Measured on the odd scans against the map of the
-#: even ones (hits with a cast more than 0.5 m beyond the reading, from the corrected pose): 12 %
-#: with the defaults, 5.9 % without the no-return carving, 2.6 % with both (docs/real_data.md).
-INTEL_MAP_SETTINGS = dict(carve_max_range=False, l_free=-0.2)
-#: The max range (m) the Intel scans are used with: every hit of the log is shorter (longest
-#: 25.4 m); the 81.8 m readings become REP-117 max-range readings at 30 m.
-INTEL_RANGE_MAX = 30.0
-
-
-def intel_raw_odometry(path: Optional[os.PathLike] = None) -> RawOdometry:
-    """Read ``intel/intel-odometry-raw.csv`` (or ``path``): columns ``flaser_index,
-    logger_timestamp, odom_x, odom_y, odom_theta``; ``#`` lines are comments."""
-    path = Path(path) if path is not None else dataset_path("intel", "intel-odometry-raw.csv")
+def read_raw_odometry(path: os.PathLike) -> RawOdometry:
+    """Read a raw-odometry CSV (e.g. the shared ``intel/intel-odometry-raw.csv``): columns
+    ``flaser_index, logger_timestamp, odom_x, odom_y, odom_theta``; ``#`` lines are comments."""
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"raw odometry file not found: {path}")
     idx, ts, poses = [], [], []

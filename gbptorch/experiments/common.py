@@ -260,8 +260,11 @@ def build_model(model_cfg: Mapping[str, Any], grid: OccupancyGrid, sensor: Senso
     fit = dict(special.get("fit") or {})
     cache = cache_dir if cache_dir is not None else special.get("cache_dir", "outputs/cache")
     fitting = bool(fit.pop("enabled", False))
-    if fitting:
-        kwargs.update(_fit_gbp_cached(grid, sensor, dict(fit), kwargs, gen, cache))
+    if _is_gbp(cls):
+        if kwargs.get("moments", "table") == "table" and cache:
+            kwargs["moment_options"] = {"cache_dir": cache, **dict(kwargs.get("moment_options") or {})}
+        if fitting:
+            kwargs["hyperparameters"] = _fit_gbp_cached(grid, sensor, dict(fit), kwargs, gen, cache)
     record = None
     tune = dict(special.get("tune") or {})
     if tune.get("enabled"):
@@ -295,39 +298,46 @@ def _learn_beam(grid, sensor: Sensor, gen, num_poses: int, iters: int) -> dict:
     return out
 
 
-def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, cache_dir) -> dict:
-    """Fitted GBP hyper-parameters (a dict of constructor arguments), from the cache if there."""
-    from gbptorch.models.gbp_fit import fit_gbp
+def _is_gbp(cls) -> bool:
+    from gbptorch.models.gbp import GBPModel
 
-    sigma_x = [float(v) for v in model_kwargs.get("sigma_x", fit.get("sigma_x", (0.05, 0.05, 0.02)))]
+    return isinstance(cls, type) and issubclass(cls, GBPModel)
+
+
+def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, cache_dir):
+    """The GBP's hyper-parameter modules fitted by :func:`gbptorch.models.gbp.fit_gbp` for
+    ``grid``, ``sensor`` and the model arguments (``sigma_x``, ``hyperparameters``' ``nu`` and
+    ``distance``), from the cache under ``cache_dir/gbp`` when there."""
+    from gbptorch.models.gbp import GBPModel, fit_gbp
+    from gbptorch.models.gbp.io import load_hyperparameters, save_hyperparameters
+
     fit.pop("sigma_x", None)
     fit_seed = int(fit.pop("seed", 0))
+    kw = {k: v for k, v in model_kwargs.items() if k not in ("caster", "hyperparameters")}
+    given = model_kwargs.get("hyperparameters")
+    structure = (dict(given) if isinstance(given, Mapping) else
+                 {"nu": given.nu, "distance": given.distance} if given is not None else {})
+    model = GBPModel(sensor.caster, hyperparameters=structure, **kw)
     key_src = json.dumps({"grid": grid_key(grid), "angles": [round(float(a), 9) for a in sensor.angles],
                           "range_max": sensor.range_max, "caster": type(sensor.caster).__name__,
                           "unknown_is_occupied": bool(getattr(sensor.caster, "unknown_is_occupied", False)),
-                          "sigma_x": sigma_x, "fit": fit, "seed": fit_seed,
-                          "distance": model_kwargs.get("distance", "unwrapped"),
-                          "nu": model_kwargs.get("nu", 2.5), "fit_version": 3}, sort_keys=True)
+                          "sigma_x": [float(v) for v in model.sigma_x], "fit": fit, "seed": fit_seed,
+                          "distance": model.hyper.distance, "nu": model.hyper.nu, "fit_version": 4}, sort_keys=True)
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     path = Path(cache_dir) / "gbp" / f"{key}.json" if cache_dir else None
     if path is not None and path.exists():
-        hyper = json.loads(path.read_text())["hyperparameters"]
-        log.info("GBP hyper-parameters from cache %s", path)
-    else:
-        t0 = time.perf_counter()
-        g = torch.Generator().manual_seed(fit_seed)
-        fitted = fit_gbp(grid, sensor.caster, sensor.angles, sigma_x=sigma_x, generator=g,
-                         range_max=sensor.range_max, distance=model_kwargs.get("distance", "unwrapped"),
-                         nu=model_kwargs.get("nu", 2.5), **fit)
-        hyper = fitted.hyperparameters()
-        log.info("GBP fitted in %.1f s: %s", time.perf_counter() - t0, hyper)
-        if path is not None:
-            write_json({"key": json.loads(key_src), "hyperparameters": hyper,
-                        "fit_seconds": time.perf_counter() - t0}, path)
-    hyper = dict(hyper)
-    hyper.pop("sigma_x", None)
-    hyper.pop("outlier_probability", None)  # the config's (the fit on simulated casts does not learn it)
-    return hyper
+        try:
+            hyper = load_hyperparameters(path)
+            log.info("GBP hyper-parameters from cache %s", path)
+            return hyper
+        except ValueError as exc:
+            log.warning("%s; refitting", exc)
+    t0 = time.perf_counter()
+    fit_gbp(model, sensor.angles, generator=torch.Generator().manual_seed(fit_seed), **fit)
+    log.info("GBP fitted in %.1f s: %s", time.perf_counter() - t0, model.hyper.as_dict())
+    if path is not None:
+        save_hyperparameters(model.hyper, path, {"key": json.loads(key_src), "fit_seconds": time.perf_counter() - t0})
+    return model.hyper
 
 
 # ------------------------------------------------------------------------------ filters

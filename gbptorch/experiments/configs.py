@@ -210,9 +210,9 @@ class HeteroFitConfig:
 
 
 def _timing_likelihood() -> Dict[str, Any]:
-    return dict(solvers=["full", "covariance", "precision", "state_space"], beams=[31, 61, 121, 241, 481],
+    return dict(solvers=["full", "dense", "state_space"], beams=[31, 61, 121, 241, 481],
                 samples=16, particles=100, full_particles=2, repeats=5, warmup=1, full_max_points=2000,
-                reference="covariance", model={})
+                reference="dense", model={})
 
 
 @dataclass

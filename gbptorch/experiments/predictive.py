@@ -90,9 +90,10 @@ def predict_at_pose(model: GBPModel, pose: torch.Tensor, angles: torch.Tensor, t
     xs = model.sample_poses(pose[None], generator=generator)  # (1, S, 3)
     casts = model.cast_samples(xs, angles, range_max)  # (1, S, B)
     generator.set_state(state)
-    mean, var = model.predict(pose[None], angles, test_angles=test_angles, range_max=range_max, generator=generator)
+    mean, var = model.predict(pose[None], angles, test_angles=test_angles, range_max=range_max, generator=generator,
+                              tempered=False)
     generator.set_state(state)
-    mean_b, var_b = model.predict(pose[None], angles, range_max=range_max, generator=generator)
+    mean_b, var_b = model.predict(pose[None], angles, range_max=range_max, generator=generator, tempered=False)
     return dict(casts=casts[0], sample_poses=xs[0], mean=mean[0], var=var[0], mean_beams=mean_b[0],
                 var_beams=var_b[0])
 
@@ -174,8 +175,8 @@ def _study(m: GBPModel, s, p0: torch.Tensor, test_angles: torch.Tensor, band: fl
         tp = torch.cat([tp[:, :2], wrap_angle(tp[:, 2:])], -1).to(p0)
         scans = s.simulator.simulate(tp, s.angles, generator=g_test)
         casts = pred["casts"][None].expand(t_scans, *pred["casts"].shape)
-        ll = m.log_likelihood_from_casts(scans, casts)
-        ll_gauss = _with_outlier_probability(m, 0.0, lambda: m.log_likelihood_from_casts(scans, casts))
+        ll = m.log_likelihood_from_casts(scans, casts, tempered=False)
+        ll_gauss = _with_outlier_probability(m, 0.0, lambda: m.log_likelihood_from_casts(scans, casts, tempered=False))
     scored = m.scored_beams(scans)
     obs = scans.clean_ranges.double()
     mu, var = pred["mean_beams"].double()[None], pred["var_beams"].double()[None]

@@ -21,18 +21,16 @@ seconds per particle likelihood. Solvers (``likelihood.solvers``):
 - ``full``: the paper's GP on the full training set, ``S B`` points (each cast its own point with
   the noise level of its beam), ``O((S B)^3)`` per particle (:func:`full_log_likelihood`); skipped,
   with the reason logged and recorded, above ``likelihood.full_max_points`` points;
-- ``covariance``: the exact replicate reduction to ``B`` means (noise ``v / S``), dense
+- ``dense``: the exact replicate reduction to ``B`` means (noise ``v / S``), dense
   ``B x B`` Cholesky factorisations, ``O(B^3)`` (:class:`~gbptorch.models.gbp.GBPModel`
-  ``solver="covariance"``);
-- ``precision``: the same in precision form from a fixed ``K^{-1}`` per angle set
-  (``solver="precision"``; ``K`` gets ill-conditioned for dense beams, see ``max_rel_diff``);
+  ``solver="dense"``);
 - ``state_space``: the Matérn chain over the beam angle, Kalman filtering, ``O(B)``
   (``solver="state_space"``).
 
 gbptorch has no banded solver: the state-space solver is its linear-time form (design notes
 §4.5-4.6); asking for ``banded`` is a ``ValueError``. All solvers compute the same density
-(the paper's model: ``outlier_probability = 0``); each unit stores its log-likelihoods and
-``max_rel_diff`` (to ``covariance``) says how closely they agree. The log-log slope of the time
+(the paper's model: ``outlier_probability = 0``, untempered); each unit stores its log-likelihoods
+and ``max_rel_diff`` (to ``dense``) says how closely they agree. The log-log slope of the time
 per likelihood vs ``S B`` is fitted per solver.
 
 Command lines (2 busy CPU cores)::
@@ -70,7 +68,7 @@ from gbptorch.experiments.common import (
     model_configs, model_signature, run_signature, write_csv,
 )
 from gbptorch.experiments.tracking import _DEFAULT_FILTER
-from gbptorch.gp.batched import cholesky_jitter, masked_gaussian_log_prob, noise_smoother, smooth_log_noise
+from gbptorch.gp.batched import cholesky_jitter, masked_gaussian_log_prob
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.models.gbp import GBPModel
 from gbptorch.plotting import plot_curves, save_figure
@@ -81,11 +79,11 @@ __all__ = ["run", "time_iteration", "full_log_likelihood", "LIKELIHOOD_SOLVERS",
 log = logging.getLogger("gbptorch")
 
 #: the solvers of the likelihood part (module docstring)
-LIKELIHOOD_SOLVERS = ("full", "covariance", "precision", "state_space")
+LIKELIHOOD_SOLVERS = ("full", "dense", "state_space")
 #: the likelihood part's settings and their defaults (``experiment.likelihood``)
 LIKELIHOOD_DEFAULTS: dict[str, Any] = TimingConfig().likelihood
 #: GBPModel arguments the full S·B GP does not implement (it is the paper's model)
-_FULL_UNSUPPORTED = dict(outlier_probability=0.0, range_offset=0.0, moments="samples", backend="batched")
+_FULL_UNSUPPORTED = dict(outlier_probability=0.0, effective_beams=None)
 
 
 def _sync(device) -> None:
@@ -125,9 +123,8 @@ def full_log_likelihood(model: GBPModel, scan: LaserScan, ranges: torch.Tensor) 
     model (Binois et al. 2018), which makes it the reference of the reduction. The paper's
     model only: ``outlier_probability = 0``, no range offset, casts (not moment tables); the scan
     must be one scan ``(B,)`` shared by the particles (REP-117 beams drop out as in the model)."""
-    for key, want in _FULL_UNSUPPORTED.items():
-        have = getattr(model, key)
-        have = float(have.detach()) if isinstance(have, torch.Tensor) else have
+    for key, want in dict(_FULL_UNSUPPORTED, range_offset=0.0).items():
+        have = model.hyperparameters()[key]
         if have != want:
             raise ValueError(f"full_log_likelihood implements the paper's model: needs {key}={want!r}, got {have!r}")
     if scan.ranges.dim() != 1:
@@ -145,16 +142,14 @@ def full_log_likelihood(model: GBPModel, scan: LaserScan, ranges: torch.Tensor) 
     rbar = r.mean(-2)
     var = r.var(-2, correction=1) if s > 1 else torch.zeros_like(rbar)
     z = torch.log(var + hp["variance_floor"])
-    w = noise_smoother(a, hp["noise_lengthscale"], hp["noise_outputscale"], hp["noise_noise"],
-                       distance=model.distance, kernel=model.noise_kernel_matrix)
-    v = torch.exp(smooth_log_noise(z, w, hp["noise_mean"]))  # (P, B')
+    v = model.hyper.noise_levels(z, a)  # (P, B')
     m = rbar.mean(-1)  # (P,)
     b = a.shape[0]
     rep = torch.arange(b, device=a.device).repeat(s)  # training point j = (s, i), s-major like r.reshape
     x = a[rep]  # (S B',)
-    k_xx = model.range_kernel_matrix(x)  # (S B', S B'): the kernel on the full training set
-    k_ax = model.range_kernel_matrix(a, x)  # (B', S B')
-    k_aa = model.range_kernel_matrix(a)
+    k_xx = model.hyper.range_kernel_matrix(x, x, dtype=dt)  # (S B', S B'): the kernel on the full training set
+    k_ax = model.hyper.range_kernel_matrix(a, x, dtype=dt)  # (B', S B')
+    k_aa = model.hyper.range_kernel_matrix(a, dtype=dt)
     out = []
     for i in range(p):
         amat = k_xx.clone()
@@ -256,9 +251,9 @@ def _likelihood_study(grid: OccupancyGrid, sensor: Mapping[str, Any], s, pose: t
             continue
         sb = build_sensor(grid, sensor, device=device, caster=s.caster, num_beams=b)
         scan = sb.simulator.simulate(pose[None], sb.angles, generator=make_generator(seed, "timing", "scan", b))[0]
-        models = {name: GBPModel(s.caster, samples=n_s, solver="covariance" if name == "full" else name,
-                                 **cfg["model"]) for name in set(todo) | {"covariance"}}
-        cast_model = models["covariance"]
+        models = {name: GBPModel(s.caster, samples=n_s, solver="dense" if name == "full" else name,
+                                 **{**_FULL_UNSUPPORTED, **cfg["model"]}) for name in set(todo) | {"dense"}}
+        cast_model = models["dense"]
         gen = make_generator(seed, "timing", "likelihood", "casts", b)
         xs = cast_model.sample_poses(particles, generator=gen)
         t_cast, _, casts = _best_time(lambda: cast_model.cast_samples(xs, sb.angles, sb.range_max),

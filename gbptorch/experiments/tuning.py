@@ -21,7 +21,7 @@ tunes the model before the experiment uses it:
 * **likelihood field**: ``sigma_hit`` x ``w_hit`` (``w_rand = 1 - w_hit``) on a grid, the best score;
 * **GBP**: ``sigma_x`` (scaled versions of the configured one) x ``samples`` on a grid, each with
   its own fitted hyper-parameters (``fit``; cached), then its outlier rate by EM at the true
-  poses (:func:`gbptorch.models.gbp_fit.fit_outlier_probability`) when it has an outlier term.
+  poses (:func:`gbptorch.models.gbp.fit_outlier_probability`) when it has an outlier term.
 
 The tuned values and every candidate's score are returned (and written by the experiments as
 ``tuned_<model>_<B>beams.json`` next to ``results.json``).
@@ -79,6 +79,7 @@ def tune_kwargs(cls: type, kwargs: dict, grid, sensor, tune: Mapping[str, Any],
     ``{"tuned": {...}, "candidates": [...], "score": best, "criterion": ...}``. ``fit_gbp(kw)``
     returns the GBP's fitted hyper-parameters for the constructor arguments ``kw``."""
     from gbptorch.models import BeamModel, GBPModel, LikelihoodFieldModel
+    from gbptorch.models.gbp import DEFAULT_SIGMA_X as GBP_DEFAULT_SIGMA_X
     from gbptorch.models.beam import fit_beam_model
 
     t = {**TUNE_DEFAULTS, **dict(tune)}
@@ -108,7 +109,7 @@ def tune_kwargs(cls: type, kwargs: dict, grid, sensor, tune: Mapping[str, Any],
         tuned, candidates = _grid_search(lambda c: cls(**{**kwargs, **c}), cands, data)
         out.update(tuned)
     elif issubclass(cls, GBPModel):
-        base = [float(v) for v in kwargs.get("sigma_x", (0.05, 0.05, 0.02))]
+        base = [float(v) for v in kwargs.get("sigma_x", GBP_DEFAULT_SIGMA_X)]
         built: dict = {}
 
         def build(c: dict):
@@ -117,20 +118,20 @@ def tune_kwargs(cls: type, kwargs: dict, grid, sensor, tune: Mapping[str, Any],
             if fit_gbp is not None:
                 if key not in built:
                     built[key] = fit_gbp(kw)
-                kw.update(built[key])
-                kw["sigma_x"], kw["samples"] = c["sigma_x"], c["samples"]
+                kw["hyperparameters"] = built[key]
             return cls(**kw).eval()
 
         cands = [dict(sigma_x=[round(v * float(k), 6) for v in base], samples=int(s))
                  for k in t["sigma_x_scale"] for s in t["gbp_samples"]]
         tuned, candidates = _grid_search(build, cands, data)
         model = build(tuned)
-        if float(kwargs.get("outlier_probability", 0.0)) > 0:
-            from gbptorch.models.gbp_fit import fit_outlier_probability
+        if model.outlier_probability > 0:
+            from gbptorch.models.gbp import fit_outlier_probability
 
-            tuned["outlier_probability"] = fit_outlier_probability(model, data["scans"], data["poses"])
+            tuned["outlier_probability"] = fit_outlier_probability(model, data["scans"], data["poses"],
+                                                                   source="the validation scans")
         if fit_gbp is not None:
-            out.update(built[tuple(tuned["sigma_x"])])
+            out["hyperparameters"] = built[tuple(tuned["sigma_x"])]
         out.update(tuned)
     else:
         tuned = {}

@@ -141,6 +141,8 @@ class HistogramFilter:
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
         self.model, self.motion, self.grid = model, motion, grid
+        if hasattr(model, "prepare"):
+            model.prepare()  # precomputation now, not in the first update
         self.cell_size, self.samples = cell_size, samples
         self.belief_threshold, self.chunk_size, self.generator = belief_threshold, chunk_size, generator
         dev = grid.device

@@ -268,6 +268,8 @@ class ParticleFilter:
         self.last_update = UpdateInfo()
         self._particles = torch.zeros(num_particles, 3, dtype=dtype, device=self.device)
         self.log_weights = torch.full((num_particles,), -math.log(num_particles), dtype=dtype, device=self.device)
+        if hasattr(model, "prepare"):
+            model.prepare()  # precomputation (e.g. the GBP's moment table) now, not in the first update
 
     # ------------------------------------------------------------------ state
     @property

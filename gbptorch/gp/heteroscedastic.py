@@ -241,7 +241,7 @@ class _SharedBatchGP(gpytorch.models.ExactGP):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
 
-def _lbfgs(params, loss_fn, max_iter: int) -> float:
+def lbfgs(params, loss_fn, max_iter: int) -> float:
     """Minimise ``loss_fn()`` over ``params`` with strong-Wolfe L-BFGS; returns the final loss.
     Raises ``FloatingPointError`` naming the problem when the loss becomes non-finite."""
     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe",
@@ -540,7 +540,7 @@ class MostLikelyHeteroscedasticGP:
             ll = hom(gp(xb)).log_prob(yc).sum() + replicate_log_likelihood_correction(y, c.expand(n, b)).sum()
             return -ll / npts
 
-        obj = -_lbfgs(list(kernel.parameters()) + list(hom.parameters()), hom_loss, self.max_steps)
+        obj = -lbfgs(list(kernel.parameters()) + list(hom.parameters()), hom_loss, self.max_steps)
         noise_v = (hom.noise.detach().reshape(()) * s).expand(n, b)
         records.append(ReplicateFitRecord("homoscedastic", obj, True, dict(values(), noise=float(noise_v[0, 0]))))
 
@@ -564,7 +564,7 @@ class MostLikelyHeteroscedasticGP:
                     noise_mean.constant = z.mean().clamp(*_constraint_range(noise_mean, "constant"))
             ngp = _SharedBatchGP(xb, z, noise_likelihood, noise_mean, nkernel).to(dt)
             ngp.train()
-            _lbfgs(list(noise_mean.parameters()) + list(nkernel.parameters()) + list(noise_likelihood.parameters()),
+            lbfgs(list(noise_mean.parameters()) + list(nkernel.parameters()) + list(noise_likelihood.parameters()),
                    lambda: -noise_likelihood(ngp(xb)).log_prob(z).sum() / (n * b), self.max_steps)
             with torch.no_grad(), _settings(self.max_cholesky_size):
                 kg = nkernel(x).to_dense()
@@ -578,7 +578,7 @@ class MostLikelyHeteroscedasticGP:
             rgp = _SharedBatchGP(xb, yc, het, gpytorch.means.ZeroMean(), kernel).to(dt)
             rgp.train()
             corr = replicate_log_likelihood_correction(y, v).sum()
-            obj = -_lbfgs(list(kernel.parameters()), lambda: -(het(rgp(xb)).log_prob(yc).sum() + corr) / npts,
+            obj = -lbfgs(list(kernel.parameters()), lambda: -(het(rgp(xb)).log_prob(yc).sum() + corr) / npts,
                           self.max_steps)
             improved = best is None or obj > best[0] + self.tol * max(1.0, abs(best[0]))
             records.append(ReplicateFitRecord(f"heteroscedastic {it + 1}", obj, improved, values()))

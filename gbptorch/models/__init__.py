@@ -2,11 +2,10 @@
 
 from gbptorch.models.base import MeasurementModel, sample_region_poses, scan_beams
 from gbptorch.models.beam import BeamModel, fit_beam_model, sample_beam_ranges
-from gbptorch.models.gbp import GBPModel
+from gbptorch.models.gbp import GBPModel, calibrate, fit_gbp, fit_outlier_probability
 from gbptorch.models.landmark import LandmarkModel, LandmarkObservation
 from gbptorch.models.likelihood_field import LikelihoodFieldModel
 from gbptorch.models.uniform import UniformModel
-from gbptorch.models.gbp_fit import fit_gbp, fit_outlier_probability
 
 __all__ = [
     "MeasurementModel",
@@ -22,4 +21,5 @@ __all__ = [
     "GBPModel",
     "fit_gbp",
     "fit_outlier_probability",
+    "calibrate",
 ]

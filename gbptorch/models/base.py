@@ -149,6 +149,17 @@ class MeasurementModel(nn.Module, ABC):
     def log_likelihood(self, scan: LaserScan, poses: Tensor) -> Tensor:
         """``log p(z | x)`` for robot poses ``(P, 3)`` -> ``(P,)``."""
 
+    def prepare(self) -> None:
+        """Build whatever the model precomputes (announced), before a filter's first update;
+        filters call it once. Models without precomputation: nothing."""
+
+    def calibrate(self, scans: LaserScan, poses: Tensor, source: str = "the scans") -> dict:
+        """Learn the settings that differ from robot to robot from ``scans (N, B)`` at known or
+        estimated ``poses (N, 3)`` (e.g. a run's first scans at the filter's estimates), in
+        place; returns the learned values (``{}``: nothing to learn, the default). ``source``
+        names the data in messages."""
+        return {}
+
     @_pose_method
     def region_log_likelihood(
         self,

@@ -220,6 +220,17 @@ class RayCaster(ABC):
         if "cast" in cls.__dict__ and inspect.isfunction(cls.__dict__["cast"]):
             cls.cast = _cast_inputs(cls.__dict__["cast"])
 
+    def settings(self) -> dict:
+        """The constructor arguments besides ``grid``, ``range_max`` and ``unknown_is_occupied``
+        (what :meth:`with_unknown_cells` passes on); casters with none return ``{}``."""
+        return {}
+
+    def with_unknown_cells(self, occupied: bool) -> "RayCaster":
+        """The same caster with unknown cells (and the map edge) occupied (``True``) or free."""
+        if bool(occupied) == self.unknown_is_occupied:
+            return self
+        return type(self)(self.grid, self.range_max, unknown_is_occupied=bool(occupied), **self.settings())
+
     def obstacle_mask(self) -> Tensor:
         """``(H, W)`` bool: cells that stop a ray."""
         occ = self.grid.occupied

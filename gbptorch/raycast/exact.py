@@ -107,6 +107,9 @@ class ExactCaster(RayCaster):
         self._codes_cpu = padded.reshape(-1)
         self._codes: dict[torch.device, Tensor] = {}
 
+    def settings(self) -> dict:
+        return dict(dtype=self.dtype)
+
     def _codes_on(self, device: torch.device) -> Tensor:
         if device not in self._codes:
             self._codes[device] = self._codes_cpu.to(device)

@@ -391,6 +391,7 @@ class LookupTableCaster(RayCaster):
         self.interpolate = boolean(interpolate, "interpolate")
         self.offset_correction = boolean(offset_correction, "offset_correction")
         self.build_chunk = int(build_chunk)
+        self.cache_dir = cache_dir
         self.builder = MarchingCaster(grid, range_max, unknown_is_occupied)
         # decode scale rounded up in float32, so the stored max range decodes to >= range_max and
         # the final clamp returns exactly range_max (models test ``r >= range_max``)
@@ -403,6 +404,10 @@ class LookupTableCaster(RayCaster):
         self._centres_cpu = centres        # (rows, 2) float32 grid-frame metres of each row's sample
         self._dev: dict[torch.device, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
         self._nb: Optional[tuple] = None  # numpy views and scalars for the Numba kernels
+
+    def settings(self) -> dict:
+        return dict(theta_bins=self.theta_bins, stride=self.stride, region=self.region, interpolate=self.interpolate,
+                    offset_correction=self.offset_correction, cache_dir=self.cache_dir, build_chunk=self.build_chunk)
 
     # ------------------------------------------------------------------ build
     @property

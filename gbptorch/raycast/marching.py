@@ -26,9 +26,12 @@ cache-sized and the long tail of rays grazing walls is paid for once per call, n
 The step is branch-free float arithmetic: ``torch.where`` and bool ops are 10-30x slower than
 float ops on CPU in this torch build, so they appear only at compaction.
 
-Speed (random free-space rays, office map, 10 m, 5 cm): ~3.5-4 M rays/s on one CPU thread;
-``benchmarks/raycast.py`` measures it on each map (rays that run parallel to a wall next to it
-need one exact crossing per cell, so maps dense in walls are slower).
+Speed (random free-space rays, office map, 10 m, 5 cm): ~3.5-4 M rays/s on one CPU thread in
+torch; ``benchmarks/raycast.py`` measures it on each map (rays that run parallel to a wall next
+to it need one exact crossing per cell, so maps dense in walls are slower). For CPU tensors
+without gradients (Numba installed, ``GBPTORCH_NUMBA`` not ``0``) :func:`_march_kernel` runs the
+same march one ray at a time in a compiled loop, parallel over rays, in float64 (the torch pool
+is the reference and the CUDA path; both agree with the exact caster to float32 rounding).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gbptorch._jit import njit, prange, sync_threads, use_numba
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.raycast.base import RayCaster
 from gbptorch.raycast.exact import clip_rays_to_box, safe_direction
@@ -116,6 +120,9 @@ class MarchingCaster(RayCaster):
         # maps of more than 2^24 cells)
         self._state_dtype = torch.float32 if padded.size < (1 << 24) else torch.float64
 
+    def settings(self) -> dict:
+        return dict(chunk_size=self.chunk_size, compact_every=self.compact_every)
+
     @property
     def step_field(self) -> Tensor:
         """``(H, W)`` float32: the safe step (cells) per cell, -1 for obstacle cells."""
@@ -132,7 +139,26 @@ class MarchingCaster(RayCaster):
         shape = x.shape
         # the march updates its state in place: it is not differentiable, inputs are detached
         x, y, theta = (v.detach().reshape(-1).to(torch.float32) for v in (x, y, theta))
+        if use_numba(x, y, theta):
+            ranges = self._march_numba(x, y, theta)
+        else:
+            ranges = self._march(x, y, theta)
+        return self.stop_at_map_edge(x, y, theta, ranges).reshape(shape)
+
+    def cast_rays_torch(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
+        """The plain-torch march (the reference of the Numba kernel; any device)."""
+        shape = x.shape
+        x, y, theta = (v.detach().reshape(-1).to(torch.float32) for v in (x, y, theta))
         return self.stop_at_map_edge(x, y, theta, self._march(x, y, theta)).reshape(shape)
+
+    def _march_numba(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
+        out = torch.empty(x.numel(), dtype=torch.float32)
+        if x.numel():
+            h, w = self.grid.shape
+            sync_threads()
+            _march_kernel(x.numpy(), y.numpy(), theta.numpy(), self._field_cpu.numpy(), h, w,
+                          float(self.grid.resolution), float(self.range_max), out.numpy())
+        return out
 
     def _initial_state(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         """``(17, N)`` state of fresh rays (rows documented in :meth:`_march`); branch-free."""
@@ -221,3 +247,73 @@ class MarchingCaster(RayCaster):
                     idx = torch.cat([idx, torch.arange(taken, taken + m, device=device)])
                     taken += m
         return out
+
+
+@njit(parallel=True, cache=True)
+def _march_kernel(x, y, theta, field, h, w, res, range_max, out):  # pragma: no cover - compiled
+    """The march of :meth:`MarchingCaster._march`, one ray at a time (float64): sphere steps of
+    the safe step ``g >= 1`` cells, exact boundary crossings where ``g = 0`` (ties: x first),
+    stop in an obstacle cell (``g < 0``) or beyond the ray's limit (map exit or max range)."""
+    n = x.shape[0]
+    wp = w + 2
+    last = field.shape[0] - 1
+    t_max = range_max / res
+    for i in prange(n):
+        px = float(x[i]) / res
+        py = float(y[i]) / res
+        dx = math.cos(float(theta[i]))
+        dy = math.sin(float(theta[i]))
+        sdx = math.copysign(max(abs(dx), 1e-20), dx)
+        sdy = math.copysign(max(abs(dy), 1e-20), dy)
+        ivx = 1.0 / sdx
+        ivy = 1.0 / sdy
+        ax = (0.0 - px) * ivx
+        bx = (w - px) * ivx
+        ay = (0.0 - py) * ivy
+        by = (h - py) * ivy
+        t_enter = max(max(min(ax, bx), min(ay, by)), 0.0)
+        t_exit = min(max(ax, bx), max(ay, by))
+        t_lim = min(t_exit, t_max) - t_enter
+        if not t_lim > 0.0:
+            out[i] = range_max
+            continue
+        sx0 = px + t_enter * dx
+        sy0 = py + t_enter * dy
+        ix = min(max(math.floor(sx0), 0.0), w - 1.0)
+        iy = min(max(math.floor(sy0), 0.0), h - 1.0)
+        fx = min(max(sx0 - ix, 0.0), 1.0)
+        fy = min(max(sy0 - iy, 0.0), 1.0)
+        stx = 1.0 if sdx > 0 else -1.0
+        sty = 1.0 if sdy > 0 else -1.0
+        ox = 0.5 * stx + 0.5 - fx
+        oy = 0.5 * sty + 0.5 - fy
+        base = (int(iy) + 1) * wp + (int(ix) + 1)
+        g = float(field[base])
+        t = 0.0
+        cx = 0.0
+        cy = 0.0
+        r = range_max
+        while True:
+            if g < 0.0:
+                if t < t_lim:
+                    r = min((t_enter + t) * res, range_max)
+                break
+            if t >= t_lim:
+                break
+            if g >= 1.0:
+                t += g
+                cx = math.floor(fx + t * dx)
+                cy = math.floor(fy + t * dy)
+            else:
+                tx = (cx + ox) * ivx
+                ty = (cy + oy) * ivy
+                if tx <= ty:
+                    t = max(t, tx)
+                    cx += stx
+                else:
+                    t = max(t, ty)
+                    cy += sty
+            flat = base + int(cx) + int(cy) * wp
+            flat = min(max(flat, 0), last)
+            g = float(field[flat])
+        out[i] = r

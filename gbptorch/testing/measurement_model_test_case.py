@@ -101,6 +101,9 @@ class BruteForceCaster(RayCaster):
         self._hi = self._lo + r
         self._chunk = chunk
 
+    def settings(self) -> dict:
+        return dict(chunk=self._chunk)
+
     def cast_rays(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         n = x.shape[0]
         out = torch.full((n,), self.range_max, dtype=torch.float64)
