@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from gbptorch.data import (
-    INTEL_MAX_RANGE,
     flaser_angles,
-    intel_log,
-    intel_raw_odometry,
+    largest_reading,
     read_carmen,
+    read_raw_odometry,
     shared_datasets_dir,
+    shared_log_path,
     to_laser_scan,
 )
 from gbptorch.data import datasets as ds
@@ -62,7 +62,8 @@ def test_synthetic_log_plain_and_gzip(tmp_path):
         assert log.odom.poses[1, 2].item() == pytest.approx(3.5 - 2 * math.pi)
         assert log.params == {"robot_frontlaser_offset": "0.0"}
         assert log.skipped == {"NEFF": 1}
-        scan = to_laser_scan(f, range_max=INTEL_MAX_RANGE)
+        assert largest_reading(f) == pytest.approx(81.83, abs=1e-4)
+        scan = to_laser_scan(f)  # FLASER states no max range: the largest reading
         assert scan.ranges.shape == (2, 4)
         assert scan.is_max[0].tolist() == [False, False, True, False]
         assert scan.valid.all()
@@ -128,23 +129,25 @@ def test_datasets_dir_env(tmp_path, monkeypatch):
     monkeypatch.setenv(ds.ENV_VAR, str(tmp_path))
     assert shared_datasets_dir() == tmp_path
     with pytest.raises(FileNotFoundError, match="intel-corrected.log.gz"):
-        intel_log()
+        shared_log_path("intel")
+    with pytest.raises(ValueError, match="unknown shared log 'mit'.*aces"):
+        shared_log_path("mit")
     monkeypatch.setenv(ds.ENV_VAR, str(tmp_path / "absent"))
     assert shared_datasets_dir() is None
     with pytest.raises(FileNotFoundError, match=ds.ENV_VAR):
-        intel_raw_odometry()
+        shared_log_path("aces")
 
 
 def test_raw_odometry_csv(tmp_path):
     p = tmp_path / "odo.csv"
     p.write_text("# comment\nflaser_index,logger_timestamp,odom_x,odom_y,odom_theta\n"
                  "0,1.5,0.1,0.2,0.3\n1,2.5,0.4,0.5,4.0\n")
-    odo = intel_raw_odometry(p)
+    odo = read_raw_odometry(p)
     assert odo.flaser_index.tolist() == [0, 1]
     assert odo.poses[1, 2].item() == pytest.approx(4.0 - 2 * math.pi)
     p.write_text("flaser_index,logger_timestamp,odom_x,odom_y,odom_theta\n0,1.5,0.1,zz,0.3\n")
     with pytest.raises(ValueError, match=r"odo\.csv"):
-        intel_raw_odometry(p)
+        read_raw_odometry(p)
 
 
 # ------------------------------------------------------------------ the real Intel log
@@ -164,10 +167,11 @@ def test_intel_log(intel):
     assert len(intel.odom) == 14541
     assert float(f.ranges.max()) == pytest.approx(81.83, abs=1e-3)
     scan = to_laser_scan(f)
-    assert scan.range_max == INTEL_MAX_RANGE
+    assert scan.range_max == pytest.approx(81.83, abs=1e-4)  # the largest reading: "no return"
     n_max = int(scan.is_max.sum())
     assert 0 < n_max < 0.1 * scan.ranges.numel()
     assert bool((scan.ranges[scan.is_max] > 81.8).all())  # only the 81.83 m readings
+    assert float(scan.ranges[scan.is_hit].max()) < 30.0
     assert scan.angles[0].item() == pytest.approx(-math.pi / 2)
 
 
@@ -193,8 +197,7 @@ def test_intel_angle_convention(intel):
 
 
 def test_intel_raw_odometry(shared_file, intel):
-    shared_file("intel", "intel-odometry-raw.csv")
-    odo = intel_raw_odometry()
+    odo = read_raw_odometry(shared_file("intel", "intel-odometry-raw.csv"))
     assert len(odo) == 910
     assert odo.flaser_index.tolist() == list(range(910))
     torch.testing.assert_close(odo.logger_timestamps, intel.flaser.logger_timestamps, atol=1e-4, rtol=0)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from gbptorch.data import (
-    intel_raw_odometry,
+    read_raw_odometry,
     odometry_restarts,
     raw_odometry_from_corrected,
     read_carmen,
@@ -176,11 +176,8 @@ def test_errors_name_the_file(tmp_path):
 def test_intel_matches_the_published_raw_odometry(shared_file):
     """The Intel log's rebuilt raw odometry against intel-odometry-raw.csv (from the GMapping
     .gfs file): per-scan increments agree to 0.5 mm / 1e-4 rad (the .gfs rounding)."""
-    from gbptorch.data import read_intel
-
-    shared_file("intel", "intel-corrected.log.gz")
-    ref = intel_raw_odometry(shared_file("intel", "intel-odometry-raw.csv"))
-    log = read_intel()
+    ref = read_raw_odometry(shared_file("intel", "intel-odometry-raw.csv"))
+    log = read_carmen(shared_file("intel", "intel-corrected.log.gz"))
     assert int(odometry_restarts(log).sum()) == len(log.flaser) == 910
     ro = raw_odometry_from_corrected(log)
     assert len(ro) == len(ref) == 910

@@ -61,3 +61,61 @@ def test_library_calls_reject_unknown_settings_by_name(name):
 
     with pytest.raises(ValueError, match=rf"experiment {name}: unknown settings \['num_posez'\]"):
         _run(EXPERIMENT_CONFIGS[name])(rectangular_room(5.0, 4.0), {}, "unused", num_posez=3)
+
+
+# ---------------------------------------------------------------------------- model and filter groups
+def _component_cases():
+    from gbptorch.experiments.component_configs import FILTER_CONFIGS, MODEL_CONFIGS, register_component_configs
+
+    register_component_configs()
+    return [("model", n, c) for n, c in MODEL_CONFIGS.items()] + [("filter", n, c) for n, c in FILTER_CONFIGS.items()]
+
+
+@pytest.mark.parametrize("group, name, node", _component_cases(), ids=lambda v: v if isinstance(v, str) else "")
+def test_component_config_defaults_are_the_class_signature(group, name, node):
+    """Every field of a model / filter config (and of the filter's motion config) is an argument
+    of its class with the same default; every argument but the injected ones is a field."""
+    import torch
+    from hydra.utils import get_class
+
+    from gbptorch.experiments.component_configs import INJECTED
+
+    def check(node, cls, extra=()):
+        params = inspect.signature(cls).parameters
+        fields = {f.name: f for f in dataclasses.fields(node) if f.name not in ("name", "_target_", *extra)}
+        args = {k for k, p in params.items() if k not in INJECTED and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
+        assert set(fields) == args, (cls.__name__, set(fields) ^ args)
+        inst = node()
+        for k in fields:
+            want = params[k].default
+            want = str(want).removeprefix("torch.") if isinstance(want, torch.dtype) else want
+            want = list(want) if isinstance(want, tuple) else want
+            assert getattr(inst, k) == want, (cls.__name__, k)
+
+    extra = {"model": ("cache_dir", "tune", "learn", "learn_poses", "learn_iters", "fit"), "filter": ("motion",)}[group]
+    check(node, get_class(node()._target_), extra)
+    if group == "filter":
+        from gbptorch.motion import OdometryMotionModel
+
+        check(type(node().motion), OdometryMotionModel)
+    if name == "gbp":
+        from gbptorch.models.gbp import fit_gbp
+
+        fit = node().fit
+        params = inspect.signature(fit_gbp).parameters
+        for f in dataclasses.fields(fit):
+            if f.name not in ("enabled", "seed"):
+                assert getattr(fit, f.name) == params[f.name].default, f.name
+
+
+@pytest.mark.parametrize("override, key", [("model=beam model.sigma_hit=abc", "model.sigma_hit"),
+                                           ("model=gbp model.samples=1.5", "model.samples"),
+                                           ("filter.motion.alpha1=abc", "filter.motion.alpha1"),
+                                           ("filter.num_particlez=3", "num_particlez"),
+                                           ("model.nonsense=1", "nonsense")])
+def test_hydra_type_checks_model_and_filter_overrides(hydra_conf, override, key):
+    from hydra import compose
+
+    with pytest.raises(ConfigCompositionException) as info:
+        compose("config", overrides=override.split())
+    assert key in str(info.value) + str(info.value.__cause__ or "")

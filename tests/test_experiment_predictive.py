@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 
 from gbptorch.experiments import common, predictive
 from gbptorch.maps import synthetic
+from gbptorch.experiments.component_configs import MODEL_NAMES, filter_config, model_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -34,7 +35,7 @@ def _run_experiment(cfg, out):
 
 @pytest.fixture(scope="module")
 def library(tmp_path_factory):
-    lib = {p.stem: _yaml(p) for p in (CONF / "model").glob("*.yaml")}
+    lib = {name: model_config(name) for name in MODEL_NAMES}
     lib["gbp"]["fit"].update(num_poses=3, samples=6, iterations=1, max_iter=10)
     lib["gbp"]["cache_dir"] = str(tmp_path_factory.mktemp("cache"))
     return lib
@@ -85,17 +86,19 @@ def test_predictive_through_compose(hydra_conf, tmp_path):
 
 def test_band_comes_from_the_returned_casts(library):
     """predict_at_pose's curves are the local GBP of the casts it returns: at the beams they
-    equal the dense reference posterior of those casts (GBPModel.local_posterior), and the dense
+    equal the dense reference posterior of those casts (GBPDensity.posterior), and the dense
     grid's end points (the first and last beam) give the same prediction."""
     room = synthetic.rectangular_room(5.0, 4.0)
     s = common.build_sensor(room, _yaml(CONF / "sensor" / "laser_31.yaml"), num_beams=9)
-    m = common.build_model(dict(library["gbp"], sigma_x=[0.0, 0.0, 0.0873], samples=6), room, s)
+    m = common.build_model(dict(library["gbp"], sigma_x=[0.0, 0.0, 0.0873], samples=6, unknown_cells="caster"),
+                           room, s)
     pose = torch.tensor([2.0, 1.5, 0.4])
     test = torch.linspace(float(s.angles[0]), float(s.angles[-1]), 17, dtype=torch.float64)
     pred = predictive.predict_at_pose(m, pose, s.angles, test, s.range_max, common.make_generator(0, "t"))
     assert pred["casts"].shape == (6, 9) and pred["mean"].shape == (17,)
     assert bool((pred["casts"].std(0) > 0).any())  # the heading spread gives different casts
-    mu, cov = m.local_posterior(pred["casts"][None], s.angles)
+    c = pred["casts"].double()
+    mu, cov = m.density.posterior(c.mean(0)[None], c.var(0)[None], s.angles, 6, s.range_max)
     assert torch.allclose(pred["mean_beams"], mu[0], rtol=1e-9, atol=1e-9)
     assert torch.allclose(pred["var_beams"], torch.diagonal(cov[0]), rtol=1e-7, atol=1e-10)
     assert float(pred["mean"][0]) == pytest.approx(float(pred["mean_beams"][0]), rel=1e-9)

@@ -44,8 +44,8 @@ def sensor_cfg():
 def test_every_solver_gives_the_same_log_likelihood(room, sensor_cfg, tmp_path):
     res = timing.run(room, sensor_cfg, tmp_path, models=[], likelihood=TINY_LIKELIHOOD)
     units = res["units"]
-    assert set(units) == {"likelihood/full/8", *(f"likelihood/{s}/{b}" for s in ("covariance", "precision",
-                                                                               "state_space") for b in (8, 16))}
+    assert set(units) == {"likelihood/full/8", *(f"likelihood/{s}/{b}" for s in ("dense", "state_space")
+                                                 for b in (8, 16))}
     for u in units.values():
         assert u["particles"] == (2 if u["solver"] == "full" else 3)
         assert u["points"] == 4 * u["beams"] and len(u["log_likelihood"]) == u["particles"]
@@ -56,7 +56,7 @@ def test_every_solver_gives_the_same_log_likelihood(room, sensor_cfg, tmp_path):
     for solver, per_beams in res["likelihood_max_rel_diff"].items():
         for b, rel in per_beams.items():
             assert rel < 1e-8, (solver, b, rel)
-    ref = torch.tensor(units["likelihood/covariance/8"]["log_likelihood"])
+    ref = torch.tensor(units["likelihood/dense/8"]["log_likelihood"])
     assert torch.allclose(torch.tensor(units["likelihood/state_space/8"]["log_likelihood"]), ref, rtol=1e-9)
     assert torch.allclose(torch.tensor(units["likelihood/full/8"]["log_likelihood"]), ref[:2], rtol=1e-9)
     assert len(set(ref.tolist())) == 3  # three particles, three different local models
@@ -64,9 +64,9 @@ def test_every_solver_gives_the_same_log_likelihood(room, sensor_cfg, tmp_path):
     assert res["likelihood_skipped"] == [dict(solver="full", beams=16, points=64, reason=pytest.approx(
         res["likelihood_skipped"][0]["reason"]))]
     assert "64 training points > likelihood.full_max_points = 40" in res["likelihood_skipped"][0]["reason"]
-    assert set(res["likelihood_loglog_slope"]) == {"covariance", "precision", "state_space"}  # full: one size
+    assert set(res["likelihood_loglog_slope"]) == {"dense", "state_space"}  # full: one size
     rows = list(csv.DictReader((tmp_path / "timing_likelihood.csv").open()))
-    assert len(rows) == 7 and {r["solver"] for r in rows} == {"full", "covariance", "precision", "state_space"}
+    assert len(rows) == 5 and {r["solver"] for r in rows} == {"full", "dense", "state_space"}
     assert (tmp_path / "timing.png").is_file() and not (tmp_path / "timing.csv").exists()  # no filter part
 
 
@@ -77,7 +77,8 @@ def test_full_gp_equals_the_reduced_model_with_rep117_beams(room):
 
     caster = make_caster("exact", room, 10.0)
     angles = torch.linspace(-math.pi / 2, math.pi / 2, 11)
-    m = GBPModel(caster, samples=5, solver="covariance", sigma_x=(0.05, 0.05, 0.05))
+    m = GBPModel(caster, samples=5, solver="dense", sigma_x=(0.05, 0.05, 0.05), moments="casts",
+                 outlier_probability=0.0, effective_beams=None, unknown_cells="caster")
     poses = torch.tensor([[2.0, 1.5, 0.3], [2.2, 1.4, 0.2]])
     casts = m.cast_samples(m.sample_poses(poses, generator=torch.Generator().manual_seed(0)), angles)
     r = caster.cast(poses[:1], angles)[0].clone() + 0.02
@@ -103,7 +104,7 @@ def test_timing_through_compose_both_parts_and_resume(hydra_conf, tmp_path, monk
     res = _run_experiment(compose(config_name="config", overrides=base), out)
     assert set(res["units"]) == {"likelihood_field/10", "likelihood/full/6", "likelihood/full/10",
                                  "likelihood/state_space/6", "likelihood/state_space/10",
-                                 "likelihood/covariance/6", "likelihood/covariance/10"}  # + the reference
+                                 "likelihood/dense/6", "likelihood/dense/10"}  # + the reference
     for name in ("timing.csv", "timing_likelihood.csv", "timing.png", "results.json"):
         assert (out / name).is_file(), name
     for b in ("6", "10"):
@@ -125,7 +126,7 @@ def test_timing_through_compose_both_parts_and_resume(hydra_conf, tmp_path, monk
 
 @pytest.mark.parametrize("overrides, message", [
     (["experiment.likelihood.solvers=[banded]"], "gbptorch has no banded solver"),
-    (["experiment.likelihood.solvers=[dense]"], "unknown solver 'dense'"),
+    (["experiment.likelihood.solvers=[precision]"], "unknown solver 'precision'"),
     (["experiment.likelihood.solvers=[]"], "experiment.likelihood.solvers must not be empty"),
     (["experiment.likelihood.beams=[1]"], "experiment.likelihood.beams must be >= 2, got 1"),
     (["experiment.likelihood.samples=1"], "experiment.likelihood.samples must be >= 2, got 1"),
@@ -146,7 +147,7 @@ def test_bad_likelihood_settings_are_value_errors_naming_the_key(hydra_conf, tmp
 
 def test_default_config_runs_the_likelihood_study(hydra_conf):
     e = compose(config_name="config", overrides=["experiment=timing"]).experiment
-    assert list(e.likelihood.solvers) == ["full", "covariance", "precision", "state_space"]
+    assert list(e.likelihood.solvers) == ["full", "dense", "state_space"]
     assert e.likelihood.full_max_points < e.likelihood.samples * max(e.likelihood.beams)  # the full GP is cut off
 
 

@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 
 from gbptorch.experiments import common, global_localization, kld, timing, tracking
 from gbptorch.maps import synthetic
+from gbptorch.experiments.component_configs import MODEL_NAMES, filter_config, model_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -36,7 +37,7 @@ def sensor_cfg():
 
 @pytest.fixture(scope="module")
 def library(tmp_path_factory):
-    lib = {p.stem: _yaml(p) for p in (CONF / "model").glob("*.yaml")}
+    lib = {name: model_config(name) for name in MODEL_NAMES}
     lib["gbp"]["samples"] = 4
     lib["gbp"]["fit"].update(num_poses=3, samples=6, iterations=1, max_iter=10)
     lib["gbp"]["cache_dir"] = str(tmp_path_factory.mktemp("cache"))
@@ -45,7 +46,7 @@ def library(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def particle_cfg():
-    return _yaml(CONF / "filter" / "particle.yaml")
+    return filter_config("particle")
 
 
 KLD_TINY = dict(bounds=None, cell_size=1.0, heading_bins=4, samples=6, num_true_cells=4, test_scans=2)
@@ -175,7 +176,7 @@ def test_tracking_needs_waypoints_off_office(room, sensor_cfg, library, tmp_path
 
 
 def test_tracking_histogram_filter(room, sensor_cfg, library, tmp_path):
-    hist = dict(_yaml(CONF / "filter" / "histogram.yaml"), cell_size=0.5, heading_bins=8, samples=2)
+    hist = dict(filter_config("histogram"), cell_size=0.5, heading_bins=8, samples=2)
     res = tracking.run(room, sensor_cfg, tmp_path, models=["likelihood_field"], model_library=library, filter=hist,
                        num_beams=[8], num_runs=1, num_particles=None, waypoints=WAYPOINTS, max_steps=4,
                        init_std=[0.3, 0.3, 0.2])

@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from gbptorch.experiments import common, global_localization, kld, simulate, timing, tracking
 from gbptorch.maps import synthetic
+from gbptorch.experiments.component_configs import MODEL_NAMES, filter_config, model_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -89,9 +90,9 @@ def test_resume_recomputes_units_after_a_model_setting_changes(hydra_conf, compu
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    lib = {p.stem: _yaml(p) for p in (CONF / "model").glob("*.yaml")}
+    lib = {name: model_config(name) for name in MODEL_NAMES}
     return dict(room=synthetic.rectangular_room(5.0, 4.0), sensor=_yaml(CONF / "sensor" / "laser_31.yaml"),
-                library=lib, filter=_yaml(CONF / "filter" / "particle.yaml"))
+                library=lib, filter=filter_config("particle"))
 
 
 def _tiny_run(name: str, setup: dict, out: Path, **change):

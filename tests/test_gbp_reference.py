@@ -2,10 +2,13 @@
 
 (a) the replicate-reduced local GBP, scored by the default state-space (Kalman) solver, == a
     plain GPyTorch ``ExactGP`` on all ``S x B`` casts with the model's own kernel module;
-(b) the state-space solver and the dense batched Cholesky path == a batch ``(P,)`` GPyTorch
-    ``ExactGP`` on the reduced data, to 1e-8 relative;
+(b) the state-space solver, the dense batched Cholesky path and the model's ``"gpytorch"``
+    solver == a batch ``(P,)`` GPyTorch ``ExactGP`` on the reduced data, to 1e-8 relative;
 (c) on office() and cluttered(): the GBP log-likelihood peaks at (near) the true pose and is
     smoother around it than the beam model's.
+
+The paper's model throughout: casts, no outlier term, untempered, unknown cells as the caster
+has them.
 """
 
 from __future__ import annotations
@@ -17,13 +20,7 @@ import gpytorch
 import pytest
 import torch
 
-from gbptorch.gp.batched import (
-    angular_distance,
-    matern52,
-    noise_smoother,
-    replicate_log_likelihood_correction,
-    squared_exponential,
-)
+from gbptorch.gp.batched import reduced_posterior, replicate_log_likelihood_correction
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
 from gbptorch.models.gbp import GBPModel
 from gbptorch.scans import LaserScan, beam_angles
@@ -32,6 +29,25 @@ from gbptorch.testing import BruteForceCaster, small_test_grid
 DT = torch.float64
 HYPER = dict(range_lengthscale=0.17, range_outputscale=1.7, noise_mean=-4.5, noise_lengthscale=0.25,
              noise_outputscale=1.9, noise_noise=0.6, variance_floor=2e-4)
+PAPER = dict(moments="casts", outlier_probability=0.0, effective_beams=None, unknown_cells="caster")
+
+
+def paper_model(caster, samples=16, distance="unwrapped", **kw):
+    return GBPModel(caster, hyperparameters=dict(HYPER, distance=distance), samples=samples,
+                    moment_options=dict(samples=samples), **{**PAPER, **kw})
+
+
+def _matern52(d, lengthscale, outputscale):
+    """The test's own Matérn 5/2 of a distance matrix (the reference of the kernel modules)."""
+    s = math.sqrt(5.0) * d / lengthscale
+    return outputscale * (1.0 + s + s * s / 3.0) * torch.exp(-s)
+
+
+def _posterior(model, ranges, angles):
+    """The dense local posterior ``mu* (P, B)``, ``Sigma* (P, B, B)`` from casts ``(P, S, B)``."""
+    s = ranges.shape[1]
+    rbar, v, m = model.density.local_model(ranges.mean(1), ranges.var(1), angles, model.caster.range_max)
+    return reduced_posterior(model.hyper.range_kernel_matrix(angles), rbar, v, s, m)
 
 
 class _GP(gpytorch.models.ExactGP):
@@ -63,7 +79,7 @@ def _exact():
 @pytest.fixture(scope="module")
 def setup():
     grid = small_test_grid()
-    model = GBPModel(BruteForceCaster(grid, 5.0), samples=16, sigma_x=(0.05, 0.05, 0.03), **HYPER)
+    model = paper_model(BruteForceCaster(grid, 5.0), sigma_x=(0.05, 0.05, 0.03))
     angles = beam_angles(31, 1.5 * math.pi, dtype=DT)
     poses = torch.tensor([[1.1, 1.0, 0.4], [2.9, 1.6, -2.0], [0.3, 2.2, 1.3]], dtype=DT)
     g = torch.Generator().manual_seed(0)
@@ -74,7 +90,7 @@ def setup():
 
 
 def _kernels(model, distance=None):
-    distance = model.distance if distance is None else distance
+    distance = model.hyper.distance if distance is None else distance
     rk = gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5, distance=distance)).to(DT)
     rk.base_kernel.lengthscale = _t(HYPER["range_lengthscale"])
     rk.outputscale = _t(HYPER["range_outputscale"])
@@ -102,16 +118,17 @@ def _reference_noise(model, angles, r):
 def test_kernels_match_gpytorch(setup):
     """The model's kernel modules == gbptorch's GPyTorch kernels == GPyTorch's MaternKernel /
     RBFKernel on the raw angle (the unwrapped distance is the 1-D Euclidean one) and, for the
-    chordal distance, on the (cos, sin) embedding; the hand-written formulas agree too."""
+    chordal distance, on the (cos, sin) embedding; the Matérn formula agrees too."""
     model0, angles, *_ = setup
     a = angles
     lin = gpytorch.kernels.MaternKernel(nu=2.5).to(DT)
     lin.lengthscale = _t(HYPER["range_lengthscale"])
     with torch.no_grad():
-        assert _rel(model0.range_kernel_matrix(a), HYPER["range_outputscale"] * lin(a[:, None]).to_dense()) < 1e-12
-        un = matern52(angular_distance(a, a, "unwrapped"), HYPER["range_lengthscale"], HYPER["range_outputscale"])
-        assert _rel(un, model0.range_kernel_matrix(a)) < 1e-12
-    model = GBPModel(model0.caster, samples=16, distance="chordal", **HYPER)
+        k0 = model0.hyper.range_kernel_matrix(a)
+        assert _rel(k0, HYPER["range_outputscale"] * lin(a[:, None]).to_dense()) < 1e-12
+        un = _matern52((a[:, None] - a[None]).abs(), HYPER["range_lengthscale"], HYPER["range_outputscale"])
+        assert _rel(un, k0) < 1e-12
+    model = paper_model(model0.caster, distance="chordal")
     rk, nk = _kernels(model)
     emb = torch.stack([torch.cos(a), torch.sin(a)], -1)
     mat = gpytorch.kernels.MaternKernel(nu=2.5).to(DT)
@@ -119,17 +136,16 @@ def test_kernels_match_gpytorch(setup):
     rbf = gpytorch.kernels.RBFKernel().to(DT)
     rbf.lengthscale = _t(HYPER["noise_lengthscale"])
     with torch.no_grad():
-        k = model.range_kernel_matrix(a)
+        k = model.hyper.range_kernel_matrix(a)
         assert _rel(k, rk(a[:, None]).to_dense()) < 1e-12
         assert _rel(k, HYPER["range_outputscale"] * mat(emb).to_dense()) < 1e-12
-        kg = model.noise_kernel_matrix(a)
+        kg = model.hyper.noise_kernel_matrix(a)
         assert _rel(kg, nk(a[:, None]).to_dense()) < 1e-12
         assert _rel(kg, HYPER["noise_outputscale"] * rbf(emb).to_dense()) < 1e-12
         rka, _ = _kernels(model, "arc")
-        arc = matern52(angular_distance(a, a, "arc"), HYPER["range_lengthscale"], HYPER["range_outputscale"])
+        d = (torch.remainder(a[:, None] - a[None] + math.pi, 2 * math.pi) - math.pi).abs()
+        arc = _matern52(d, HYPER["range_lengthscale"], HYPER["range_outputscale"])
         assert _rel(arc, rka(a[:, None]).to_dense()) < 1e-12
-        se = squared_exponential(angular_distance(a, a), HYPER["noise_lengthscale"], HYPER["noise_outputscale"])
-        assert _rel(se, kg) < 1e-14
 
 
 def test_reduced_equals_full_data_exact_gp(setup):
@@ -137,7 +153,7 @@ def test_reduced_equals_full_data_exact_gp(setup):
     model, angles, poses, ranges, obs = setup
     assert model.solver_for(angles) == "state_space"
     s, b = ranges.shape[1:]
-    mu, cov = model.local_posterior(ranges, angles)
+    mu, cov = _posterior(model, ranges, angles)
     scan = LaserScan(obs, angles, 0.02, 5.0)
     ll = model.log_likelihood_from_casts(scan, ranges)
     rk, _ = _kernels(model)
@@ -161,7 +177,7 @@ def test_reduced_equals_full_data_exact_gp(setup):
             gp.train()
             lik.train()
             full = lik(gp(x_full)).log_prob(y_full)
-        k = model.range_kernel_matrix(angles)
+        k = model.hyper.range_kernel_matrix(angles)
         red = torch.distributions.MultivariateNormal(
             torch.full((b,), float(r.mean()), dtype=DT), k + torch.diag(v / s)).log_prob(r.mean(0))
         corr = replicate_log_likelihood_correction(r, v)
@@ -173,23 +189,26 @@ def test_reduced_equals_full_data_exact_gp(setup):
 
 
 def test_noise_smoother_matches_gpytorch_noise_gp(setup):
+    """The noise levels (the noise GP's posterior mean; low-rank smoother in eval mode, the dense
+    one in train mode) == a GPyTorch ExactGP on the log-variances."""
     model, angles, _, ranges, _ = setup
-    w = noise_smoother(angles, HYPER["noise_lengthscale"], HYPER["noise_outputscale"], HYPER["noise_noise"],
-                       distance=model.distance)
-    z = torch.log(ranges[0].var(0) + HYPER["variance_floor"])
-    g = HYPER["noise_mean"] + (z - HYPER["noise_mean"]) @ w.T
+    z = torch.log(ranges[0].var(0) + HYPER["variance_floor"])[None]
     ref = _reference_noise(model, angles, ranges[0])
-    assert _rel(torch.exp(g), ref) < 1e-10
-    # the model's smoother (its noise modules; low-rank when that is cheaper) is the same map
-    sm = model._smoother(angles)
-    assert _rel(torch.exp(sm.apply(z, HYPER["noise_mean"])), ref) < 1e-10
+    assert _rel(model.hyper.noise_levels(z, angles)[0], ref) < 1e-10
+    model.hyper.train()
+    try:
+        assert _rel(model.hyper.noise_levels(z, angles)[0].detach(), ref) < 1e-10
+    finally:
+        model.hyper.eval()
+    mask = torch.ones_like(z, dtype=torch.bool)
+    assert _rel(model.hyper.noise_levels(z, angles, mask=mask)[0], ref) < 1e-10
 
 
 def test_batched_path_equals_batch_gpytorch_exact_gp(setup):
     """(b) Hand-written batched Cholesky path == batch (P,) GPyTorch ExactGP on the reduced data."""
     model, angles, poses, ranges, obs = setup
     p, s, b = ranges.shape
-    mu, cov = model.local_posterior(ranges, angles)
+    mu, cov = _posterior(model, ranges, angles)
     rbar = ranges.mean(1)
     z = torch.log(ranges.var(1) + HYPER["variance_floor"])
     # noise: a batch (P,) noise GP
@@ -211,16 +230,13 @@ def test_batched_path_equals_batch_gpytorch_exact_gp(setup):
         pred = lik(gp(x), noise=v)
         ref_mu, ref_cov = pred.mean + m, pred.covariance_matrix
         ref_ll = gpytorch.distributions.MultivariateNormal(ref_mu, ref_cov).log_prob(obs)
-    ll = model.log_likelihood_from_casts(LaserScan(obs, angles, 0.02, 5.0), ranges)  # state space
-    dense = GBPModel(model.caster, samples=16, solver="covariance", **HYPER)
-    ll_dense = dense.log_likelihood_from_casts(LaserScan(obs, angles, 0.02, 5.0), ranges)
-    e = (_rel(mu, ref_mu), _rel(cov, ref_cov), _rel(ll, ref_ll), _rel(ll_dense, ref_ll))
-    print("vs GPyTorch batch ExactGP, max relative errors (mean, cov, state-space log-lik, dense log-lik):", e)
+    scan = LaserScan(obs, angles, 0.02, 5.0)
+    ll = model.log_likelihood_from_casts(scan, ranges)  # state space
+    ll_dense = paper_model(model.caster, solver="dense").log_likelihood_from_casts(scan, ranges)
+    ll_gp = paper_model(model.caster, solver="gpytorch").log_likelihood_from_casts(scan, ranges)
+    e = (_rel(mu, ref_mu), _rel(cov, ref_cov), _rel(ll, ref_ll), _rel(ll_dense, ref_ll), _rel(ll_gp, ref_ll))
+    print("vs GPyTorch batch ExactGP, max relative errors (mean, cov, state-space, dense, gpytorch solver):", e)
     assert max(e) < 1e-8, e
-    # the model's own gpytorch backend is the same reference
-    ref = GBPModel(model.caster, samples=16, backend="gpytorch", **HYPER)
-    mu_g, cov_g = ref.local_posterior(ranges, angles)
-    assert _rel(mu_g, mu) < 1e-8 and _rel(cov_g, cov) < 1e-8
 
 
 def test_masked_beams_are_the_model_without_them(setup):
@@ -283,8 +299,8 @@ def test_peak_and_smoothness_vs_beam_model(name):
     from gbptorch.models import BeamModel
 
     caster, cases = _map_case(name)
-    gbp = GBPModel(caster, samples=16)
-    gbp64 = GBPModel(caster, samples=64)
+    gbp = GBPModel(caster, **{**PAPER, "samples": 16, "moment_options": dict(samples=16), "sigma_x": (0.05, 0.05, 0.02)})
+    gbp64 = GBPModel(caster, **{**PAPER, "samples": 64, "moment_options": dict(samples=64), "sigma_x": (0.05, 0.05, 0.02)})
     beam = BeamModel(caster, sigma_hit=SIGMA_HIT_EM)
     beam_default = BeamModel(caster)
     step = torch.tensor([-0.1, -0.05, 0.0, 0.05, 0.1])
@@ -312,74 +328,16 @@ def test_peak_and_smoothness_vs_beam_model(name):
 
 
 @pytest.mark.parametrize("num_beams", [31, 181])
-def test_precision_solver_equals_covariance_solver(num_beams):
-    """The default precision-form solver == the covariance form (== GPyTorch, tests above)."""
+def test_state_space_equals_dense_solver(num_beams):
+    """The state-space solver == the dense covariance form (== GPyTorch, tests above), with and
+    without the outlier mixture."""
     grid = small_test_grid()
     caster = BruteForceCaster(grid, 5.0)
     angles = beam_angles(num_beams, 1.5 * math.pi, dtype=DT)
     poses = torch.tensor([[1.1, 1.0, 0.4], [2.9, 1.6, -2.0], [0.3, 2.2, 1.3], [1.5, 0.2, 3.0]], dtype=DT)
     scan = LaserScan(caster.cast(poses[:1] + 0.02, angles)[0], angles, 0.02, 5.0)
-    lls = {}
-    for solver in ("precision", "covariance", "auto"):
-        model = GBPModel(caster, samples=8, solver=solver, **HYPER)
-        lls[solver] = model.log_likelihood(scan, poses)
-    assert _rel(lls["precision"], lls["covariance"]) < 1e-9
-    assert _rel(lls["auto"], lls["covariance"]) < 1e-9
-
-
-# ---------------------------------------------------------------------------- outlier-robust score
-@pytest.mark.parametrize("test", ["marginal", "loo"])
-def test_outlier_robust_score_is_one_term_of_the_mixture(test):
-    """outlier_robust_log_prob == the enumerated mixture term of its labelling (<= the full sum,
-    over all 2^B labellings, by brute force); the LOO predictive == the explicit conditional."""
-    import itertools
-
-    from gbptorch.gp.batched import outlier_robust_log_prob
-
-    g = torch.Generator().manual_seed(0)
-    b, eps, log_u = 5, 0.1, -math.log(5.0)
-    a = torch.randn(3, b, b, generator=g, dtype=DT)
-    cov = a @ a.mT / b + 0.05 * torch.eye(b, dtype=DT)
-    mu = torch.randn(3, b, generator=g, dtype=DT)
-    x = mu + 0.2 * torch.randn(3, b, generator=g, dtype=DT)
-    x[0, 1] += 8.0
-    x[2, [0, 3]] -= 8.0
-    ll, out = outlier_robust_log_prob(x, mu, cov, None, eps, log_u, test=test, return_outliers=True)
-
-    def term(p, outl):
-        inl = [i for i in range(b) if i not in outl]
-        lp = len(outl) * (math.log(eps) + log_u) + len(inl) * math.log1p(-eps)
-        if inl:
-            idx = torch.tensor(inl)
-            lp += float(torch.distributions.MultivariateNormal(mu[p, idx], cov[p][idx][:, idx]).log_prob(x[p, idx]))
-        return lp
-
-    for p in range(3):
-        labels = out[p].nonzero().squeeze(1).tolist()
-        assert float(ll[p]) == pytest.approx(term(p, labels), rel=1e-10, abs=1e-10)
-        total = torch.logsumexp(torch.tensor([term(p, list(o)) for k in range(b + 1)
-                                              for o in itertools.combinations(range(b), k)]), 0)
-        assert float(ll[p]) <= float(total) + 1e-12
-        # the labels follow the responsibility > 1/2 rule with the chosen per-entry predictive
-        for i in range(b):
-            if test == "marginal":
-                m_i, s2 = mu[p, i], cov[p, i, i]
-            else:
-                rest = torch.tensor([j for j in range(b) if j != i])
-                k_ir = cov[p, i, rest]
-                sol = torch.linalg.solve(cov[p][rest][:, rest], torch.stack([x[p, rest] - mu[p, rest], k_ir], -1))
-                m_i, s2 = mu[p, i] + k_ir @ sol[:, 0], cov[p, i, i] - k_ir @ sol[:, 1]
-            log_n = float(torch.distributions.Normal(m_i, s2.sqrt()).log_prob(x[p, i]))
-            assert bool(out[p, i]) == (math.log(eps) + log_u > math.log1p(-eps) + log_n)
-    assert out[0, 1]
-    if test == "marginal":  # LOO can miss two correlated outliers: each one "explains" the other
-        assert out[2, 0] and out[2, 3]
-    # diagonal covariance: the marginal labelling is the largest term of the sum
-    dcov = torch.diag_embed(cov.diagonal(dim1=-2, dim2=-1))
-    lld = outlier_robust_log_prob(x, mu, dcov, None, eps, log_u, test=test)
-    for p in range(3):
-        best = max(term_d for term_d in [
-            sum((math.log(eps) + log_u) if i in o else
-                (math.log1p(-eps) + float(torch.distributions.Normal(mu[p, i], dcov[p, i, i].sqrt()).log_prob(x[p, i])))
-                for i in range(b)) for k in range(b + 1) for o in itertools.combinations(range(b), k)])
-        assert float(lld[p]) == pytest.approx(best, rel=1e-10)
+    for eps in (0.0, 0.05):
+        lls = {solver: paper_model(caster, samples=8, solver=solver, outlier_probability=eps).log_likelihood(scan, poses)
+               for solver in ("dense", "state_space", "auto")}
+        assert _rel(lls["state_space"], lls["dense"]) < 1e-9
+        assert _rel(lls["auto"], lls["state_space"]) == 0.0

@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 
 from gbptorch.experiments import kld
 from gbptorch.maps import synthetic
+from gbptorch.experiments.component_configs import MODEL_NAMES, filter_config, model_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -72,7 +73,7 @@ def room():
 @pytest.fixture(scope="module")
 def setting():
     sensor = OmegaConf.to_container(OmegaConf.load(CONF / "sensor" / "laser_31.yaml"), resolve=True)
-    lib = {p.stem: OmegaConf.to_container(OmegaConf.load(p), resolve=True) for p in (CONF / "model").glob("*.yaml")}
+    lib = {name: model_config(name) for name in MODEL_NAMES}
     return sensor, lib
 
 

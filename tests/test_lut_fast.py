@@ -92,6 +92,16 @@ def mixed_poses(grid: OccupancyGrid, n: int, seed: int) -> torch.Tensor:
     return torch.cat([free, torch.cat([xy, th], 1)]).contiguous()
 
 
+@pytest.fixture(autouse=True)
+def torch_builder(monkeypatch):
+    """Both paths send uncovered rays to the builder: make it the torch march in both, so the
+    comparison is of the table paths alone (the Numba march is checked against the torch one
+    in tests/test_raycast.py)."""
+    from gbptorch.raycast.marching import MarchingCaster
+
+    monkeypatch.setattr(MarchingCaster, "cast_rays", MarchingCaster.cast_rays_torch)
+
+
 def reference(monkeypatch, fn, *args):
     """``fn(*args)`` with the Numba path disabled (the torch reference)."""
     with monkeypatch.context() as m:

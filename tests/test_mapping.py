@@ -9,7 +9,10 @@ import pytest
 import torch
 from scipy.ndimage import binary_dilation
 
-from gbptorch.mapping import L_FREE, L_OCC, build_map, map_bounds, states_from_log_odds
+from gbptorch.mapping import L_FREE_BOOK, L_OCC, build_map, map_bounds, states_from_log_odds
+
+#: Probabilistic Robotics' inverse sensor model (one observation decides a cell; max range carves)
+BOOK = dict(l_free=L_FREE_BOOK, carve_max_range=True)
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.maps.io import load_map, save_map
 from gbptorch.raycast.exact import ExactCaster, traverse_cells
@@ -48,7 +51,7 @@ def room_map():
     sim = ScanSimulator(ExactCaster(truth, 15.0), sigma_hit=0.01)
     scan = sim.simulate(poses, _angles(), torch.Generator().manual_seed(0))
     assert bool(scan.is_hit.all())  # closed room: every beam returns
-    result = build_map(scan, poses, resolution=RES)
+    result = build_map(scan, poses, resolution=RES, **BOOK)
     return truth, poses, scan, result
 
 
@@ -140,14 +143,14 @@ def test_save_load_round_trip(room_map, tmp_path):
 
 def test_chunking_and_batching_invariant(room_map):
     truth, poses, scan, result = room_map
-    small = build_map(scan[:5], poses[:5], bounds=(-1.0, 9.0, -1.0, 7.0), chunk_rays=777)
-    big = build_map(scan[:5], poses[:5], bounds=(-1.0, 9.0, -1.0, 7.0))
+    small = build_map(scan[:5], poses[:5], bounds=(-1.0, 9.0, -1.0, 7.0), chunk_rays=777, **BOOK)
+    big = build_map(scan[:5], poses[:5], bounds=(-1.0, 9.0, -1.0, 7.0), **BOOK)
     assert torch.allclose(small.log_odds, big.log_odds, atol=1e-4)
     assert torch.equal(small.observations, big.observations)
     # one scan at a time, summed, equals the batch
     acc = torch.zeros_like(big.log_odds)
     for t in range(5):
-        acc += build_map(scan[t], poses[t], bounds=(-1.0, 9.0, -1.0, 7.0)).log_odds
+        acc += build_map(scan[t], poses[t], bounds=(-1.0, 9.0, -1.0, 7.0), **BOOK).log_odds
     assert torch.allclose(acc, big.log_odds, atol=1e-4)
 
 
@@ -171,7 +174,7 @@ def _cells_on_segment(grid: OccupancyGrid, pose, angle: float, t0: float, t1: fl
 
 def test_single_hit_exact_cells():
     z = 2.345
-    res = build_map(_scan([z]), _POSE[0], bounds=_BOUNDS)
+    res = build_map(_scan([z]), _POSE[0], bounds=_BOUNDS, **BOOK)
     grid = res.grid
     end = _POSE[0, :2].double() + z * torch.tensor([math.cos(0.3), math.sin(0.3)], dtype=torch.float64)
     er, ec = grid.world_to_cell(end)
@@ -182,14 +185,14 @@ def test_single_hit_exact_cells():
     before = _cells_on_segment(grid, _POSE[0], 0.0, 0.0, z) - {(int(er), int(ec))}
     free = set(map(tuple, torch.nonzero(grid.free).tolist()))
     assert free == before
-    assert torch.allclose(res.log_odds[grid.free], torch.tensor(L_FREE))
+    assert torch.allclose(res.log_odds[grid.free], torch.tensor(L_FREE_BOOK))
     assert int((res.observations > 0).sum()) == len(before) + 1
     assert int(grid.unknown.sum()) == grid.states.numel() - len(before) - 1
 
 
 def test_hit_thickness_marks_band():
     z, a = 2.0, 0.3
-    grid = build_map(_scan([z]), _POSE[0], bounds=_BOUNDS, hit_thickness=a).grid
+    grid = build_map(_scan([z]), _POSE[0], bounds=_BOUNDS, **BOOK, hit_thickness=a).grid
     band = _cells_on_segment(grid, _POSE[0], 0.0, z - a / 2 + 1e-6, z + a / 2 - 1e-6)
     occ = set(map(tuple, torch.nonzero(grid.occupied).tolist()))
     assert band <= occ and len(occ) <= len(band) + 2
@@ -199,7 +202,7 @@ def test_hit_thickness_marks_band():
 
 def test_nan_and_too_close_beams_write_nothing():
     scan = _scan([float("nan"), float("-inf"), 0.01], angles=(-0.5, 0.0, 0.5))
-    res = build_map(scan, _POSE[0], bounds=_BOUNDS)
+    res = build_map(scan, _POSE[0], bounds=_BOUNDS, **BOOK)
     assert int(res.observations.sum()) == 0
     assert bool(res.grid.unknown.all())
     assert float(res.log_odds.abs().sum()) == 0.0
@@ -208,7 +211,7 @@ def test_nan_and_too_close_beams_write_nothing():
 def test_max_range_beams_only_carve_up_to_cap():
     cap = 3.0
     for reading in (float("inf"), 10.0, 25.0, 4.0):  # +inf, = range_max, > range_max, hit beyond the cap
-        res = build_map(_scan([reading]), _POSE[0], bounds=_BOUNDS, range_max_used=cap)
+        res = build_map(_scan([reading]), _POSE[0], bounds=_BOUNDS, **BOOK, range_max_used=cap)
         grid = res.grid
         assert int(grid.occupied.sum()) == 0, reading
         assert bool((res.log_odds <= 0).all())
@@ -222,7 +225,7 @@ def test_max_range_beams_only_carve_up_to_cap():
 def test_mixed_scan_nan_beam_leaves_its_cells_unknown():
     angles = (-1.2, 0.0, 1.2)
     res = build_map(_scan([2.0, float("nan"), float("inf")], angles), _POSE[0], bounds=(-3.0, 5.0, -3.0, 5.0),
-                    range_max_used=2.5)
+                    range_max_used=2.5, **BOOK)
     grid = res.grid
     nan_cells = _cells_on_segment(grid, _POSE[0], 0.0, 0.3, 3.0)  # away from the shared start cell
     assert all(grid.states[r, c] == CellState.UNKNOWN for r, c in nan_cells)
@@ -231,9 +234,9 @@ def test_mixed_scan_nan_beam_leaves_its_cells_unknown():
 
 def test_rays_clipped_to_bounds_and_pose_off_map():
     # the beam leaves a small map: carved up to the edge, no error; a pose outside the map too
-    res = build_map(_scan([8.0], angles=(0.0,)), torch.tensor([0.5, 0.5, 0.0]), bounds=(0.0, 2.0, 0.0, 1.0))
+    res = build_map(_scan([8.0], angles=(0.0,)), torch.tensor([0.5, 0.5, 0.0]), bounds=(0.0, 2.0, 0.0, 1.0), **BOOK)
     assert int(res.grid.occupied.sum()) == 0 and int(res.grid.free.sum()) == 30  # x 0.5 .. 2.0
-    res = build_map(_scan([3.0], angles=(0.0,)), torch.tensor([-1.0, 0.5, 0.0]), bounds=(0.0, 4.0, 0.0, 1.0))
+    res = build_map(_scan([3.0], angles=(0.0,)), torch.tensor([-1.0, 0.5, 0.0]), bounds=(0.0, 4.0, 0.0, 1.0), **BOOK)
     assert int(res.grid.free.sum()) == 40 and int(res.grid.occupied.sum()) == 1
 
 
@@ -256,9 +259,9 @@ def test_bad_parameters(kwargs):
 
 def test_shape_mismatch():
     with pytest.raises(ValueError, match="poses"):
-        build_map(_scan([1.0]), torch.zeros(2, 3))
+        build_map(_scan([1.0]), torch.zeros(2, 3), **BOOK)
     with pytest.raises(ValueError, match="finite"):
-        build_map(_scan([1.0]), torch.tensor([float("nan"), 0.0, 0.0]))
+        build_map(_scan([1.0]), torch.tensor([float("nan"), 0.0, 0.0]), **BOOK)
 
 
 # ------------------------------------------------------------------ the traversal
@@ -299,3 +302,14 @@ def test_traverse_cells_contiguous_segments():
         for (r0, c0, _, b0), (r1, c1, a1, _) in zip(seq, seq[1:]):
             assert abs(r1 - r0) + abs(c1 - c0) == 1
             assert a1 == pytest.approx(b0, abs=1e-5)
+
+
+def test_defaults_need_two_passes_and_do_not_carve_max_range():
+    """The defaults (chosen on the shared logs, gbptorch.mapping's docstring): a cell passed once
+    stays unknown (log odds -0.2: p = 0.45), twice is free; a max-range reading writes nothing."""
+    one = build_map(_scan([2.345]), _POSE[0], bounds=_BOUNDS)
+    assert int(one.grid.free.sum()) == 0 and int(one.grid.occupied.sum()) == 1
+    two = LaserScan(torch.tensor([[2.345], [2.345]]), torch.tensor([0.0]), 0.05, 10.0)
+    twice = build_map(two, _POSE[0].expand(2, 3), bounds=_BOUNDS)
+    assert int(twice.grid.free.sum()) > 0
+    assert int(build_map(_scan([float("inf")]), _POSE[0], bounds=_BOUNDS).observations.sum()) == 0

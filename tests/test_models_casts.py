@@ -39,10 +39,10 @@ def test_beam_matches_point_likelihood_averaged_over_the_poses(setup):
         torch.testing.assert_close(got[t], torch.logsumexp(ll, 1) - math.log(8), rtol=0, atol=1e-4)
 
 
-@pytest.mark.parametrize("solver, eps", [("precision", 0.0), ("covariance", 0.0), ("state_space", 0.0), ("covariance", 0.05)])
+@pytest.mark.parametrize("solver, eps", [("dense", 0.0), ("state_space", 0.0), ("dense", 0.05), ("state_space", 0.05)])
 def test_gbp_batched_scores_equal_one_scan_at_a_time(setup, solver, eps):
-    """The batched dense path (one Cholesky per region for all the scans) and the per-scan path
-    give the same numbers, also with masked beams (a NaN reading)."""
+    """Scoring many scans against the regions' casts gives each scan's own score, also with
+    masked beams (a NaN reading)."""
     _, caster, _, _, casts, scans = setup
     ranges = scans.ranges.clone()
     ranges[1, 4] = float("nan")

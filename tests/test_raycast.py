@@ -234,6 +234,30 @@ def test_marching_matches_exact_on_synthetic_maps(which):
     assert (err > 1e-3).mean() < 1e-3  # only cell-corner ties may differ
 
 
+@pytest.mark.parametrize("which", [0, 1, 2])
+def test_marching_numba_kernel_matches_the_torch_march(which):
+    """The compiled per-ray march and the torch pool march agree to float32 rounding, including
+    rays from obstacles, off the map and along the axes; the same semantics at the map edge."""
+    from gbptorch._jit import HAVE_NUMBA
+
+    if not HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    grid = _synthetic_maps()[which]
+    for unknown in (False, True):
+        march = make_caster("marching", grid, 10.0, unknown_is_occupied=unknown)
+        g = torch.Generator().manual_seed(which)
+        h, w = grid.shape
+        n = 30000
+        x = (torch.rand(n, generator=g) * 1.2 - 0.1) * w * grid.resolution
+        y = (torch.rand(n, generator=g) * 1.2 - 0.1) * h * grid.resolution
+        th = torch.rand(n, generator=g) * 2 * math.pi
+        th[:400] = torch.arange(400).remainder(4) * (math.pi / 2)  # axis-parallel rays
+        fast, ref = march.cast_rays(x, y, th), march.cast_rays_torch(x, y, th)
+        d = (fast - ref).abs()
+        assert fast.dtype == torch.float32 and float(d.median()) < 1e-6
+        assert float((d > 1e-3).float().mean()) < 1e-3  # only cell-corner ties may differ
+
+
 def _lut_test_map() -> OccupancyGrid:
     return office(resolution=0.1, seed=0)
 

@@ -14,6 +14,7 @@ from omegaconf import OmegaConf
 from gbptorch.experiments import common
 from gbptorch.experiments.tuning import validation_data, validation_score
 from gbptorch.maps import synthetic
+from gbptorch.experiments.component_configs import MODEL_NAMES, filter_config, model_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -31,7 +32,7 @@ def setup():
 
 def test_likelihood_field_tuning_beats_the_hand_set_values(setup, tmp_path):
     grid, sensor = setup
-    cfg = dict(_yaml(CONF / "model" / "likelihood_field.yaml"), tune=dict(enabled=True, scans=12, samples=4))
+    cfg = dict(model_config("likelihood_field"), tune=dict(enabled=True, scans=12, samples=4))
     hand = common.build_model(dict(cfg, tune={"enabled": False}), grid, sensor)
     tuned = common.build_model(cfg, grid, sensor, record_dir=tmp_path)
     rec = tuned.tuning
@@ -52,7 +53,7 @@ def test_beam_model_tuned_by_em_beats_the_hand_set_values(setup):
     from gbptorch.models.beam import fit_beam_model
 
     grid, sensor = setup
-    cfg = dict(_yaml(CONF / "model" / "beam.yaml"), tune=dict(enabled=True, scans=30, samples=4))
+    cfg = dict(model_config("beam"), tune=dict(enabled=True, scans=30, samples=4))
     tuned = common.build_model(cfg, grid, sensor)
     hand = common.build_model(dict(cfg, tune={"enabled": False}), grid, sensor)
     data = validation_data(grid, sensor, 30, 4, [0.1, 0.1, 0.05], 12345)
@@ -67,7 +68,7 @@ def test_beam_model_tuned_by_em_beats_the_hand_set_values(setup):
 
 def test_gbp_tuning_picks_the_best_candidate(setup):
     grid, sensor = setup
-    cfg = dict(_yaml(CONF / "model" / "gbp.yaml"), fit={"enabled": False},
+    cfg = dict(model_config("gbp"), fit={"enabled": False},
                tune=dict(enabled=True, scans=6, samples=3, sigma_x_scale=[1.0, 3.0], gbp_samples=[4]))
     tuned = common.build_model(cfg, grid, sensor)
     rec = tuned.tuning
@@ -90,6 +91,6 @@ def test_validation_data_is_apart_from_the_evaluation_streams(setup):
 @pytest.mark.parametrize("tune, match", [(dict(scans=0), "tune.scans"), (dict(spread=[0.1, -1, 0]), "tune.spread")])
 def test_bad_tune_settings_are_named(setup, tune, match):
     grid, sensor = setup
-    cfg = dict(_yaml(CONF / "model" / "likelihood_field.yaml"), tune=dict(enabled=True, **tune))
+    cfg = dict(model_config("likelihood_field"), tune=dict(enabled=True, **tune))
     with pytest.raises(ValueError, match=match):
         common.build_model(cfg, grid, sensor)

@@ -342,15 +342,20 @@ def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, ca
 
 # ------------------------------------------------------------------------------ filters
 def build_motion(cfg: Optional[Mapping[str, Any]]):
-    """An :class:`~gbptorch.motion.OdometryMotionModel` from ``{alpha1..alpha4}``."""
+    """An :class:`~gbptorch.motion.OdometryMotionModel` from its arguments (the filter config's
+    ``motion``; missing ones at the class defaults); an unknown key or a bad value raises an
+    error naming ``filter.motion.<key>``."""
     from gbptorch.motion import OdometryMotionModel
 
-    cfg = dict(cfg or {})
-    keys = [f"alpha{i}" for i in range(1, 5)]
+    cfg = {k: v for k, v in dict(cfg or {}).items() if k not in ("name", "_target_")}
+    keys = [p for p in inspect.signature(OdometryMotionModel).parameters]
     unknown = sorted(set(cfg) - set(keys))
     if unknown:
         raise ValueError(f"filter.motion: unknown keys {unknown}; its keys are {keys}")
-    return OdometryMotionModel(*(number(cfg.get(k, 0.01), f"filter.motion.{k}", low=0.0) for k in keys))
+    try:
+        return OdometryMotionModel(**cfg)
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"filter.motion.{exc}") from None
 
 
 def build_filter(filter_cfg: Mapping[str, Any], model, grid: OccupancyGrid, generator: torch.Generator,
@@ -360,7 +365,8 @@ def build_filter(filter_cfg: Mapping[str, Any], model, grid: OccupancyGrid, gene
     cfg = dict(filter_cfg)
     target = cfg.pop("_target_")
     cfg.pop("name", None)
-    motion = build_motion(cfg.pop("motion", None))
+    motion = cfg.pop("motion", None)
+    motion = motion if hasattr(motion, "sample") else build_motion(motion)
     cls = _locate(target)
     params = inspect.signature(cls).parameters
     if "num_particles" in params and num_particles is not None:

@@ -279,6 +279,9 @@ def register_configs() -> None:
     ``experiment/<name>`` (idempotent)."""
     from hydra.core.config_store import ConfigStore
 
+    from gbptorch.experiments.component_configs import register_component_configs
+
     cs = ConfigStore.instance()
     for name, cls in EXPERIMENT_CONFIGS.items():
         cs.store(group="experiment", name=name, node=cls)
+    register_component_configs()

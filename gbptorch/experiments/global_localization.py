@@ -41,7 +41,8 @@ from gbptorch.experiments.common import (
     check_ints, filter_fraction_within, make_generator, model_configs, model_signature, run_signature, wilson_interval,
     write_csv,
 )
-from gbptorch.experiments.tracking import _DEFAULT_FILTER, resolve_waypoints
+from gbptorch.experiments.component_configs import filter_config
+from gbptorch.experiments.tracking import resolve_waypoints
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.motion import OdometryMotionModel
 from gbptorch.plotting import plot_curves, save_figure
@@ -109,7 +110,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = model_configs(models, model, model_library)
-    fcfg = dict(filter or _DEFAULT_FILTER)
+    fcfg = dict(filter or filter_config())
     wps = resolve_waypoints(grid, waypoints)
     s = build_sensor(grid, sensor, device=device, num_beams=num_beams)
     settings = run_signature(params, grid, experiment="global_localization", exclude=("num_particles",),

@@ -65,6 +65,7 @@ from typing import Any, Mapping, Optional, Sequence
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.component_configs import filter_config
 from gbptorch.experiments.configs import ReplayConfig, experiment
 from gbptorch.experiments.common import (
     ResultsStore, Sensor, build_filter, build_model, check_device, check_float, check_floats, check_int,
@@ -78,8 +79,6 @@ __all__ = ["run", "ReplayLog", "load_log", "replay"]
 
 _LOG = logging.getLogger("gbptorch")
 
-_DEFAULT_FILTER = {"_target_": "gbptorch.filters.ParticleFilter", "num_particles": 500,
-                   "motion": {"alpha1": 0.05, "alpha2": 0.05, "alpha3": 0.05, "alpha4": 0.05}}
 _ODOMETRY = ("auto", "log", "rebuilt")
 _GROUND_TRUTH = ("auto", "laser", "none")
 _FORMATS = ("auto", "carmen", "rosbag")
@@ -273,7 +272,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     if rosbag is not None and not isinstance(rosbag, Mapping):
         raise ValueError(f"experiment.rosbag must be a mapping of read_rosbag arguments, got {rosbag!r}")
     mcfgs = model_configs(models, model, model_library)
-    fcfg = dict(filter or _DEFAULT_FILTER)
+    fcfg = dict(filter or filter_config())
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
 

@@ -67,7 +67,7 @@ from gbptorch.experiments.common import (
     ResultsStore, build_filter, build_model, build_sensor, check_device, check_int, check_ints, make_generator,
     model_configs, model_signature, run_signature, write_csv,
 )
-from gbptorch.experiments.tracking import _DEFAULT_FILTER
+from gbptorch.experiments.component_configs import filter_config
 from gbptorch.gp.batched import cholesky_jitter, masked_gaussian_log_prob
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.models.gbp import GBPModel
@@ -252,7 +252,9 @@ def _likelihood_study(grid: OccupancyGrid, sensor: Mapping[str, Any], s, pose: t
         sb = build_sensor(grid, sensor, device=device, caster=s.caster, num_beams=b)
         scan = sb.simulator.simulate(pose[None], sb.angles, generator=make_generator(seed, "timing", "scan", b))[0]
         models = {name: GBPModel(s.caster, samples=n_s, solver="dense" if name == "full" else name,
-                                 **{**_FULL_UNSUPPORTED, **cfg["model"]}) for name in set(todo) | {"dense"}}
+                                 **{**_FULL_UNSUPPORTED, "moments": "casts", "unknown_cells": "caster",
+                                    "moment_options": dict(samples=n_s), **cfg["model"]})
+                  for name in set(todo) | {"dense"}}
         cast_model = models["dense"]
         gen = make_generator(seed, "timing", "likelihood", "casts", b)
         xs = cast_model.sample_poses(particles, generator=gen)
@@ -324,7 +326,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = {} if isinstance(models, (list, tuple)) and not models else model_configs(models, model, model_library)
-    fcfg = dict(filter or _DEFAULT_FILTER)
+    fcfg = dict(filter or filter_config())
     fcfg["ess_threshold"] = 1.0  # resample every iteration: the full cost
     s = build_sensor(grid, sensor, device=device, num_beams=num_beams)
     machine = dict(platform=platform.platform(), processor=platform.processor(), torch=torch.__version__,

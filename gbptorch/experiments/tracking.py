@@ -39,6 +39,7 @@ from typing import Any, Mapping, Optional, Sequence
 import matplotlib.pyplot as plt
 import torch
 
+from gbptorch.experiments.component_configs import filter_config
 from gbptorch.experiments.configs import TrackingConfig, experiment
 from gbptorch.experiments.common import (
     progress, ResultsStore, build_filter, build_model, build_sensor, check_device, check_float, check_floats, check_int,
@@ -54,8 +55,6 @@ __all__ = ["run", "resolve_waypoints", "track"]
 
 log = logging.getLogger("gbptorch")
 
-_DEFAULT_FILTER = {"_target_": "gbptorch.filters.ParticleFilter", "num_particles": 300,
-                   "motion": {"alpha1": 0.05, "alpha2": 0.05, "alpha3": 0.05, "alpha4": 0.05}}
 
 
 def resolve_waypoints(grid: OccupancyGrid, waypoints: Any) -> list:
@@ -125,7 +124,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     out.mkdir(parents=True, exist_ok=True)
     grid = grid.to(device)
     mcfgs = model_configs(models, model, model_library)
-    fcfg = dict(filter or _DEFAULT_FILTER)
+    fcfg = dict(filter or filter_config())
     wps = resolve_waypoints(grid, waypoints)
     # beam count and run index are in each unit's key (a run's odometry depends on the seed and its
     # index only); the divergence threshold enters only the summary, recomputed every time

@@ -53,7 +53,7 @@ from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.base import MeasurementModel
 from gbptorch.motion import OdometryMotionModel, check_odometry, decompose_odometry
 from gbptorch.scans import LaserScan
-from gbptorch.validation import integer, number, positive_numbers
+from gbptorch.validation import dtype_of, integer, number, positive_numbers
 
 __all__ = ["HistogramFilter"]
 
@@ -138,8 +138,7 @@ class HistogramFilter:
         samples = integer(samples, "samples", low=1)
         chunk_size = integer(chunk_size, "chunk_size", low=1)
         belief_threshold = number(belief_threshold, "belief_threshold", low=0.0, high=1.0, high_open=True)
-        if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+        dtype = dtype_of(dtype, "dtype")
         self.model, self.motion, self.grid = model, motion, grid
         if hasattr(model, "prepare"):
             model.prepare()  # precomputation now, not in the first update

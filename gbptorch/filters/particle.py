@@ -223,7 +223,7 @@ class ParticleFilter:
         (True, torch.Size([3, 3]))
     """
 
-    def __init__(self, model, motion: OdometryMotionModel, num_particles: int, resampling: str = "systematic",
+    def __init__(self, model, motion: OdometryMotionModel, num_particles: int = 500, resampling: str = "systematic",
                  ess_threshold: float = 0.5, augmented: Optional[Sequence[float]] = None,
                  kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
                  grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,

@@ -1,12 +1,13 @@
-r"""Many small Gaussian beam processes at once: the hand-written batched Cholesky path.
+r"""Many small Gaussian beam processes at once: the dense batched Cholesky path.
 
-The filter's hot loop evaluates one local Gaussian beam process (GBP) per particle. All
-particles share the beam angles, so every kernel matrix over the angles is one ``B x B``
-matrix; only the replicate means and noise levels differ per particle. This module holds the
-pieces as plain tensor functions (batched over leading dimensions, differentiable, no Python
-loop over particles or beams); :class:`gbptorch.models.gbp.GBPModel` composes them and
-``tests/test_gbp_reference.py`` checks them against GPyTorch ``ExactGP`` models (full
-``S x B`` data and the batched reduced data) to 1e-8 relative in float64.
+All particles share the beam angles, so every kernel matrix over the angles is one ``B x B``
+matrix (from the GPyTorch kernel modules of :mod:`gbptorch.models.gbp.hyper`); only the replicate
+means and noise levels differ per particle. This module holds the dense pieces as plain tensor
+functions (batched over leading dimensions, differentiable, no Python loop over particles or
+beams): the reference of the state-space solver (:mod:`gbptorch.gp.state_space`) and the solver of
+the chordal distance. :mod:`gbptorch.models.gbp.density` composes them and
+``tests/test_gbp_reference.py`` checks them against GPyTorch ``ExactGP`` models (full ``S x B``
+data and the batched reduced data) to 1e-8 relative in float64.
 
 Math (design notes §4.5): with ``S`` replicate scans ``R (..., S, B)`` of the ``B`` angles,
 
@@ -25,8 +26,8 @@ Cost per particle: two ``B x B`` Cholesky factorisations, one triangular solve w
 right-hand sides and one ``B x B`` product (about ``(2/3 + 1 + 1) B^3`` flops).
 
 Convention:
-    ``angles (B,)`` radians; kernel distances are angular (``"chordal"``: ``2|sin(d/2)|``,
-    default; ``"arc"``: the wrapped arc length), as :mod:`gbptorch.gp.kernels`.
+    ``angles (B,)`` radians; the kernels are :mod:`gbptorch.gp.kernels`' (one Matérn, one SE,
+    one angular distance in the code base).
 """
 
 from __future__ import annotations
@@ -38,22 +39,13 @@ import torch
 from torch import Tensor
 
 __all__ = [
-    "angular_distance",
-    "matern52",
-    "squared_exponential",
-    "replicate_moments",
-    "noise_smoother",
-    "smooth_log_noise",
-    "masked_smooth_log_noise",
+    "LowRankSmoother",
     "cholesky_jitter",
+    "masked_smooth_log_noise",
     "reduced_posterior",
     "predict_reduced",
     "masked_gaussian_log_prob",
-    "precision_log_prob",
-    "outlier_robust_log_prob",
     "sequential_outlier_log_prob",
-    "LowRankSmoother",
-    "OUTLIER_TESTS",
     "replicate_log_likelihood_correction",
     "NotPositiveDefiniteError",
 ]
@@ -64,70 +56,6 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 class NotPositiveDefiniteError(RuntimeError):
     """A covariance matrix stayed non-positive-definite after the jitter escalation."""
-
-
-def angular_distance(a: Tensor, b: Tensor, distance: str = "chordal") -> Tensor:
-    """Pairwise angular distances ``a (n,), b (m,) -> (n, m)`` (radians in, radians out)."""
-    delta = a[..., :, None] - b[..., None, :]
-    if distance == "chordal":
-        return (2.0 * torch.sin(0.5 * delta)).abs()
-    if distance == "arc":
-        return (torch.remainder(delta + math.pi, 2.0 * math.pi) - math.pi).abs()
-    if distance == "unwrapped":
-        return delta.abs()
-    raise ValueError(f"distance must be 'chordal', 'arc' or 'unwrapped', got {distance!r}")
-
-
-def matern52(dist: Tensor, lengthscale: Tensor | float, outputscale: Tensor | float) -> Tensor:
-    r"""Matérn 5/2: :math:`\sigma_f^2 (1 + \sqrt5 D/l + 5 D^2 / (3 l^2)) e^{-\sqrt5 D / l}`."""
-    s = math.sqrt(5.0) * dist / lengthscale
-    return outputscale * (1.0 + s + s * s / 3.0) * torch.exp(-s)
-
-
-def squared_exponential(dist: Tensor, lengthscale: Tensor | float, outputscale: Tensor | float) -> Tensor:
-    r"""Squared exponential: :math:`\sigma_f^2 e^{-D^2 / (2 l^2)}`."""
-    return outputscale * torch.exp(-0.5 * (dist / lengthscale) ** 2)
-
-
-def replicate_moments(ranges: Tensor, floor: Tensor | float) -> tuple[Tensor, Tensor]:
-    """Replicate means and empirical log-variances of ``ranges (..., S, B)``.
-
-    Returns ``rbar (..., B)`` and ``z = log(var_s + floor) (..., B)``; the variance is the
-    unbiased one (``S - 1`` in the denominator), 0 for ``S = 1``."""
-    s = ranges.shape[-2]
-    rbar = ranges.mean(dim=-2)
-    var = ranges.var(dim=-2, correction=1) if s > 1 else torch.zeros_like(rbar)
-    return rbar, torch.log(var + floor)
-
-
-def noise_smoother(
-    angles: Tensor,
-    lengthscale: Tensor | float,
-    outputscale: Tensor | float,
-    noise: Tensor | float,
-    test_angles: Optional[Tensor] = None,
-    distance: str = "chordal",
-    kernel=None,
-) -> Tensor:
-    """The noise GP's fixed linear smoother ``W = K_g(test, train) (K_g + s_g^2 I)^{-1}``.
-
-    ``angles (B,)`` training angles, ``test_angles (Q,)`` (default: the training angles) ->
-    ``W (Q, B)``; the smoothed log-noise is ``g = m_g + (z - m_g) @ W.T``. Computed in the dtype
-    of ``angles``; build it once per angle set and reuse it for every particle. ``kernel``: a
-    function ``kernel(a (n,), b (m,) or None) -> (n, m)`` (e.g. a GPyTorch kernel module's
-    matrix) used instead of the SE formula with ``lengthscale`` and ``outputscale``."""
-    test = angles if test_angles is None else test_angles
-    if kernel is not None:
-        kg = kernel(angles)
-        kq = kernel(test, angles) if test_angles is not None else kg
-    else:
-        kg = squared_exponential(angular_distance(angles, angles, distance), lengthscale, outputscale)
-        kq = squared_exponential(angular_distance(test, angles, distance), lengthscale, outputscale)
-    b = angles.shape[-1]
-    a = kg + noise * torch.eye(b, dtype=kg.dtype, device=kg.device)
-    lg = cholesky_jitter(a, name="noise GP")
-    # W = kq A^{-1}  <=>  A W^T = kq^T
-    return torch.cholesky_solve(kq.mT, lg).mT
 
 
 class LowRankSmoother:
@@ -182,11 +110,6 @@ class LowRankSmoother:
         if self.rank is None:
             return mean + d @ self.dense
         return mean + ((d @ self.basis) * self.weights) @ self.basis.mT
-
-
-def smooth_log_noise(z: Tensor, smoother: Tensor, mean: Tensor | float) -> Tensor:
-    """``g = m_g + (z - m_g) W^T`` for log-variances ``z (..., B)`` and ``W (Q, B)`` -> ``(..., Q)``."""
-    return mean + (z - mean) @ smoother.mT
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:
@@ -325,54 +248,6 @@ def predict_reduced(
     return mu, cov
 
 
-def precision_log_prob(
-    k_inv: Tensor,
-    rbar: Tensor,
-    v: Tensor,
-    samples: int,
-    mean: Tensor,
-    x: Tensor,
-    name: str = "GBP",
-) -> Tensor:
-    r"""``log N(x; mu*, Sigma*)`` of the reduced GBP in precision form (no ``B x B`` products).
-
-    Same value as :func:`reduced_posterior` + :func:`masked_gaussian_log_prob` (all beams
-    valid), from the fixed inverse range kernel ``k_inv = K^{-1} (B, B)`` (one per angle set)
-    and two *diagonal updates* of it per particle, with ``D = diag(v / S)``, ``V = diag(v)``:
-
-    * ``G_1 = K^{-1} + D^{-1}``: ``K A^{-1} = G_1^{-1} D^{-1}``, so ``mu* = m + G_1^{-1} D^{-1} (rbar - m)``;
-    * ``Sigma* = V + (K^{-1} + D^{-1})^{-1}``; with ``G_2 = G_1 + V^{-1}`` (Woodbury)
-      ``Sigma*^{-1} = V^{-1} - V^{-1} G_2^{-1} V^{-1}`` and
-      ``log det Sigma* = log det V + log det G_2 - log det G_1``.
-
-    Two ``B x B`` Cholesky factorisations and three triangular solves with one right-hand side
-    per particle: about ``2/3 B^3`` flops against ``~2.7 B^3`` for the covariance form. Needs a
-    well-conditioned ``K`` (the caller checks; :class:`~gbptorch.models.gbp.GBPModel` falls back
-    to the covariance form when ``cond(K) > 1e10``).
-
-    Args:
-        k_inv: ``B x B`` inverse range-kernel matrix.
-        rbar, v: ``... x B`` replicate means and noise variances.
-        samples: ``S``.
-        mean: ``...`` constant prior means.
-        x: ``... x B`` (or ``B``) observed ranges.
-    """
-    d = v / samples
-    g1 = k_inv + torch.diag_embed(1.0 / d)
-    l1 = cholesky_jitter(g1, name=name)
-    mu = mean[..., None] + torch.cholesky_solve(((rbar - mean[..., None]) / d)[..., None], l1)[..., 0]
-    r = x - mu
-    g2 = g1
-    g2.diagonal(dim1=-2, dim2=-1).add_(1.0 / v)  # in place: g1 is not needed any more
-    l2 = cholesky_jitter(g2, name=name)
-    u = r / v
-    w = torch.linalg.solve_triangular(l2, u[..., None], upper=False)[..., 0]
-    quad = (r * u).sum(-1) - w.square().sum(-1)
-    logdet = (torch.log(v).sum(-1) + 2.0 * torch.log(l2.diagonal(dim1=-2, dim2=-1)).sum(-1)
-              - 2.0 * torch.log(l1.diagonal(dim1=-2, dim2=-1)).sum(-1))
-    return -0.5 * (quad + logdet + x.shape[-1] * _LOG_2PI)
-
-
 def masked_gaussian_log_prob(x: Tensor, mu: Tensor, cov: Tensor, mask: Optional[Tensor] = None,
                              name: str = "GBP") -> Tensor:
     """``log N(x_valid; mu_valid, cov_valid)`` for ``x, mu (..., B)``, ``cov (..., B, B)``.
@@ -396,111 +271,6 @@ def masked_gaussian_log_prob(x: Tensor, mu: Tensor, cov: Tensor, mask: Optional[
     w = torch.linalg.solve_triangular(lower, resid[..., None], upper=False)[..., 0]
     logdet = 2.0 * torch.log(lower.diagonal(dim1=-2, dim2=-1)).sum(-1)
     return -0.5 * (w.square().sum(-1) + logdet + n * _LOG_2PI)
-
-
-OUTLIER_TESTS = ("marginal", "loo")
-
-
-def outlier_robust_log_prob(
-    x: Tensor,
-    mu: Tensor,
-    cov: Tensor,
-    mask: Optional[Tensor] = None,
-    outlier_probability: float = 0.05,
-    log_outlier_density: Tensor | float = -math.log(10.0),
-    test: str = "marginal",
-    lower: Optional[Tensor] = None,
-    name: str = "GBP",
-    return_outliers: bool = False,
-):
-    r"""Outlier-robust ``log p(x)``: each valid entry is an inlier of ``N(mu, cov)`` or an outlier.
-
-    The model (per batch element, ``V`` its valid entries, ``eps`` the outlier probability and
-    ``u`` the outlier density, e.g. ``1 / range_max``): draw ``y ~ N(mu, cov)`` and independent
-    labels ``c_i ~ Bernoulli(eps)``; ``x_i = y_i`` for an inlier (``c_i = 0``), ``x_i ~ u`` for
-    an outlier. Marginalising ``y`` over the outliers ``O``, with inliers ``I = V \ O``,
-
-    .. math::
-
-        p(x) = \sum_{O \subseteq V} (1 - \epsilon)^{|I|} (\epsilon u)^{|O|}
-               \mathcal N(x_I; \mu_I, \Sigma_{II}),
-
-    a sum of ``2^{|V|}`` terms. This function returns the log of *one* term, that of the labels
-    of a single hard classification step (hard EM / classification EM): beam ``i`` is an
-    outlier when its responsibility
-
-    .. math::
-
-        r_i = \frac{\epsilon u}{\epsilon u + (1 - \epsilon) \mathcal N(x_i; m_i, s_i^2)} > \tfrac12,
-
-    with a per-entry predictive ``N(m_i, s_i^2)``:
-
-    * ``test="marginal"``: the marginal ``m_i = mu_i``, ``s_i^2 = Sigma_ii``;
-    * ``test="loo"``: the leave-one-out conditional given all other valid entries, from the
-      precision ``Q = Sigma_VV^{-1}``: ``m_i = x_i - (Q r)_i / Q_ii``, ``s_i^2 = 1 / Q_ii``
-      (``r = x - mu``).
-
-    The result is ``log N(x_I; mu_I, Sigma_II) + |I| log(1 - eps) + |O| log(eps u)`` (the
-    Gaussian part is the exact marginal over the inliers, :func:`masked_gaussian_log_prob`).
-    Being one term of the sum, it is a lower bound of the mixture's log-likelihood; it is exact
-    when the responsibilities are 0 or 1 (one labelling dominates the sum), and for a diagonal
-    ``Sigma`` the marginal test picks the largest term, within ``|V| log 2`` of the sum. With
-    ``eps = 0`` nothing is an outlier and the value is :func:`masked_gaussian_log_prob`.
-
-    Args:
-        x: A ``... x B`` tensor of observations (broadcast against ``mu``).
-        mu: A ``... x B`` tensor of means.
-        cov: A ``... x B x B`` tensor of covariances (broadcast against the batch of ``x``/``mu``).
-        mask: optional ``... x B`` bool of valid entries (others drop out, as
-            :func:`masked_gaussian_log_prob`; they are neither inliers nor outliers).
-        outlier_probability: ``eps`` in ``[0, 1)``.
-        log_outlier_density: ``log u`` (scalar or broadcastable to the batch).
-        test: ``"marginal"`` or ``"loo"`` (above).
-        lower: optional Cholesky factor of ``cov`` (all entries valid; reused by the ``"loo"`` test).
-        return_outliers: also return the ``... x B`` bool outlier labels.
-
-    Returns:
-        ``log p (...)`` (and the outlier labels when ``return_outliers``).
-    """
-    if test not in OUTLIER_TESTS:
-        raise ValueError(f"outlier test must be one of {OUTLIER_TESTS}, got {test!r}")
-    eps = float(outlier_probability)
-    if not 0.0 <= eps < 1.0:
-        raise ValueError(f"outlier_probability must be in [0, 1), got {outlier_probability}")
-    resid = x - mu
-    batch = torch.broadcast_shapes(resid.shape[:-1], cov.shape[:-2])
-    b = resid.shape[-1]
-    resid = resid.expand(*batch, b)
-    valid = torch.ones_like(resid, dtype=torch.bool) if mask is None else mask.expand(*batch, b)
-    if eps == 0.0:
-        ll = masked_gaussian_log_prob(x.expand(*batch, b), mu.expand(*batch, b), cov, mask, name=name)
-        out = torch.zeros_like(valid)
-        return (ll, out) if return_outliers else ll
-    r0 = torch.where(valid, resid, torch.zeros_like(resid))
-    if test == "marginal":
-        var = cov.diagonal(dim1=-2, dim2=-1).expand(*batch, b)
-        log_n = -0.5 * (r0.square() / var + torch.log(var) + _LOG_2PI)
-    else:
-        if lower is None or mask is not None:
-            eye = torch.eye(b, dtype=cov.dtype, device=cov.device)
-            c = cov if mask is None else torch.where(valid[..., :, None] & valid[..., None, :], cov, eye)
-            lower = cholesky_jitter(c, name=name)
-        qr = torch.cholesky_solve(r0[..., None], lower.expand(*batch, b, b) if lower.shape[:-2] != batch
-                                  else lower)[..., 0]
-        eye = torch.eye(b, dtype=lower.dtype, device=lower.device)
-        l_inv = torch.linalg.solve_triangular(lower, eye.expand_as(lower), upper=False)
-        q_diag = l_inv.square().sum(-2).expand(*batch, b)  # diag(Q) = column norms of L^{-1}
-        log_n = -0.5 * (qr.square() / q_diag - torch.log(q_diag) + _LOG_2PI)
-    log_out = math.log(eps) + torch.as_tensor(log_outlier_density, dtype=resid.dtype, device=resid.device)
-    log_in = math.log1p(-eps)
-    if log_out.dim() > 0:
-        log_out = log_out[..., None]
-    outliers = valid & (log_out > log_in + log_n)
-    inliers = valid & ~outliers
-    ll = masked_gaussian_log_prob(x.expand(*batch, b), mu.expand(*batch, b), cov, inliers, name=name)
-    n_out = outliers.sum(-1).to(ll.dtype)
-    ll = ll + inliers.sum(-1).to(ll.dtype) * log_in + n_out * (log_out[..., 0] if log_out.dim() > 0 else log_out)
-    return (ll, outliers) if return_outliers else ll
 
 
 def sequential_outlier_log_prob(

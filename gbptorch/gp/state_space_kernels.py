@@ -231,9 +231,15 @@ def _filter_store(y, r, o, A, Q, P0, xf, pf):  # pragma: no cover - compiled
 @njit(**_JIT)
 def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pragma: no cover - compiled
     """Backward pass of the robust score for one block: readings ``zc (B, m)`` (minus the prior
-    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), ``log_out (B, m)``; adds each
-    particle's score to ``total (m,)`` and writes outlier responsibilities ``resp (B, m)``."""
+    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), ``log_out (B, m)``
+    (``log(eps u)``, ``-inf`` for ``eps = 0``); adds each particle's score to ``total (m,)`` and
+    writes outlier responsibilities ``resp (B, m)``."""
     b, m = zc.shape
+    linear = log_out[0, 0] > -math.inf  # eps > 0
+    c_in = math.exp(log_in) / math.sqrt(2.0 * math.pi)
+    u_lin = np.exp(log_out) if linear else log_out
+    prod = np.ones(m)
+    count = 0
     M0 = xf[b - 1, 0].copy(); M1 = xf[b - 1, 1].copy(); M2 = xf[b - 1, 2].copy()  # noqa: E702
     S00 = pf[b - 1, 0].copy(); S01 = pf[b - 1, 1].copy(); S02 = pf[b - 1, 2].copy()  # noqa: E702
     S11 = pf[b - 1, 3].copy(); S12 = pf[b - 1, 4].copy(); S22 = pf[b - 1, 5].copy()  # noqa: E702
@@ -245,21 +251,43 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pra
         vi = v[i]
         oi = ok[i]
         lo_i = log_out[i]
+        u_i = u_lin[i]
         for j in range(m):
             sk[j] = S00[j] + vi[j]
             e[j] = oi[j] * (zi[j] - M0[j])
-        for j in range(m):  # transcendental functions: scalar calls, kept out of the SIMD loops
-            if oi[j] != 0.0:
-                l_in = log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
-                lo_ = lo_i[j]
-                hi_ = max(l_in, lo_)
-                term = hi_ + math.log(math.exp(l_in - hi_) + math.exp(lo_ - hi_))
-                total[j] += term
-                rho[j] = math.exp(l_in - term)
-                resp[i, j] = 1.0 - rho[j]
-            else:
-                rho[j] = 0.0
-                resp[i, j] = 0.0
+        if linear:
+            # the mixture in linear space: one exp and one sqrt per reading, the logarithm of the
+            # product of _LOG_EVERY factors once (each factor lies between eps u > 0 and the
+            # largest inlier density, so a few multiply far inside the float64 range)
+            for j in range(m):
+                if oi[j] != 0.0:
+                    n_in = c_in * math.exp(-0.5 * e[j] * e[j] / sk[j]) / math.sqrt(sk[j])
+                    mix = n_in + u_i[j]
+                    prod[j] *= mix
+                    rho[j] = n_in / mix
+                    resp[i, j] = 1.0 - rho[j]
+                else:
+                    rho[j] = 0.0
+                    resp[i, j] = 0.0
+            count += 1
+            if count == _LOG_EVERY or i == 0:
+                for j in range(m):
+                    total[j] += math.log(prod[j])
+                    prod[j] = 1.0
+                count = 0
+        else:
+            for j in range(m):  # eps = 0: the Gaussian term in log space (no outlier floor)
+                if oi[j] != 0.0:
+                    l_in = log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
+                    lo_ = lo_i[j]
+                    hi_ = max(l_in, lo_)
+                    term = hi_ + math.log(math.exp(l_in - hi_) + math.exp(lo_ - hi_))
+                    total[j] += term
+                    rho[j] = math.exp(l_in - term)
+                    resp[i, j] = 1.0 - rho[j]
+                else:
+                    rho[j] = 0.0
+                    resp[i, j] = 0.0
         for j in range(m):
             inv = 1.0 / sk[j]
             k0 = S00[j] * inv; k1 = S01[j] * inv; k2 = S02[j] * inv  # noqa: E702

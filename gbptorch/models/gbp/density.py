@@ -179,6 +179,15 @@ class GBPDensity:
                 f"a predictive covariance that is not positive definite)")
         return (ll, resp) if return_responsibilities else ll
 
+    def posterior(self, mean: Tensor, var: Tensor, angles: Tensor, samples: int, range_max: float
+                  ) -> tuple[Tensor, Tensor]:
+        """The dense predictive ``mu* (P, B)``, ``Sigma* (P, B, B)`` of a new scan at ``angles``
+        from the moments ``(P, B)`` (the reference of the state-space solver and of
+        :meth:`predict`)."""
+        rbar, v, m = self.local_model(mean, var, angles, range_max)
+        k = self.hyper.range_kernel_matrix(angles.to(rbar.device), dtype=self.dtype)
+        return reduced_posterior(k, rbar, v, samples, m, name="GBP")
+
     def gpytorch_posterior(self, angles: Tensor, rbar: Tensor, v: Tensor, samples: int, m: Tensor):
         """The reference: a batch ``(P,)`` GPyTorch ``ExactGP`` on the replicate means with noise
         ``v / S``, predicting a new scan with the test noise ``v``: ``mu* (P, B)``, ``Sigma* (P, B, B)``."""

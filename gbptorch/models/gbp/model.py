@@ -71,7 +71,7 @@ __all__ = ["GBPModel", "DEFAULT_SIGMA_X", "UNKNOWN_CELLS", "MAX_RANGE_READINGS"]
 
 #: the pose noise behind each local model (m, m, rad)
 DEFAULT_SIGMA_X = (0.05, 0.05, 0.01)
-UNKNOWN_CELLS = ("caster", "mixture")
+UNKNOWN_CELLS = ("caster", "free", "occupied", "mixture")
 MAX_RANGE_READINGS = ("score", "drop")
 #: work arrays of one chunk of poses stay below this many bytes
 MAX_WORK_BYTES = 1 << 29
@@ -100,8 +100,9 @@ class GBPModel(MeasurementModel):
         effective_beams: ``N_eff`` of the tempering (``None``: untempered); learned by
             :func:`~gbptorch.models.gbp.fit.calibrate`.
         unknown_cells: ``"caster"`` (unknown cells as the caster has them: free, unless
-            ``unknown_is_occupied``) or ``"mixture"``: the scan's density is
-            ``1/2 p(z | unknown free) + 1/2 p(z | unknown occupied)`` (two moment sources).
+            ``unknown_is_occupied``), ``"free"``, ``"occupied"`` (with the map edge, as AMCL), or
+            ``"mixture"``: the scan's density is ``1/2 p(z | unknown free) + 1/2 p(z | unknown
+            occupied)`` (two moment sources).
         max_range_readings: ``"score"`` (as ``range_max``) or ``"drop"``.
         solver: ``"auto"``, ``"state_space"``, ``"dense"`` or ``"gpytorch"``
             (:mod:`gbptorch.models.gbp.density`).
@@ -189,14 +190,15 @@ class GBPModel(MeasurementModel):
         return self.density.solver_for(angles)
 
     def hypotheses(self) -> list[MomentSource]:
-        """The moment sources the density is mixed over: the model's source, and with
-        ``unknown_cells="mixture"`` the same source with unknown cells flipped."""
+        """The moment sources the density is mixed over: the model's source as the caster has
+        unknown cells (``"caster"``), with them free or occupied, or both (``"mixture"``)."""
         if self.unknown_cells == "caster":
             return [self.source]
-        for occ in (False, True):
+        flags = {"free": (False,), "occupied": (True,), "mixture": (False, True)}[self.unknown_cells]
+        for occ in flags:
             if occ not in self._sources:
                 self._sources[occ] = self.source.with_unknown_cells(occ)
-        return [self._sources[False], self._sources[True]]
+        return [self._sources[occ] for occ in flags]
 
     def hypothesis_casters(self) -> list[RayCaster]:
         """The caster of each hypothesis (:meth:`hypotheses`), for casts of region poses and

@@ -340,4 +340,7 @@ def make_moment_source(kind: Any, caster: RayCaster, sigma_x: Sequence[float],
         return CastMoments(caster, sigma_x, seed=seed, **opts)
     if all(hasattr(kind, a) for a in ("sigma_x", "range_max", "grid", "moments")):  # a built MomentTable
         return TableMoments(caster, sigma_x, kind)
+    if not isinstance(kind, str):
+        raise TypeError(f"moments must be one of {MOMENT_SOURCES}, a MomentSource or a MomentTable, got "
+                        f"{type(kind).__name__} {kind!r}")
     raise ValueError(f"moments must be one of {MOMENT_SOURCES}, a MomentSource or a MomentTable, got {kind!r}")
