@@ -127,11 +127,11 @@ class OdometryMotionModel:
         eps: translations shorter than this (m) are rotations in place (``rot1 := 0``).
         min_var: variance floor added to every component (default 0: exact book model; the
             density clamps variances at ``1e-12`` so a noise-free model stays finite).
-        slip_probability: ``beta``: a step's noise comes, with this probability, from the same
-            model with every variance times ``slip_scale`` (a scale mixture: wheel slip, a bump,
-            an odometry that loses the sign when reversing; default 0, the book's model).
-            :func:`fit_motion_noise` learns both from a reference trajectory.
-        slip_scale: ``lambda >= 1``, the variance factor of the slip component.
+        dof: ``nu``: the noise ``(n1, n2, n3)`` of a step is Student-t with ``nu`` degrees of
+            freedom (the Gaussian of Table 5.6 divided by ``sqrt(w)``, ``w ~ Gamma(nu/2, nu/2)``
+            per step and particle: heavy tails for wheel slip, bumps, an odometry that loses
+            the sign when reversing); ``None`` (default): the book's Gaussian.
+            :func:`fit_motion_noise` learns it from a reference trajectory.
 
     Example:
         >>> m = OdometryMotionModel(0.01, 0.01, 0.01, 0.01)
@@ -143,25 +143,25 @@ class OdometryMotionModel:
     """
 
     def __init__(self, alpha1: float = 0.01, alpha2: float = 0.01, alpha3: float = 0.01,
-                 alpha4: float = 0.01, eps: float = 0.01, min_var: float = 0.0, slip_probability: float = 0.0,
-                 slip_scale: float = 1.0) -> None:
+                 alpha4: float = 0.01, eps: float = 0.01, min_var: float = 0.0,
+                 dof: Optional[float] = None) -> None:
         alphas = (alpha1, alpha2, alpha3, alpha4)
         self.alpha1, self.alpha2, self.alpha3, self.alpha4 = (
             number(a, f"alpha{i + 1}", low=0.0) for i, a in enumerate(alphas))
         self.eps = number(eps, "eps", low=0.0)
         self.min_var = number(min_var, "min_var", low=0.0)  # NaN / inf would make every particle NaN
-        self.slip_probability = number(slip_probability, "slip_probability", low=0.0, high=1.0, high_open=True)
-        self.slip_scale = number(slip_scale, "slip_scale", low=1.0)
+        self.dof = None if dof is None else number(dof, "dof (Student-t degrees of freedom, or None)", low=0.0,
+                                                   low_open=True)
 
     def __repr__(self) -> str:
         return (f"OdometryMotionModel(alpha1={self.alpha1:.4g}, alpha2={self.alpha2:.4g}, alpha3={self.alpha3:.4g}, "
                 f"alpha4={self.alpha4:.4g}, eps={self.eps}, min_var={self.min_var:.4g}, "
-                f"slip_probability={self.slip_probability:.4g}, slip_scale={self.slip_scale:.4g})")
+                f"dof={self.dof if self.dof is None else round(self.dof, 4)})")
 
     def settings(self) -> dict[str, float]:
         """The constructor arguments (for records)."""
         return dict(alpha1=self.alpha1, alpha2=self.alpha2, alpha3=self.alpha3, alpha4=self.alpha4, eps=self.eps,
-                    min_var=self.min_var, slip_probability=self.slip_probability, slip_scale=self.slip_scale)
+                    min_var=self.min_var, dof=self.dof)
 
     @property
     def alphas(self) -> tuple[float, float, float, float]:
@@ -192,9 +192,10 @@ class OdometryMotionModel:
         dev = generator.device if generator is not None else poses.device
         shape = poses.shape[:-1] + (3,)
         noise = torch.randn(shape, generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
-        if self.slip_probability > 0:
-            u = torch.rand(poses.shape[:-1], generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
-            noise = noise * torch.where(u < self.slip_probability, math.sqrt(self.slip_scale), 1.0)[..., None]
+        if self.dof is not None:
+            # Student-t: the Gaussian divided by sqrt(w), w ~ Gamma(nu / 2, rate nu / 2) = chi2_nu / nu
+            w = _gamma_sample(self.dof, poses.shape[:-1], generator).to(device=poses.device, dtype=poses.dtype)
+            noise = noise / w.sqrt()[..., None]
         rot1 = inc.rot1 + noise[..., 0] * inc.var_rot1.sqrt()
         trans = inc.trans + noise[..., 1] * inc.var_trans.sqrt()
         rot2 = inc.rot2 + noise[..., 2] * inc.var_rot2.sqrt()
@@ -233,22 +234,46 @@ class OdometryMotionModel:
         return torch.logaddexp(lp_a, lp_b) - torch.log(d.clamp(min=1e-12))
 
     def _log_mixture(self, inc: _Increment, rot1: Tensor, trans: Tensor, rot2: Tensor) -> Tensor:
-        lp = self._log_gauss3(inc, rot1, trans, rot2, 1.0)
-        if self.slip_probability == 0:
-            return lp
-        b = self.slip_probability
-        return torch.logaddexp(math.log1p(-b) + lp, math.log(b) + self._log_gauss3(inc, rot1, trans, rot2,
-                                                                                   self.slip_scale))
+        """The increment density: three Gaussians, or their joint Student-t (``dof``)."""
+        var = [inc.var_rot1.clamp(min=1e-12), inc.var_trans.clamp(min=1e-12), inc.var_rot2.clamp(min=1e-12)]
+        res = [wrap_angle(rot1 - inc.rot1), trans - inc.trans, wrap_angle(rot2 - inc.rot2)]
+        q = sum(r * r / v for r, v in zip(res, var))
+        logdet = sum(torch.log(v) for v in var)
+        return _log_density(q, logdet, self.dof)
 
-    @staticmethod
-    def _log_gauss3(inc: _Increment, rot1: Tensor, trans: Tensor, rot2: Tensor, scale: float) -> Tensor:
-        def lg(res: Tensor, var: Tensor) -> Tensor:
-            var = (var * scale).clamp(min=1e-12)
-            return -0.5 * (res * res / var + torch.log(var) + _LOG_2PI)
 
-        return (lg(wrap_angle(rot1 - inc.rot1), inc.var_rot1)
-                + lg(trans - inc.trans, inc.var_trans)
-                + lg(wrap_angle(rot2 - inc.rot2), inc.var_rot2))
+def _gamma_sample(dof: float, shape, generator: Optional[torch.Generator]) -> Tensor:
+    """``w ~ Gamma(dof / 2, rate dof / 2)`` of ``shape`` from ``generator`` (Marsaglia-Tsang on the
+    generator's own normal and uniform draws, so seeded runs repeat), float64."""
+    a = dof / 2.0
+    boost = a < 1.0
+    d = (a + 1.0 if boost else a) - 1.0 / 3.0
+    c = 1.0 / math.sqrt(9.0 * d)
+    n = int(math.prod(shape)) if len(shape) else 1
+    out = torch.empty(n, dtype=torch.float64)
+    todo = torch.arange(n)
+    dev = generator.device if generator is not None else torch.device("cpu")
+    while todo.numel():
+        x = torch.randn(todo.numel(), generator=generator, device=dev, dtype=torch.float64).cpu()
+        u = torch.rand(todo.numel(), generator=generator, device=dev, dtype=torch.float64).cpu()
+        v = (1.0 + c * x) ** 3
+        ok = (v > 0) & (torch.log(u.clamp_min(1e-300)) < 0.5 * x * x + d - d * v + d * torch.log(v.clamp_min(1e-300)))
+        out[todo[ok]] = d * v[ok]
+        todo = todo[~ok]
+    if boost:
+        u = torch.rand(n, generator=generator, device=dev, dtype=torch.float64).cpu()
+        out = out * u.clamp_min(1e-300) ** (1.0 / a)
+    return (out / a).reshape(shape)  # Gamma(a, 1) / a = Gamma(a, rate a)
+
+
+def _log_density(q: Tensor, logdet: Tensor, dof: Optional[float], dim: int = 3) -> Tensor:
+    """log of a ``dim``-variate Gaussian (``dof=None``) or Student-t with Mahalanobis ``q`` and
+    ``log det`` of its scale matrix."""
+    if dof is None:
+        return -0.5 * (q + logdet + dim * _LOG_2PI)
+    nu = float(dof)
+    return (math.lgamma((nu + dim) / 2) - math.lgamma(nu / 2) - 0.5 * dim * math.log(nu * math.pi)
+            - 0.5 * logdet - 0.5 * (nu + dim) * torch.log1p(q / nu))
 
 
 def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max_alpha: float = 10.0
@@ -267,12 +292,12 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
 
     (``v_*`` the model's component variances, each with the floor ``min_var``), well defined also
     for rotations in place, where the book's ``rot1`` of the reference is the direction of a
-    vanishing translation; with probability ``slip_probability`` every variance is ``slip_scale``
-    times larger (the model's scale mixture). The four ``alpha``, ``min_var`` (the noise of a step
-    without motion: jitter of the reference, a sensor off the rotation centre), the slip
-    probability (in ``[1e-4, 0.5]``) and scale (in ``[1, 1e4]``) are fitted by L-BFGS-B
-    (``scipy.optimize.minimize``) on log (logit) scales, the alphas in ``[1e-6, max_alpha]``,
-    ``min_var`` in ``[1e-8, 1]``. Use poses the filter is not scored on (e.g. the corrected poses
+    vanishing translation; the three are jointly Student-t with ``dof`` degrees of freedom (the
+    model's heavy tails). The four ``alpha``, ``min_var`` (the noise of a step without motion:
+    jitter of the reference, a sensor off the rotation centre) and ``dof`` (in ``[0.5, 1e4]``;
+    the fit returns ``dof=None``, the Gaussian, when it ends above 1e3) are fitted by L-BFGS-B
+    (``scipy.optimize.minimize``) on log scales, the alphas in ``[1e-6, max_alpha]``, ``min_var``
+    in ``[1e-8, 1]``. Use poses the filter is not scored on (e.g. the corrected poses
     of the scans a map is built from), at the step the filter runs at.
 
     Args:
@@ -315,32 +340,26 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
     e_rot = wrap_angle(rel[:, 2] - (rot1 + rot2))
     r1s, ts, r2s = rot1 * rot1, trans * trans, rot2 * rot2
 
-    def log_gauss(a1, a2, a3, a4, min_var, scale) -> Tensor:
-        v1 = (a1 * r1s + a2 * ts + min_var) * scale
-        vt = (a3 * ts + a4 * (r1s + r2s) + min_var) * scale
-        v2 = (a1 * r2s + a2 * ts + min_var) * scale
-        saa, sar, srr = ts * v1 + min_var * scale, trans * v1, v1 + v2
+    def log_lik(a1, a2, a3, a4, min_var, dof) -> Tensor:
+        v1 = a1 * r1s + a2 * ts + min_var
+        vt = a3 * ts + a4 * (r1s + r2s) + min_var
+        v2 = a1 * r2s + a2 * ts + min_var
+        saa, sar, srr = ts * v1 + min_var, trans * v1, v1 + v2
         det = saa * srr - sar * sar
-        quad = (srr * e_across ** 2 - 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + e_along ** 2 / vt
-        return -0.5 * (quad + torch.log(det) + torch.log(vt) + 3 * _LOG_2PI)
-
-    def unpack(x: np.ndarray) -> list[float]:
-        return np.exp(x[:5]).tolist() + [1.0 / (1.0 + math.exp(-x[5])), math.exp(x[6])]
+        q = (srr * e_across ** 2 - 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + e_along ** 2 / vt
+        return _log_density(q, torch.log(det) + torch.log(vt), dof)
 
     def nll(x: np.ndarray) -> float:
-        a1, a2, a3, a4, min_var, beta, lam = unpack(x)
-        lp = torch.logaddexp(math.log1p(-beta) + log_gauss(a1, a2, a3, a4, min_var, 1.0),
-                             math.log(beta) + log_gauss(a1, a2, a3, a4, min_var, lam))
-        return -float(lp.mean())
+        a1, a2, a3, a4, min_var, dof = np.exp(x).tolist()
+        return -float(log_lik(a1, a2, a3, a4, min_var, dof).mean())
 
     lo, hi = math.log(1e-6), math.log(number(max_alpha, "max_alpha", low=1e-6, low_open=True))
-    logit = lambda p: math.log(p / (1 - p))  # noqa: E731
-    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), logit(0.05), math.log(10.0)])
-    res = minimize(nll, start, method="L-BFGS-B",
-                   bounds=[(lo, hi)] * 4 + [(math.log(1e-8), 0.0), (logit(1e-4), logit(0.5)), (0.0, math.log(1e4))])
-    values = unpack(res.x)
+    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), math.log(10.0)])
+    bounds = [(lo, hi)] * 4 + [(math.log(1e-8), 0.0), (math.log(0.5), math.log(1e4))]
+    res = minimize(nll, start, method="L-BFGS-B", bounds=bounds)
+    if not res.success:  # e.g. a line search stuck on a flat ridge (dof -> the Gaussian): finish derivative-free
+        res = minimize(nll, res.x, method="Powell", bounds=bounds, options=dict(xtol=1e-6, ftol=1e-10))
+    values = np.exp(res.x).tolist()
     if not (res.success and all(math.isfinite(a) for a in values)):
-        raise ValueError(f"fit_motion_noise did not converge ({res.message}); alpha1..4, min_var, slip_probability, "
-                         f"slip_scale reached {values}")
-    return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], slip_probability=values[5],
-                               slip_scale=values[6])
+        raise ValueError(f"fit_motion_noise did not converge ({res.message}); alpha1..4, min_var, dof reached {values}")
+    return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], dof=None if values[5] > 1e3 else values[5])

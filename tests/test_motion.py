@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from gbptorch.geometry import compose, relative, wrap_angle
-from gbptorch.motion import OdometryMotionModel, compose_increment, decompose_odometry
+from gbptorch.motion import OdometryMotionModel, compose_increment, decompose_odometry, fit_motion_noise
 
 D = torch.float64
 
@@ -141,3 +141,69 @@ def test_generator_determinism_and_batching():
 def test_bad_alphas():
     with pytest.raises(ValueError):
         OdometryMotionModel(-1.0, 0.0, 0.0, 0.0)
+
+
+# ------------------------------------------------------------------------------ Student-t noise
+def test_student_t_increment_density_is_scipy_multivariate_t():
+    from scipy.stats import multivariate_t
+
+    m = OdometryMotionModel(0.05, 0.02, 0.03, 0.04, min_var=1e-4, dof=3.5)
+    prev = torch.zeros(3, dtype=D)
+    now = torch.tensor([0.4, 0.1, 0.3], dtype=D)
+    r1, t, r2 = (float(v) for v in decompose_odometry(prev, now))
+    v_r1 = 0.05 * r1 ** 2 + 0.02 * t ** 2 + 1e-4
+    v_t = 0.03 * t ** 2 + 0.04 * (r1 ** 2 + r2 ** 2) + 1e-4
+    v_r2 = 0.05 * r2 ** 2 + 0.02 * t ** 2 + 1e-4
+    g = _gen(6)
+    inc = torch.tensor([r1, t, r2], dtype=D) + 0.3 * torch.randn(20, 3, generator=g, dtype=D)
+    ends = compose_increment(prev.expand(20, 3), inc[:, 0], inc[:, 1], inc[:, 2])
+    ld = m.log_density(ends, prev.expand(20, 3), prev, now, space="increment")
+    ref = multivariate_t(loc=[r1, t, r2], shape=[v_r1, v_t, v_r2], df=3.5).logpdf(inc.numpy())
+    assert torch.allclose(ld, torch.as_tensor(ref), atol=1e-8)
+
+
+def test_student_t_sampler_matches_its_density():
+    """The sampled translation's standardised residual is Student-t with ``dof`` (KS test), and
+    the heavy tails are real: far more mass beyond 4 sigma than the Gaussian's."""
+    from scipy.stats import t as student_t
+
+    dof = 3.0
+    m = OdometryMotionModel(0.02, 0.03, 0.04, 0.05, dof=dof)
+    prev = torch.tensor([1.0, 2.0, 0.5], dtype=D)
+    now = compose(prev, torch.tensor([0.4, 0.1, 0.3], dtype=D))
+    r1, t, r2 = decompose_odometry(prev, now)
+    std = math.sqrt(0.04 * float(t) ** 2 + 0.05 * (float(r1) ** 2 + float(r2) ** 2))
+    poses = torch.zeros(20_000, 3, dtype=D)
+    s = m.sample(poses, prev, now, _gen(7))
+    _, ts, _ = decompose_odometry(poses, s, eps=0.0)
+    z = torch.sort((ts - t) / std).values
+    emp = torch.arange(1, z.numel() + 1, dtype=D) / z.numel()
+    ks = float((torch.as_tensor(student_t.cdf(z.numpy(), dof)) - emp).abs().max())
+    assert ks < 1.63 / math.sqrt(z.numel())
+    assert float((z.abs() > 4).double().mean()) > 20 * 6.3e-5  # Gaussian: P(|z| > 4) = 6.3e-5
+
+
+def test_fit_motion_noise_recovers_alphas_and_tails():
+    g = _gen(8)
+    truth = OdometryMotionModel(0.02, 0.01, 0.03, 0.01, min_var=1e-4, dof=3.0)
+    T = 3000
+    k = torch.arange(T, dtype=D)
+    odo = torch.stack([0.3 * k, 0.2 * torch.sin(0.05 * k), 0.4 * torch.sin(0.1 * k)], -1)
+    ref = [torch.zeros(1, 3, dtype=D)]
+    for i in range(1, T):
+        ref.append(truth.sample(ref[-1], odo[i - 1], odo[i], g))
+    fit = fit_motion_noise(odo, torch.cat(ref))
+    assert fit.dof is not None and 2.0 < fit.dof < 4.5, fit
+    assert 0.02 < fit.alpha3 < 0.045 and 0.012 < fit.alpha1 < 0.03, fit
+    gauss = OdometryMotionModel(0.02, 0.01, 0.03, 0.01, min_var=1e-4)
+    ref = [torch.zeros(1, 3, dtype=D)]
+    for i in range(1, T):
+        ref.append(gauss.sample(ref[-1], odo[i - 1], odo[i], g))
+    dof = fit_motion_noise(odo, torch.cat(ref)).dof  # Gaussian noise: no (or very light) tails
+    assert dof is None or dof > 30, dof
+
+
+def test_bad_dof():
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="dof"):
+            OdometryMotionModel(dof=bad)

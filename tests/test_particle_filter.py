@@ -329,3 +329,46 @@ def test_map_prior_zero_weight_and_ruled_out_particles_are_not_scored(prior):
     lw = -pf.particles[~ruled_out, 0].double()
     ref = torch.softmax(lw, 0)
     assert torch.allclose(w_[~ruled_out].double(), ref, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ local moves
+def test_local_share_moves_that_share_of_the_resampled_particles():
+    pf = ParticleFilter(_PointModel(0.3), OdometryMotionModel(0, 0, 0, 0), 4000, generator=_gen(9),
+                        ess_threshold=1.0, local_share=0.1, injection_spread=(0.5, 0.5, 0.25))
+    pf.initialize(torch.zeros(4000, 3))
+    pf.update(torch.tensor([0.0, 0.0]))
+    moved = pf.particles.abs().sum(-1) > 0
+    assert abs(float(moved.float().mean()) - 0.1) < 0.02
+    spread = pf.particles[moved].std(0)
+    assert torch.allclose(spread, torch.tensor([0.5, 0.5, 0.25]), rtol=0.15)
+    pf0 = ParticleFilter(_PointModel(0.3), OdometryMotionModel(0, 0, 0, 0), 4000, generator=_gen(9),
+                         ess_threshold=1.0, local_share=0.0)
+    pf0.initialize(torch.zeros(4000, 3))
+    pf0.update(torch.tensor([0.0, 0.0]))
+    assert bool((pf0.particles == 0).all())
+
+
+@pytest.mark.parametrize("local_share", [0.0, 0.05])
+def test_local_share_recovers_an_odometry_jump(local_share):
+    """A tight cloud whose odometry misses a 1 m displacement: noise-free motion never reaches
+    the new position, the local moves find it within a few updates."""
+    pf = ParticleFilter(_PointModel(0.2), OdometryMotionModel(0, 0, 0, 0), 1000, generator=_gen(10),
+                        local_share=local_share)
+    pf.initialize_gaussian([1.0, 1.0, 0.0], [0.01, 0.01, 0.01])
+    for _ in range(20):
+        pf.update(torch.tensor([2.0, 1.0]))
+    err = float((pf.estimate()[0][:2] - torch.tensor([2.0, 1.0])).norm())
+    assert (err < 0.3) == (local_share > 0), err
+
+
+def test_augmented_local_injection_needs_no_grid():
+    pf = ParticleFilter(_PointModel(0.2), MOTION, 1000, generator=_gen(11), augmented=(0.05, 0.5),
+                        injection="local", local_share=0.0)
+    pf.initialize_gaussian([1.0, 1.0, 0.0], [0.01, 0.01, 0.01])
+    for _ in range(10):
+        pf.update(torch.tensor([1.0, 1.0]))
+    injected = sum(pf.update(torch.tensor([1.8, 1.0])).injected for _ in range(30))
+    assert injected > 0
+    assert float((pf.estimate()[0][:2] - torch.tensor([1.8, 1.0])).norm()) < 0.3
+    with pytest.raises(ValueError, match="injection"):
+        ParticleFilter(_PointModel(0.2), MOTION, 10, injection="everywhere")

@@ -46,7 +46,7 @@ def test_intel_map_from_the_even_scans(intel):
 def test_intel_motion_noise_is_learned_from_the_map_scans(intel):
     m = intel.motion
     # the raw odometry's per-step error (two records, ~1 m): centimetres and a few degrees
-    assert 1e-4 < m.min_var < 0.02 and 0 <= m.slip_probability < 0.5
+    assert 1e-4 < m.min_var < 0.02 and (m.dof is None or m.dof > 1.0)
     g = torch.Generator().manual_seed(0)
     i0, i1 = int(intel.map_index[10]), int(intel.map_index[11])
     x = m.sample(intel.truth[i0].float().expand(4000, 3), intel.odometry[i0].float(), intel.odometry[i1].float(), g)

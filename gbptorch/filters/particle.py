@@ -181,7 +181,19 @@ class ParticleFilter:
         num_particles: ``P`` (the initial count; the maximum under KLD unless given there).
         resampling: ``"systematic"`` (= ``"low_variance"``), ``"stratified"`` or ``"multinomial"``.
         ess_threshold: resample when ``ESS / P`` falls below this (1.0: every update).
-        augmented: ``None`` or ``(alpha_slow, alpha_fast)`` for augmented-MCL injection (needs ``grid``).
+        augmented: ``None`` or ``(alpha_slow, alpha_fast)`` for augmented-MCL injection (Table 8.3):
+            at each resampling a share ``max(0, 1 - w_fast / w_slow)`` of the particles is replaced
+            (``w_slow``, ``w_fast``: slow and fast running averages of the scans' marginal
+            likelihood, so the share grows when the scans stop fitting the cloud).
+        injection: where the augmented-MCL particles come from: ``"global"`` (uniform over the
+            map's free space, the book's; needs ``grid``) or ``"local"`` (resampled particles moved
+            by Gaussian noise of std ``injection_spread``: the cloud expands when it stops
+            fitting the scans, as expansion resetting does).
+        local_share: at every resampling this share of the resampled particles is moved by
+            Gaussian noise of std ``injection_spread`` (a defensive mixture in the proposal: a
+            filter that tracks survives an odometry failure its motion noise does not cover,
+            such as a robot reversing while its odometry reports forward motion).
+        injection_spread: ``(m, m, rad)`` std of the local moves.
         kld: ``None`` or ``dict(epsilon, z, bin_size, min_particles, max_particles)``.
         generator: ``torch.Generator`` for every random draw (motion, resampling, injection).
         grid: the map: global initialisation, injection, re-initialisation.
@@ -225,6 +237,8 @@ class ParticleFilter:
 
     def __init__(self, model, motion: OdometryMotionModel, num_particles: int = 500, resampling: str = "systematic",
                  ess_threshold: float = 0.5, augmented: Optional[Sequence[float]] = None,
+                 injection: str = "global", local_share: float = 0.05,
+                 injection_spread: Sequence[float] = (0.5, 0.5, 0.25),
                  kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
                  grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,
                  clearance: float = 0.0, map_prior: Optional[str] = None) -> None:
@@ -254,11 +268,16 @@ class ParticleFilter:
             a_fast = number(augmented[1], "augmented alpha_fast", low=0.0, high=1.0, low_open=True, high_open=True)
             if not (0 < a_slow < 1 and 0 < a_fast < 1):
                 raise ValueError(f"augmented needs 0 < alpha_slow, alpha_fast < 1, got {augmented}")
-            if grid is None:
+            if grid is None and injection == "global":
                 raise ValueError("augmented MCL injects poses from free space: pass grid=")
             self.augmented: Optional[tuple[float, float]] = (a_slow, a_fast)
         else:
             self.augmented = None
+        if injection not in ("global", "local"):
+            raise ValueError(f"injection must be 'global' or 'local', got {injection!r}")
+        self.injection = injection
+        self.local_share = number(local_share, "local_share", low=0.0, high=1.0)
+        self.injection_spread = positive_numbers(injection_spread, "injection_spread", 3, " (m, m, rad)")
         self.kld: Optional[_KLD] = _KLD.from_config(kld, num_particles) if kld is not None else None
         self.num_particles_init = int(num_particles)
         self.log_w_slow: Optional[float] = None
@@ -300,9 +319,10 @@ class ParticleFilter:
         """Effective sample size ``1 / sum w^2``, in ``[1, P]``."""
         return float(effective_sample_size(self.log_weights))
 
-    def _rand(self, shape, dtype=None) -> Tensor:
+    def _rand(self, shape, dtype=None, normal: bool = False) -> Tensor:
         dev = self.generator.device if self.generator is not None else self.device
-        return torch.rand(shape, generator=self.generator, device=dev, dtype=dtype or self.dtype).to(self.device)
+        draw = torch.randn if normal else torch.rand
+        return draw(shape, generator=self.generator, device=dev, dtype=dtype or self.dtype).to(self.device)
 
     def _reset_weights(self) -> None:
         n = self.num_particles
@@ -476,13 +496,26 @@ class ParticleFilter:
             idx = resample(self.log_weights, self.resampling, self.num_particles, self.generator)
         particles = self._particles[idx.to(self.device)]
         injected = 0
+        if self.local_share > 0:
+            moved = self._rand((particles.shape[0],), torch.float64) < self.local_share
+            k = int(moved.sum())
+            if k:
+                spread = torch.tensor(self.injection_spread, dtype=self.dtype, device=self.device)
+                new = particles[moved] + self._rand((k, 3), self.dtype, normal=True) * spread
+                particles = particles.clone()
+                particles[moved] = torch.cat([new[:, :2], wrap_angle(new[:, 2:])], dim=-1)
         p_inj = self.inject_probability()
         if p_inj > 0:
             mask = self._rand((particles.shape[0],), torch.float64) < p_inj
             injected = int(mask.sum())
             if injected:
-                new = self.grid.sample_free_poses(injected, generator=self.generator, clearance=self.clearance,
-                                                  dtype=self.dtype).to(self.device)
+                if self.injection == "global":
+                    new = self.grid.sample_free_poses(injected, generator=self.generator, clearance=self.clearance,
+                                                      dtype=self.dtype).to(self.device)
+                else:
+                    spread = torch.tensor(self.injection_spread, dtype=self.dtype, device=self.device)
+                    new = particles[mask] + self._rand((injected, 3), self.dtype, normal=True) * spread
+                    new = torch.cat([new[:, :2], wrap_angle(new[:, 2:])], dim=-1)
                 particles = particles.clone()
                 particles[mask] = new
         self._particles = particles
