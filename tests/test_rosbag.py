@@ -23,6 +23,8 @@ from gbptorch.geometry import compose, wrap_angle  # noqa: E402
 T0 = 1_700_000_000  # a present-day epoch second: stamps need float64 care
 SCAN = "sensor_msgs/msg/LaserScan"
 ODOM = "nav_msgs/msg/Odometry"
+POSE = "geometry_msgs/msg/PoseStamped"
+POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TF = "tf2_msgs/msg/TFMessage"
 # the static mount: base_link -> laser_mount -> laser
 MOUNT = [("base_link", "laser_mount", (0.2, 0.05, 0.3), 0.1), ("laser_mount", "laser", (0.05, -0.01, 0.02), -0.3)]
@@ -77,14 +79,27 @@ class Bag:
                             scan_time=0.1, range_min=rmin, range_max=rmax, ranges=r,
                             intensities=np.zeros(0, dtype=np.float32))
 
+    def pose(self, pose, z=0.0):
+        T = self.T
+        return T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=float(z)),
+            orientation=self.quat(float(pose[2])))
+
+    def pose_cov(self, pose):
+        return self.T["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(pose), covariance=np.zeros(36))
+
     def odom(self, ns, pose, frame="odom", child="base_link"):
         T = self.T
-        p = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=float(pose[0]), y=float(pose[1]), z=0.0),
-                                        orientation=self.quat(float(pose[2])))
         tw = T["geometry_msgs/msg/Twist"](linear=self.vec(0.47, 0, 0), angular=self.vec(0, 0, 0.5))
-        return T[ODOM](header=self.header(ns, frame), child_frame_id=child,
-                       pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=np.zeros(36)),
+        return T[ODOM](header=self.header(ns, frame), child_frame_id=child, pose=self.pose_cov(pose),
                        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=np.zeros(36)))
+
+    def truth(self, msgtype, ns, pose, frame="map", child="base_link"):
+        """A ground-truth message of ``msgtype`` (Odometry, PoseStamped or PoseWithCovarianceStamped)."""
+        if msgtype == ODOM:
+            return self.odom(ns, pose, frame=frame, child=child)
+        body = self.pose(pose, z=1.5) if msgtype == POSE else self.pose_cov(pose)
+        return self.T[msgtype](header=self.header(ns, frame), pose=body)
 
     def tf(self, ns, edges):
         T = self.T
@@ -371,3 +386,86 @@ def test_slerp_and_yaw_helpers():
     q1 = np.array([[0.0, 0.0, math.sin(-1.5), math.cos(-1.5)]])  # yaw -3.0
     mid = rb._slerp(q0, q1, np.array([0.5]))
     assert abs(abs(float(rb._yaw(mid)[0])) - math.pi) < 1e-9  # shortest arc, through +-pi
+
+
+# ------------------------------------------------------------------ ground truth
+def truth_traj(t: np.ndarray) -> np.ndarray:
+    """The known ground-truth base trajectory (not the odometry's), heading crossing +pi."""
+    return np.stack([0.5 + 0.3 * t, 1.0 - 0.2 * t, wrap_angle(torch.tensor(3.0 + 0.7 * t)).numpy()], -1)
+
+
+def with_truth(bag: Bag, msgs: dict, msgtype=ODOM, truth_t=None, topic="/ground_truth", **kw) -> dict:
+    """Truth messages every 0.15 s over 0..3 s (between the scan stamps) on ``topic``."""
+    truth_t = np.arange(21) * 0.15 if truth_t is None else np.asarray(truth_t)
+    msgs[topic] = [(ns_of(t), bag.truth(msgtype, ns_of(t), p, **kw)) for t, p in zip(truth_t, truth_traj(truth_t))]
+    return msgs
+
+
+def _check_truth(log: RosbagLog, scans_t):
+    want = compose(torch.tensor(truth_traj(np.asarray(scans_t))), torch.tensor(mount_pose())).numpy()
+    got = log.truth_poses
+    assert got.dtype == torch.float64 and got.shape == (len(scans_t), 3)
+    d = got.numpy() - want
+    d[:, 2] = wrap_angle(torch.tensor(d[:, 2])).numpy()
+    assert np.abs(d).max() < 1e-6
+
+
+@pytest.mark.parametrize("msgtype, ros", [(ODOM, 2), (POSE, 2), (POSE_COV, 1)])
+def test_truth_topic_gives_laser_truth_poses(tmp_path, msgtype, ros):
+    bag = Bag(_bag_path(tmp_path, ros), ros)
+    msgs, scans_t = standard(bag)
+    log = read_rosbag(bag.write(with_truth(bag, msgs, msgtype)), truth_topic="/ground_truth")
+    assert (log.truth_topic, log.truth_frame) == ("/ground_truth", "map")
+    _check_truth(log, scans_t)  # interpolated between the 0.15 s messages, composed with the mount
+    _check_poses(log, scans_t)  # the odometry and laser poses as without a truth topic
+    assert log.dropped == 0
+
+
+def test_without_truth_topic_nothing_changes(tmp_path):
+    bag = Bag(_bag_path(tmp_path, 2), 2)
+    msgs, _ = standard(bag)
+    path = bag.write(with_truth(bag, msgs))
+    plain, truth = read_rosbag(path), read_rosbag(path, truth_topic="/ground_truth")
+    assert (plain.truth_poses, plain.truth_topic, plain.truth_frame) == (None, None, None)
+    for attr in ("ranges", "odom_poses", "laser_poses", "timestamps", "logger_timestamps"):
+        torch.testing.assert_close(getattr(truth.laser, attr), getattr(plain.laser, attr), rtol=0, atol=0,
+                                   equal_nan=True)
+    torch.testing.assert_close(truth.extrinsic, plain.extrinsic, rtol=0, atol=0)
+
+
+def test_truth_topic_errors(tmp_path):
+    bag = Bag(_bag_path(tmp_path, 2), 2)
+    msgs, _ = standard(bag)
+    path = bag.write(with_truth(bag, msgs, ODOM, child="other_robot"))
+    with pytest.raises(ValueError, match=r"topic '/scan' has type sensor_msgs/msg/LaserScan, expected "
+                                         r"nav_msgs/msg/Odometry or geometry_msgs/msg/PoseStamped or "
+                                         r"geometry_msgs/msg/PoseWithCovarianceStamped"):
+        read_rosbag(path, truth_topic="/scan")
+    with pytest.raises(ValueError, match=r"run: no topic '/gt' \(ground truth\) in the bag; topics: "
+                                         r"/ground_truth \(nav_msgs/msg/Odometry\), /odom"):
+        read_rosbag(path, truth_topic="/gt")
+    with pytest.raises(ValueError, match=r"'/ground_truth' \(ground truth\) has child_frame_id 'other_robot', "
+                                         r"the base frame is 'base_link'"):
+        read_rosbag(path, truth_topic="/ground_truth")
+
+
+def test_scans_outside_the_truth_span(tmp_path):
+    """Truth over 0.4..2.0 s, odometry over 0..3 s: the scans outside the truth follow ``outside``."""
+    bag = Bag(_bag_path(tmp_path, 2), 2)
+    msgs, scans_t = standard(bag)
+    path = bag.write(with_truth(bag, msgs, POSE, truth_t=0.4 + 0.1 * np.arange(17)))
+    with pytest.warns(UserWarning, match=r"12 of 28 scans.*the ground truth \(topic '/ground_truth'\)"):
+        log = read_rosbag(path, truth_topic="/ground_truth")
+    inside = scans_t[(scans_t >= 0.4) & (scans_t <= 2.0)]
+    assert len(inside) == 16 and log.dropped == 12
+    for v in (log.laser.ranges, log.laser.odom_poses, log.laser.laser_poses, log.laser.timestamps,
+              log.laser.logger_timestamps, log.extrinsic, log.truth_poses):
+        assert v.shape[0] == 16
+    _check_truth(log, inside)
+    _check_poses(log, inside)
+    with pytest.raises(ValueError, match=r"outside the time span of the ground truth \(topic '/ground_truth'\)"):
+        read_rosbag(path, truth_topic="/ground_truth", outside="error")
+    log = read_rosbag(path, truth_topic="/ground_truth", outside="clamp")
+    assert len(log.laser) == 28 and log.dropped == 0
+    _check_truth(log, np.clip(scans_t, 0.4, 2.0))  # the end poses held
+    _check_poses(log, scans_t)

@@ -14,13 +14,17 @@ What is read:
     * ``tf2_msgs/msg/TFMessage`` on ``/tf`` and ``/tf_static``: the laser's extrinsic (the chain
       ``base_frame -> laser frame``, any number of hops, static or dynamic) and, for
       ``pose_source="tf"``, the base pose.
+    * optionally, the base's ground-truth pose on ``truth_topic``: ``nav_msgs/msg/Odometry``,
+      ``geometry_msgs/msg/PoseStamped`` or ``geometry_msgs/msg/PoseWithCovarianceStamped``, in
+      its ``header.frame_id`` (the truth frame).
 
 Convention (as :mod:`gbptorch.data.carmen`):
     Poses are planar ``(x, y, theta)`` in metres and radians, ``theta`` wrapped to ``[-pi, pi)``:
     3-D transforms are composed in 3-D and then projected (x, y and the yaw of the x axis).
     Base poses and dynamic transforms are interpolated at the scan stamps: linear in
     translation, shortest arc (slerp) in rotation. ``odom_poses`` is the base pose in the odometry
-    frame; ``laser_poses = odom_poses o extrinsic`` is the laser's pose in that frame.
+    frame; ``laser_poses = odom_poses o extrinsic`` is the laser's pose in that frame, and
+    ``truth_poses = truth o extrinsic`` the laser's ground-truth pose in the truth frame.
 
     Beam angles are ``angle_min + i * angle_increment`` wrapped to ``[-pi, pi)`` and made strictly
     increasing (counter-clockwise), as :class:`~gbptorch.scans.LaserScan` needs: a scan with a
@@ -61,9 +65,9 @@ import torch
 from torch import Tensor
 
 from gbptorch.data.carmen import CarmenLog, LaserRecords, OdometryRecords, interpolate_poses
-from gbptorch.geometry import wrap_angle
+from gbptorch.geometry import compose, wrap_angle
 
-__all__ = ["RosbagLog", "read_rosbag", "TF_TOPICS"]
+__all__ = ["RosbagLog", "read_rosbag", "TF_TOPICS", "TRUTH_TYPES"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -72,6 +76,9 @@ TF_TOPICS = ("/tf", "/tf_static")
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+#: The message types a ground-truth topic may have.
+TRUTH_TYPES = (ODOMETRY, POSE_STAMPED, "geometry_msgs/msg/PoseWithCovarianceStamped")
 _OUTSIDE = ("drop", "error", "clamp")
 
 
@@ -96,7 +103,12 @@ class RosbagLog(CarmenLog):
         extrinsic: ``(T, 3)`` float64 pose of the laser in the base frame at each scan
             (constant rows for a static mount).
         dropped: number of scans left out because they lie outside the base pose's (or a dynamic
-            transform's) time span (``outside="drop"``).
+            transform's, or the ground truth's) time span (``outside="drop"``).
+        truth_poses: ``(T, 3)`` float64 ground-truth pose of the laser in ``truth_frame`` at each
+            scan (the truth topic's base pose composed with ``extrinsic``); ``None`` without a
+            truth topic.
+        truth_topic, truth_frame: the ground-truth topic and its ``header.frame_id`` (``None``
+            without a truth topic).
     """
 
     scan_topic: str = "/scan"
@@ -107,6 +119,9 @@ class RosbagLog(CarmenLog):
     laser_frame: str = ""
     extrinsic: Optional[Tensor] = None
     dropped: int = 0
+    truth_poses: Optional[Tensor] = None
+    truth_topic: Optional[str] = None
+    truth_frame: Optional[str] = None
 
     @property
     def laser(self) -> LaserRecords:
@@ -318,6 +333,27 @@ def _beam_order(angle_min: float, inc: float, n: int, where: str) -> tuple[np.nd
     return a, perm.copy()
 
 
+def _pose_topic(name: str, topic: str, msgtype: str, msgs: list, what: str
+                ) -> tuple[np.ndarray, np.ndarray, Tensor, str, str]:
+    """``(stamps (N,) int64 ns, record times (N,) int64 ns, planar poses (N, 3), frame, child
+    frame)`` of the ``(stamp, record time, msg)`` messages of a pose topic of type ``msgtype``
+    (one of ``TRUTH_TYPES``), sorted by stamp; the child frame is ``""`` without one."""
+    if not msgs:
+        raise ValueError(f"{name}: topic '{topic}' has no messages (no {what})")
+    msgs.sort(key=lambda s: s[0])
+    child = {_frame(getattr(m, "child_frame_id", "")) for _, _, m in msgs}
+    parent = {_frame(m.header.frame_id) for _, _, m in msgs}
+    if len(child) > 1 or len(parent) > 1:
+        raise ValueError(f"{name}: topic '{topic}': the frames change between messages "
+                         f"({sorted(parent)} -> {sorted(child)})")
+    poses = [m.pose if msgtype == POSE_STAMPED else m.pose.pose for _, _, m in msgs]
+    tq = np.array([[p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y,
+                    p.orientation.z, p.orientation.w] for p in poses], dtype=np.float64)
+    planar = _planar(tq[:, :3], _qnormalize(tq[:, 3:], f"{name}: topic '{topic}'"))
+    ns, log_ns = (np.array([s[k] for s in msgs], dtype=np.int64) for k in (0, 1))
+    return ns, log_ns, planar, parent.pop(), child.pop()
+
+
 def read_rosbag(
     path: PathLike,
     scan_topic: str = "/scan",
@@ -326,6 +362,7 @@ def read_rosbag(
     base_frame: Optional[str] = None,
     odom_frame: Optional[str] = None,
     outside: str = "drop",
+    truth_topic: Optional[str] = None,
 ) -> RosbagLog:
     """Read laser scans with their base and laser poses from a ROS 1 or ROS 2 bag.
 
@@ -341,22 +378,28 @@ def read_rosbag(
             odometry poses; passing another frame is an error), else ``base_link`` or, failing
             that, ``base_footprint``.
         odom_frame: the frame of the base poses for ``pose_source="tf"``. Default: ``odom``.
-        outside: scans stamped outside the base poses' time span (or a dynamic transform's):
-            ``"drop"`` (left out, with a warning; ``log.dropped`` counts them), ``"error"`` or
-            ``"clamp"`` (the end pose).
+        outside: scans stamped outside the base poses' time span (or a dynamic transform's, or
+            the ground truth's): ``"drop"`` (left out of every output, with a warning;
+            ``log.dropped`` counts them), ``"error"`` or ``"clamp"`` (the end pose).
+        truth_topic: the base's ground-truth pose (``None``: none), of a type in ``TRUTH_TYPES``
+            (``nav_msgs/msg/Odometry``, ``geometry_msgs/msg/PoseStamped`` or
+            ``geometry_msgs/msg/PoseWithCovarianceStamped``), in its ``header.frame_id``;
+            interpolated at the scan stamps as the odometry is.
 
     Returns:
         :class:`RosbagLog`; ``log.laser`` holds ``ranges (T, B)`` float32, ``angles (B,)``,
         ``odom_poses (T, 3)``, ``laser_poses (T, 3)``, ``timestamps (T,)``, ``range_max``,
-        ``range_min``.
+        ``range_min``; with ``truth_topic``, ``log.truth_poses (T, 3)`` float64 is the laser's
+        ground-truth pose in ``log.truth_frame`` (the truth pose composed with the extrinsic).
 
     Raises:
         ImportError: rosbags is not installed (``pip install gbptorch[ros]``).
         FileNotFoundError: ``path`` does not exist.
         ValueError: naming the bag (and topic or frames): not a readable bag; a topic missing or
             of another type; no scans; scans whose beam count, angles or range limits change;
-            no odometry messages; no transform between the frames needed; the laser mounted
-            upside down; scans outside the pose's time span with ``outside="error"``.
+            no odometry or truth messages; a truth topic whose ``child_frame_id`` is not the base
+            frame; no transform between the frames needed; the laser mounted upside down; scans
+            outside the poses' time span with ``outside="error"``.
     """
     AnyReader, Stores, get_typestore = _import_rosbags()
     if pose_source not in ("auto", "odom", "tf"):
@@ -374,6 +417,7 @@ def read_rosbag(
 
     scans: list = []  # (stamp_ns, log_ns, msg)
     odoms: list = []
+    truths: list = []
     tf = _TfTree(name)
     try:
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
@@ -387,31 +431,35 @@ def read_rosbag(
             topics.setdefault(c.topic, set()).add(c.msgtype)
         listing = ", ".join(f"{t} ({'/'.join(sorted(v))})" for t, v in sorted(topics.items())) or "none"
 
-        def _check(topic: str, msgtype: str, what: str) -> None:
+        def _check(topic: str, what: str, *msgtypes: str) -> str:
             if topic not in topics:
                 raise ValueError(f"{name}: no topic '{topic}' ({what}) in the bag; topics: {listing}")
-            if topics[topic] != {msgtype}:
+            if len(topics[topic]) != 1 or not topics[topic] <= set(msgtypes):
                 raise ValueError(f"{name}: topic '{topic}' has type {'/'.join(sorted(topics[topic]))}, "
-                                 f"expected {msgtype}")
+                                 f"expected {' or '.join(msgtypes)}")
+            return next(iter(topics[topic]))
 
-        _check(scan_topic, LASER_SCAN, "laser scans")
+        _check(scan_topic, "laser scans", LASER_SCAN)
         if pose_source == "odom" and odom_topic is None:
             raise ValueError("pose_source='odom' needs an odom_topic")
         use_odom = pose_source == "odom" or (pose_source == "auto" and odom_topic is not None
                                              and odom_topic in topics)
         if use_odom:
-            _check(odom_topic, ODOMETRY, "odometry")
-        wanted = {scan_topic} | ({odom_topic} if use_odom else set())
+            _check(odom_topic, "odometry", ODOMETRY)
+        truth_type = None if truth_topic is None else _check(truth_topic, "ground truth", *TRUTH_TYPES)
+        wanted = {scan_topic, odom_topic if use_odom else None, truth_topic} - {None}
         tf_topics = [t for t in TF_TOPICS if t in topics and topics[t] == {TF_MESSAGE}]
         conns = [c for c in reader.connections if c.topic in wanted or c.topic in tf_topics]
         for conn, log_ns, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == scan_topic:
-                scans.append((_stamp_ns(msg.header), int(log_ns), msg))
-            elif use_odom and conn.topic == odom_topic:
-                odoms.append((_stamp_ns(msg.header), int(log_ns), msg))
-            else:
+            if conn.topic in tf_topics:
                 tf.add(msg, static=conn.topic == "/tf_static")
+                continue
+            rec = (_stamp_ns(msg.header), int(log_ns), msg)
+            for topic, out in ((scan_topic, scans), (odom_topic if use_odom else None, odoms),
+                               (truth_topic, truths)):
+                if conn.topic == topic:
+                    out.append(rec)
     except ValueError:
         raise
     except Exception as exc:
@@ -452,34 +500,18 @@ def read_rosbag(
     t0 = int(scan_ns[0])
 
     # ---------------------------------------------------------------- base poses
+    rel_s = lambda ns: torch.tensor((ns - t0) / 1e9, dtype=torch.float64)  # noqa: E731
     if use_odom:
-        if not odoms:
-            raise ValueError(f"{name}: topic '{odom_topic}' has no messages (no odometry)")
-        odoms.sort(key=lambda s: s[0])
-        child = {_frame(m.child_frame_id) for _, _, m in odoms}
-        parent = {_frame(m.header.frame_id) for _, _, m in odoms}
-        if len(child) > 1 or len(parent) > 1:
-            raise ValueError(f"{name}: topic '{odom_topic}': the frames change between messages "
-                             f"({sorted(parent)} -> {sorted(child)})")
-        child_frame, parent_frame = child.pop(), parent.pop()
+        sample_ns, sample_log_ns, samples, parent_frame, child_frame = _pose_topic(
+            name, odom_topic, ODOMETRY, odoms, "odometry")
         if base_frame is not None and child_frame and _frame(base_frame) != child_frame:
             raise ValueError(f"{name}: base_frame '{base_frame}' differs from the odometry's child_frame_id "
                              f"'{child_frame}' on '{odom_topic}' (the poses are of that frame)")
         base = child_frame or _frame(base_frame or "base_link")
         oframe = parent_frame or _frame(odom_frame or "odom")
-        ot = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z]
-                       for _, _, m in odoms], dtype=np.float64)
-        oq = _qnormalize(np.array([[m.pose.pose.orientation.x, m.pose.pose.orientation.y,
-                                    m.pose.pose.orientation.z, m.pose.pose.orientation.w]
-                                   for _, _, m in odoms], dtype=np.float64), f"{name}: topic '{odom_topic}'")
-        samples = _planar(ot, oq)
-        sample_ns = np.array([s[0] for s in odoms], dtype=np.int64)
-        sample_log_ns = np.array([s[1] for s in odoms], dtype=np.int64)
         vel = torch.tensor([[m.twist.twist.linear.x, m.twist.twist.angular.z, 0.0] for _, _, m in odoms],
                            dtype=torch.float64)
-        rel = torch.tensor((sample_ns - t0) / 1e9, dtype=torch.float64)
-        q_rel = torch.tensor((scan_ns - t0) / 1e9, dtype=torch.float64)
-        base_poses, inside_t = interpolate_poses(rel, samples, q_rel, outside="clamp",
+        base_poses, inside_t = interpolate_poses(rel_s(sample_ns), samples, rel_s(scan_ns), outside="clamp",
                                                  what=f"{name}: topic '{odom_topic}'")
         inside = inside_t.numpy()
         source = "odom"
@@ -504,6 +536,18 @@ def read_rosbag(
         vel = torch.zeros(samples.shape[0], 3, dtype=torch.float64)
         source = "tf"
 
+    # ---------------------------------------------------------------- ground truth
+    truth, truth_frame, tin = None, None, np.ones(len(scan_ns), dtype=bool)
+    if truth_topic is not None:
+        truth_ns, _, truth_samples, truth_frame, truth_child = _pose_topic(
+            name, truth_topic, truth_type, truths, "ground truth")
+        if truth_child and truth_child != base:
+            raise ValueError(f"{name}: topic '{truth_topic}' (ground truth) has child_frame_id '{truth_child}', "
+                             f"the base frame is '{base}' (the truth poses are of another body)")
+        truth, tin_t = interpolate_poses(rel_s(truth_ns), truth_samples, rel_s(scan_ns), outside="clamp",
+                                         what=f"{name}: topic '{truth_topic}'")
+        tin = tin_t.numpy()
+
     # ---------------------------------------------------------------- extrinsic
     et, eq, ein, _ = tf.lookup(base, laser_frame, scan_ns, f"the laser extrinsic, base -> laser of '{scan_topic}'")
     zaxis = _qrot(eq, np.array([0.0, 0.0, 1.0]))
@@ -514,13 +558,15 @@ def read_rosbag(
         warnings.warn(f"{name}: laser frame '{laser_frame}' is tilted by more than 5 degrees in '{base}'; "
                       f"the scans are used as if planar", stacklevel=2)
     extrinsic = _planar(et, eq)
-    inside = inside & ein
+    base_what = f"topic '{odom_topic}'" if source == "odom" else f"tf {oframe} -> {base}"
+    spans = [(inside, f"the base poses ({base_what})"), (ein, "a dynamic transform"),
+             (tin, f"the ground truth (topic '{truth_topic}')")]
+    inside = inside & ein & tin
 
     if not inside.all():
         bad = int((~inside).sum())
         msg = (f"{name}: {bad} of {len(inside)} scans on '{scan_topic}' are stamped outside the time span of "
-               f"the base poses ({'topic ' + repr(odom_topic) if source == 'odom' else 'tf ' + oframe + ' -> ' + base}"
-               f") or of a dynamic transform")
+               + " and of ".join(what for ok, what in spans if not ok.all()))
         if outside == "error":
             raise ValueError(msg + "; pass outside='drop' or 'clamp'")
         if outside == "drop":
@@ -530,11 +576,8 @@ def read_rosbag(
     keep = inside if outside == "drop" else np.ones(len(inside), dtype=bool)
     keep_t = torch.from_numpy(keep)
     base_poses, extrinsic = base_poses[keep_t], extrinsic[keep_t]
-    # laser pose = base o extrinsic
-    c, s = torch.cos(base_poses[:, 2]), torch.sin(base_poses[:, 2])
-    lx = base_poses[:, 0] + c * extrinsic[:, 0] - s * extrinsic[:, 1]
-    ly = base_poses[:, 1] + s * extrinsic[:, 0] + c * extrinsic[:, 1]
-    laser_poses = torch.stack([lx, ly, wrap_angle(base_poses[:, 2] + extrinsic[:, 2])], dim=1)
+    laser_poses = compose(base_poses, extrinsic)  # the laser's pose: base o extrinsic
+    truth = None if truth is None else compose(truth[keep_t], extrinsic)
 
     f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
     records = LaserRecords(
@@ -553,4 +596,5 @@ def read_rosbag(
     return RosbagLog(path=name, robotlaser=records, odom=odom, scan_topic=scan_topic,
                      odom_topic=odom_topic if source == "odom" else None, pose_source=source,
                      odom_frame=oframe, base_frame=base, laser_frame=laser_frame, extrinsic=extrinsic,
-                     dropped=int((~keep).sum()))
+                     dropped=int((~keep).sum()), truth_poses=truth, truth_topic=truth_topic,
+                     truth_frame=truth_frame)
