@@ -1,6 +1,8 @@
-"""The KL-D protocol options (issue 8 item 2): KL direction and aggregation over test scans
-against hand-computed values on a 3-cell toy grid; the baselines' region likelihood, outlier
-processes and max-range readings as options of the experiment."""
+"""The KL-D protocol options: KL direction and aggregation over test scans against hand-computed
+values on a 3-cell toy grid; the default reading (KL(truth || model), the scans' likelihoods
+multiplied) and the literal one beside it; the epsilon sensitivity; the one-scan statistics; the
+baselines' region likelihood, outlier processes and max-range readings as options of the
+experiment."""
 
 from __future__ import annotations
 
@@ -77,24 +79,29 @@ def setting():
     return sensor, lib
 
 
-TINY = dict(bounds=None, cell_size=1.0, heading_bins=4, samples=4, num_true_cells=3, test_scans=2, num_beams=[7])
+TINY = dict(bounds=None, cell_size=1.0, heading_bins=4, samples=4, region_samples=4, num_true_cells=3, test_scans=2,
+            num_beams=[7], oracle=False, untempered=False)
 
 
 def test_protocol_options_in_the_experiment(room, setting, tmp_path):
-    """The headline number follows direction / aggregation, every variant is stored, and the
-    other options change what is scored."""
+    """The default is KL(truth || model) with multiplied likelihoods; the literal KL(model ||
+    truth) with summed likelihoods is an option and stored beside it; every variant is stored,
+    and the other options change what is scored."""
     sensor, lib = setting
     models = ["uniform", "beam", "likelihood_field"]
     a = kld.run(room, sensor, tmp_path / "a", models=models, model_library=lib, **TINY)
-    b = kld.run(room, sensor, tmp_path / "b", models=models, model_library=lib, direction="truth_model",
-                aggregation="product", **TINY)
+    b = kld.run(room, sensor, tmp_path / "b", models=models, model_library=lib, direction="model_truth",
+                aggregation="sum", **TINY)
     for key, u in a["units"].items():
         v = b["units"][key]
-        assert u["variants"]["truth_model/product"]["kld"]["mean"] == pytest.approx(v["kld"]["mean"], rel=1e-9)
-        assert v["variants"]["model_truth/sum"]["kld"]["mean"] == pytest.approx(u["kld"]["mean"], rel=1e-9)
+        assert u["variants"]["model_truth/sum"]["kld"]["mean"] == pytest.approx(v["kld"]["mean"], rel=1e-9)
+        assert v["variants"]["truth_model/product"]["kld"]["mean"] == pytest.approx(u["kld"]["mean"], rel=1e-9)
     c = a["num_cells"]
-    assert a["units"]["uniform/7"]["kld"]["mean"] == pytest.approx(kld.uniform_kld(c, 1e-10, "model_truth"))
-    assert json.loads((tmp_path / "a" / "results.json").read_text())["protocol"]["direction"] == "model_truth"
+    assert a["units"]["uniform/7"]["kld"]["mean"] == pytest.approx(kld.uniform_kld(c, 1e-10, "truth_model"))
+    assert b["units"]["uniform/7"]["kld"]["mean"] == pytest.approx(kld.uniform_kld(c, 1e-10, "model_truth"))
+    stored = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert stored["protocol"] == dict(direction="truth_model", aggregation="product", epsilon=1e-10,
+                                      region="monte_carlo", outliers=True, max_range_readings="keep")
     # the baselines at the cell centre score differently from the Monte-Carlo average; uniform does not change
     cen = kld.run(room, sensor, tmp_path / "c", models=models, model_library=lib, region="centre", **TINY)
     assert cen["units"]["uniform/7"]["kld"] == a["units"]["uniform/7"]["kld"]
@@ -106,11 +113,65 @@ def test_protocol_options_in_the_experiment(room, setting, tmp_path):
     assert all(math.isfinite(x) for x in drop["units"]["beam/7"]["kld_per_true_cell"])
 
 
+def test_default_config_reads_the_text():
+    cfg = kld.KLDConfig()
+    assert (cfg.direction, cfg.aggregation) == ("truth_model", "product")
+    assert cfg.epsilon_sensitivity == [1e-6, 1e-10, 1e-20] and 64 <= cfg.region_samples <= 256
+
+
+def test_epsilon_sensitivity_of_each_direction():
+    """The uniform posterior in closed form at each epsilon: KL(model || truth) grows like
+    -log eps (the tiny value decides it), KL(truth || model) moves by less than 1e-3 nats."""
+    c, eps = 50, [1e-6, 1e-10, 1e-20]
+    per_scan = torch.zeros(2, 3, c)  # two true cells, three scans, a flat posterior
+    table = kld.kld_by_epsilon(per_scan, [4, 17], eps)
+    assert list(table) == ["1e-06", "1e-10", "1e-20"]
+    for e in eps:
+        row = table[f"{e:g}"]
+        for a in kld.AGGREGATIONS:
+            for d in kld.DIRECTIONS:
+                assert row[f"{d}/{a}"] == pytest.approx(kld.uniform_kld(c, e, d), rel=1e-9)
+    mt = [table[f"{e:g}"]["model_truth/sum"] for e in eps]
+    tm = [table[f"{e:g}"]["truth_model/product"] for e in eps]
+    assert mt[2] - mt[0] > 30 and max(tm) - min(tm) < 1e-3
+
+
+def test_one_scan_stats_by_hand():
+    """Two scans, three cells, true cell 0: scan 1 is far more likely at cell 2 than any scan
+    anywhere else, so the summed likelihoods pick cell 2 (the one scan decides), while the
+    product prefers the true cell by (0 + 0) - (-30 + 5) = 25 nats."""
+    ll = torch.tensor([[[0.0, -1.0, -30.0], [0.0, -2.0, 5.0]]], dtype=torch.float64)
+    st = kld.one_scan_stats(ll, [0])
+    assert st["decided"] == 1.0 and st["decided_per_true_cell"] == [True]
+    assert st["product_margin_median"] == pytest.approx(25.0)
+    assert st["top_scan_weight_median"] == pytest.approx(1 / (1 + math.exp(-35.0)))
+    # the same scans when scan 1 peaks at the true cell: the winner is the true cell, margin 0
+    ll2 = ll.clone()
+    ll2[0, 1] = torch.tensor([5.0, -2.0, 0.0])
+    st2 = kld.one_scan_stats(ll2, [0])
+    assert st2["decided"] == 1.0 and st2["product_margin_median"] == 0.0
+    # a flat posterior has no unique winner: nothing is decided
+    assert kld.one_scan_stats(torch.zeros(1, 2, 3), [0])["decided"] == 0.0
+
+
 @pytest.mark.parametrize("key, value", [("direction", "up"), ("aggregation", "mean"), ("region", "corner"),
                                         ("max_range_readings", "score")])
 def test_invalid_protocol_settings_name_the_key(room, setting, tmp_path, key, value):
     sensor, lib = setting
     with pytest.raises(ValueError, match=f"experiment.{key} must be one of"):
+        kld.run(room, sensor, tmp_path, models=["uniform"], model_library=lib, **{**TINY, key: value})
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("region_samples", 0, "experiment.region_samples must be >= 1"),
+    ("region_samples", [8, "x"], "experiment.region_samples"),
+    ("epsilon_sensitivity", [1e-6, 0.0], "experiment.epsilon_sensitivity"),
+    ("oracle", "yes", "experiment.oracle must be true or false"),
+    ("untempered", 1, "experiment.untempered must be true or false"),
+])
+def test_invalid_study_settings_name_the_key(room, setting, tmp_path, key, value, match):
+    sensor, lib = setting
+    with pytest.raises(ValueError, match=match):
         kld.run(room, sensor, tmp_path, models=["uniform"], model_library=lib, **{**TINY, key: value})
 
 

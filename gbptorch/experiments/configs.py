@@ -92,19 +92,26 @@ class KLDConfig:
     bounds: Optional[List[float]] = _list(0.0, 10.0, 0.0, 8.0)  # [xmin, xmax, ymin, ymax] m; null: whole map
     cell_size: float = 0.5                  # m
     heading_bins: int = 8                   # 45 degree cells
-    samples: int = 16                       # poses per cell for p(z | X)
+    samples: int = 16                       # oversample x samples candidates per cell decide its free fraction
+    # poses per cell for p(z | X), the same for every model (the GBP's local model, the point models'
+    # Monte-Carlo average, the oracle); int or list (the first is the headline unit, the others add
+    # <model>/<beams>/S<n> on the first n of the same poses); null: `samples`
+    region_samples: Any = 128
     oversample: int = 4                     # candidates per sample when looking for free poses
     min_free_fraction: float = 0.25         # a cell belongs to the state space if this much of it is free
     clearance: float = 0.0                  # m, sample / test poses keep this far from obstacles
     num_true_cells: Optional[int] = 20      # seeded subset of true cells (null: all)
     test_scans: int = 5                     # test scans per true cell
     epsilon: float = 1e-10                  # added to the empty cells of the ground truth
+    epsilon_sensitivity: Optional[List[float]] = _list(1e-6, 1e-10, 1e-20)  # every variant also at these
     # the protocol (module docstring of kld.py; every variant of direction x aggregation is stored)
-    direction: str = "model_truth"          # KL(model || truth), the paper's formula | truth_model: KL(truth || model)
-    aggregation: str = "sum"                # sum of the scans' likelihoods (the paper) | product (log-likelihoods add)
+    direction: str = "truth_model"          # KL(truth || model) | model_truth: KL(model || truth), literally
+    aggregation: str = "product"            # the scans' log-likelihoods summed | sum: their likelihoods summed
     region: str = "monte_carlo"             # point models: average over the cell's samples | centre: at the centre
     outliers: bool = True                   # test scans with the sensor's short / max / random readings
     max_range_readings: str = "keep"        # keep | drop (invalid for every model)
+    oracle: bool = True                     # with a GBP in models: also oracle_gaussian (per-cell moment-matched)
+    untempered: bool = True                 # also score each tempered GBP untempered (<name>_untempered)
     cache_casts: bool = True                # keep the cells' ray casts in the run folder (resume)
     cache_dir: Optional[str] = None         # override the models' cache_dir (GBP fits)
 
