@@ -54,10 +54,16 @@ def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
     # 2**70 would be truncated or overflow)
     seed = integer(cfg.seed, "seed", low=0, high=2**63 - 1)
     output_dir.mkdir(parents=True, exist_ok=True)
-    (output_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    grid = instantiate(cfg.map)
     exp_cfg = OmegaConf.to_container(cfg.experiment, resolve=True)
     name = exp_cfg.pop("name")
+    # an experiment with its own map (replay: a map_server yaml, or built from the log) does not
+    # use the map group: config.yaml and the log say so instead of naming the group's map
+    own_map = exp_cfg.get("map", "config") != "config"
+    record = OmegaConf.to_container(cfg, resolve=True)
+    if own_map:
+        record["map"] = {"unused": f"experiment.map={exp_cfg['map']} (the map the experiment reads or builds)"}
+    (output_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(record)))
+    grid = None if own_map else instantiate(cfg.map)
     experiment = instantiate(exp_cfg, _partial_=True, _convert_="all")  # plain lists and dicts
     sensor = OmegaConf.to_container(cfg.sensor, resolve=True)
     # the model / filter configs go to experiments that take them (simulate does not)
@@ -66,7 +72,10 @@ def run_experiment(cfg: DictConfig, output_dir: Path) -> dict:
     for key in ("model", "model_library", "filter"):
         if key in params and key in cfg:
             extra[key] = OmegaConf.to_container(cfg[key], resolve=True)
-    log.info("experiment %s on map %s (%s)", name, grid.name, grid)
+    if own_map:
+        log.info("experiment %s on its own map (experiment.map=%s)", name, exp_cfg["map"])
+    else:
+        log.info("experiment %s on map %s (%s)", name, grid.name, grid)
     results = experiment(grid=grid, sensor=sensor, output_dir=output_dir, seed=seed, device=cfg.device,
                          **extra)
     log.info("results written to %s", output_dir)

@@ -181,7 +181,11 @@ def test_replay_global_and_explicit_init(hydra_conf, files, tmp_path, sim_run):
     (["experiment.odometry=wheel"], ValueError, "experiment.odometry must be one of"),
     (["experiment.ground_truth=gps"], ValueError, "experiment.ground_truth must be one of"),
     (["experiment.stride=0"], ValueError, "experiment.stride must be >= 1"),
-    (["experiment.num_beams=500"], ValueError, "experiment.num_beams=500 exceeds the log's 61 beams"),
+    (["experiment.motion=learned"], ValueError, "experiment.motion must be one of"),
+    (["experiment.motion=fit", "experiment.ground_truth=none", "experiment.init=[1.0,1.0,0.0]"], ValueError,
+     "experiment.motion=fit needs ground truth"),
+    (["experiment.ground_truth=/ground_truth"], ValueError, "for a ROS bag, a pose topic"),
+    (["experiment.calibration_steps=-1"], ValueError, "experiment.calibration_steps must be >= 0"),
     (["experiment.init=somewhere"], ValueError, "experiment.init must be"),
     (["experiment.init_std=[0.1,0.1]"], ValueError, "experiment.init_std must have 3 entries"),
     (["experiment.start=1000"], ValueError, "experiment.start=1000 leaves no steps"),
@@ -222,20 +226,83 @@ def test_particle_filter_run_returns_the_update_infos(office, sim_run):
 
 # ------------------------------------------------------------------------------ the Intel log
 @pytest.mark.slow
-def test_replay_intel_log(hydra_conf, shared_file, tmp_path):
+@pytest.mark.parametrize("model", ["likelihood_field", "gbp"])
+def test_replay_intel_log_with_the_defaults(hydra_conf, shared_file, tmp_path, model):
+    """The documented replay of a corrected log: no setting but the split into map and tracked
+    scans; the motion noise is fitted, the GBP calibrated, and the filter tracks."""
     log = shared_file("intel", "intel-corrected.log.gz")
     cfg = compose(config_name="config", overrides=[
-        "experiment=replay", f"experiment.log={log}", "experiment.range_max=30", "experiment.map_stride=2",
-        "experiment.start=1", "experiment.stride=2", "experiment.max_steps=60", "experiment.num_beams=61",
-        "experiment.map_settings={carve_max_range: false, l_free: -0.2}",
-        "experiment.num_particles=300", "model=likelihood_field", "model.sigma_hit=0.1",
-        "filter.motion.alpha1=0.03", "filter.motion.alpha2=0.01", "filter.motion.alpha3=0.01",
-        "filter.motion.alpha4=0.02"])
+        "experiment=replay", f"experiment.log={log}", "experiment.map_stride=2", "experiment.start=1",
+        "experiment.stride=2", "experiment.max_steps=60", f"model={model}",
+        f"experiment.cache_dir={tmp_path / 'cache'}"])
     results = train_eval.run_experiment(cfg, tmp_path)
     assert results["odometry"] == "rebuilt" and results["ground_truth"] is True
-    rows = _rows(tmp_path / "trajectory_likelihood_field.csv")
+    rows = _rows(tmp_path / f"trajectory_{model}.csv")
     assert len(rows) == 60 and [int(r["index"]) for r in rows[:3]] == [1, 3, 5]
     err = torch.tensor([float(r["position_error"]) for r in rows])
-    assert float(err.median()) < 0.2, err
-    assert all(1.0 <= float(r["ess"]) <= 300 for r in rows)
+    assert float(err.median()) < 0.15, err
+    assert float(torch.tensor([float(r["ess"]) for r in rows]).mean()) > 10  # no collapse to a few particles
     assert (tmp_path / "replay_trajectory.png").stat().st_size > 10_000
+    learned = results["units"][model]["learned"]
+    assert learned["motion"]["records"] > 1000
+    if model == "gbp":
+        assert 0 < learned["calibration"]["outlier_probability"] < 0.5
+
+
+def test_replay_learns_the_motion_noise_and_records_it(hydra_conf, files, tmp_path):
+    """Motion fitted on the records between the tracked ones, written next to the results with
+    the model's calibration; config.yaml names the map actually used, not the map group's."""
+    cfg = compose(config_name="config", overrides=_overrides(files, "experiment.stride=2", "experiment.start=1",
+                                                             "experiment.num_beams=500", "experiment.max_steps=15"))
+    results = train_eval.run_experiment(cfg, tmp_path)
+    fit = results["motion_fit"]
+    assert fit["fitted_on"] == "records between the tracked ones" and fit["records"] == STEPS // 2
+    # the simulated odometry noise: alphas 0.0025 (the fit sees steps of two records)
+    assert 1e-4 < fit["motion"]["alpha3"] < 0.05, fit
+    learned = json.loads((tmp_path / "learned_likelihood_field.json").read_text())
+    assert learned["motion"] == fit and learned["calibration"] == {}
+    assert results["num_beams"] == 61  # the log has 61 beams: all of them
+    saved = (tmp_path / "config.yaml").read_text()
+    assert f"experiment.map={files['map']}" in saved and "office(" not in saved
+    # motion=config: the filter group's motion, nothing fitted
+    off = train_eval.run_experiment(compose(config_name="config", overrides=_overrides(
+        files, "experiment.motion=config", "experiment.max_steps=5")), tmp_path / "config")
+    assert off["motion_fit"] is None
+
+
+def test_replay_of_a_bag_with_a_ground_truth_topic(hydra_conf, files, tmp_path, sim_run):
+    pytest.importorskip("rosbags")
+    from test_rosbag import Bag, ns_of
+
+    bag = Bag(tmp_path / "sim", 2)
+    t = [0.2 * k for k in range(STEPS)]
+    ranges = sim_run.scans.ranges.numpy()
+    inc = float(sim_run.scans.angles[1] - sim_run.scans.angles[0])
+    msgs = {"/scan": [(ns_of(tk) + 1000, bag.scan(ns_of(tk), ranges[k], angle_min=-math.pi / 2, inc=inc, rmin=0.0,
+                                                  rmax=RANGE_MAX)) for k, tk in enumerate(t)],
+            "/odom": [(ns_of(tk), bag.odom(ns_of(tk), sim_run.odometry[k].tolist())) for k, tk in enumerate(t)],
+            "/ground_truth": [(ns_of(tk), bag.truth("geometry_msgs/msg/PoseStamped", ns_of(tk),
+                                                    sim_run.true_poses[k].tolist())) for k, tk in enumerate(t)],
+            "/tf_static": [(ns_of(0.0), bag.tf(ns_of(0.0), [("base_link", "laser", (0.0, 0.0, 0.0), 0.0)]))]}
+    path = bag.write(msgs)
+    over = [o for o in _overrides(files) if not o.startswith(("experiment.log=", "experiment.range_max"))]
+    cfg = compose(config_name="config", overrides=over + [f"experiment.log={path}",
+                                                          "experiment.ground_truth=/ground_truth"])
+    results = train_eval.run_experiment(cfg, tmp_path / "out")
+    assert results["ground_truth"] is True and results["motion_fit"]["fitted_on"] == "the tracked records"
+    rows = _rows(tmp_path / "out" / "trajectory_likelihood_field.csv")
+    true = torch.tensor([[float(r["true_x"]), float(r["true_y"])] for r in rows], dtype=torch.float64)
+    torch.testing.assert_close(true, sim_run.true_poses[:, :2].double(), atol=1e-5, rtol=0)
+    err = torch.tensor([float(r["position_error"]) for r in rows])
+    assert float(err.mean()) < 0.15, err
+    with pytest.raises(ValueError, match="experiment.ground_truth=/gt: .*no topic '/gt'"):
+        train_eval.run_experiment(compose(config_name="config", overrides=over + [
+            f"experiment.log={path}", "experiment.ground_truth=/gt"]), tmp_path / "bad")
+
+
+def test_replay_defaults_are_the_protocols():
+    """One source: replay calibrates on as many scans as the real-log protocol."""
+    from gbptorch.experiments.configs import ReplayConfig
+    from gbptorch.experiments.real_log import CALIBRATION_STEPS
+
+    assert ReplayConfig().calibration_steps == CALIBRATION_STEPS

@@ -159,11 +159,13 @@ class ReplayConfig:
     map_offset: int = 0
     map_settings: Any = None                # map=build: build_map arguments (resolution, l_free, ...)
     models: Optional[List[str]] = None      # null: the `model` group's choice
-    num_beams: Optional[int] = None         # null: all of the log's beams; else an evenly spaced subset
+    num_beams: Optional[int] = 61           # an evenly spaced subset (all when the log has fewer); null: all
     num_particles: Optional[int] = None     # null: the filter config's
     odometry: str = "auto"                  # auto | log | rebuilt (raw odometry of a corrected CARMEN log)
-    ground_truth: str = "auto"              # auto | laser | none
-    range_max: Optional[float] = None       # m; null: the log's (FLASER: 81.8)
+    ground_truth: str = "auto"              # auto | laser | none | a ROS bag's pose topic (e.g. /ground_truth)
+    motion: str = "auto"                    # auto (fitted when there is ground truth, else filter.motion) | fit | config
+    calibration_steps: int = 20             # the model learns its per-log settings from the first scans (0: none)
+    range_max: Optional[float] = None       # m; null: the log's (CARMEN: its largest reading)
     range_min: Optional[float] = None       # m; null: the log's (CARMEN: 0)
     start: int = 0                          # first step
     stride: int = 1                         # every stride-th scan

@@ -7,8 +7,8 @@ Inputs (:class:`~gbptorch.experiments.configs.ReplayConfig`, ``experiment=replay
   its ``.db3`` / ``.mcap``: :func:`gbptorch.data.rosbag.read_rosbag` with the ``rosbag``
   arguments); ``log_format: carmen | rosbag`` overrides the choice by suffix. The scans are the
   FLASER records (else ROBOTLASER1; a bag's LaserScan messages), with ``range_max`` /
-  ``range_min`` overriding what the log states (:func:`~gbptorch.data.carmen.to_laser_scan`;
-  the Intel log is used with 30 m, :data:`~gbptorch.data.datasets.INTEL_RANGE_MAX`).
+  ``range_min`` overriding what the log states (:func:`~gbptorch.data.carmen.to_laser_scan`; a
+  CARMEN log's ``range_max`` is its largest reading, :func:`~gbptorch.data.carmen.largest_reading`).
 * ``map``: a ROS map_server yaml (:func:`gbptorch.maps.io.load_map`), ``build`` (the map is
   built from the log's scans ``map_offset::map_stride`` at the laser records' poses with
   :func:`gbptorch.mapping.build_map` and ``map_settings``, and saved as ``map.yaml`` in the run
@@ -16,7 +16,8 @@ Inputs (:class:`~gbptorch.experiments.configs.ReplayConfig`, ``experiment=replay
   synthetic map). With a yaml or ``build``, the ``map`` config group is not used.
 * the model(s): ``models`` (null: the ``model`` group's choice; names from ``model_library``),
   the filter: the ``filter`` group (``num_particles`` overrides its particle count),
-  ``num_beams`` (null: all of the log's beams; else an evenly spaced subset). The ``sensor``
+  ``num_beams`` (an evenly spaced subset, default 61; all of them when the log has fewer or
+  ``num_beams`` is null: with correlated beams more of them add little but time). The ``sensor``
   group gives only the caster type (``caster`` overrides it): the beams, their angles and the
   range limits come from the log.
 * ``odometry``: ``log`` (the laser records' odometry poses: CARMEN's ``odom_*`` / ``robot_*``, a
@@ -24,8 +25,20 @@ Inputs (:class:`~gbptorch.experiments.configs.ReplayConfig`, ``experiment=replay
   log, :func:`~gbptorch.data.carmen.raw_odometry_from_corrected`; laser records outside the ODOM
   records' span are left out) or ``auto`` (``rebuilt`` for a CARMEN log whose ODOM records
   restart at the laser records' poses, i.e. a corrected log; else ``log``).
-* ``ground_truth``: ``laser`` (the laser records' poses), ``none`` or ``auto`` (a CARMEN log's
-  laser poses unless they equal the odometry used, i.e. a raw log; a bag has none).
+* ``ground_truth``: ``laser`` (the laser records' poses), ``none``, ``auto`` (a CARMEN log's
+  laser poses unless they equal the odometry used, i.e. a raw log; a bag has none) or, for a ROS
+  bag, the name of a pose topic (``nav_msgs/Odometry``, ``geometry_msgs/PoseStamped`` or
+  ``PoseWithCovarianceStamped``, e.g. ``/ground_truth``; :func:`~gbptorch.data.rosbag.read_rosbag`'s
+  ``truth_topic``): the laser's reference pose at every scan.
+* ``motion``: ``auto`` (fitted when the log has ground truth, else the ``filter.motion`` config),
+  ``fit`` (always fitted; needs ground truth) or ``config``. The fit
+  (:func:`~gbptorch.motion.fit_motion_noise`: the four alphas, the noise floor and the Student-t
+  tails) uses the records between the tracked ones (rows ``start + 1 :: stride`` when
+  ``stride > 1``: records the filter is not scored on), else the tracked rows themselves.
+* ``calibration_steps``: after this many updates the model learns its per-log settings from
+  those scans at the filter's estimates (:meth:`~gbptorch.models.MeasurementModel.calibrate`:
+  the GBP's outlier rate and range offset); ``0``: none. The learned values (motion noise and
+  calibration) are in ``results.json`` (``learned``) and ``learned_<m>.json``.
 * the steps: scans ``start::stride`` (of those with odometry), at most ``max_steps``.
 * ``init``: ``truth`` (the first step's ground-truth pose, particles with ``init_std``),
   ``global`` (uniform over the free space) or a pose ``[x, y, theta]`` (with ``init_std``).
@@ -41,16 +54,14 @@ models); ``replay.csv`` (the summaries).
 
 Command lines::
 
-    # the Intel log (shared data sets): the map from the even scans at their corrected poses,
-    # the odd scans tracked with the rebuilt raw odometry, 61 beams, likelihood field (~1 min)
-    python train_eval.py experiment=replay experiment.log=../shared/datasets/intel/intel-corrected.log.gz \\
-        experiment.range_max=30 experiment.map_stride=2 experiment.start=1 experiment.stride=2 \\
-        experiment.num_beams=61 'experiment.map_settings={carve_max_range: false, l_free: -0.2}' \\
-        experiment.num_particles=500 filter.motion.alpha1=0.03 filter.motion.alpha2=0.01 \\
-        filter.motion.alpha3=0.01 filter.motion.alpha4=0.02 model.sigma_hit=0.1
-    # a bag on a map_server map
+    # a corrected CARMEN log (the shared ACES log): the map from the even scans at their
+    # corrected poses, the odd scans tracked with the rebuilt raw odometry, the motion noise
+    # fitted on the even scans, the GBP with its defaults
+    python train_eval.py experiment=replay experiment.log=../shared/datasets/aces/aces.clf \\
+        experiment.map_stride=2 experiment.start=1 experiment.stride=2 model=gbp
+    # a bag with a reference pose topic on a map_server map
     python train_eval.py experiment=replay experiment.log=run.bag experiment.map=maps/lab.yaml \\
-        experiment.init=[1.0,2.0,0.0] 'experiment.rosbag={scan_topic: /scan, odom_topic: /odom}'
+        experiment.ground_truth=/ground_truth 'experiment.rosbag={scan_topic: /scan, odom_topic: /odom}'
 """
 
 from __future__ import annotations
@@ -69,10 +80,12 @@ from gbptorch.experiments.component_configs import filter_config
 from gbptorch.experiments.configs import ReplayConfig, experiment
 from gbptorch.experiments.common import (
     ResultsStore, Sensor, build_filter, build_model, check_device, check_float, check_floats, check_int,
-    make_generator, model_configs, model_signature, run_signature, write_csv,
+    make_generator, model_configs, model_signature, run_signature, write_csv, write_json,
 )
+from gbptorch.experiments.real_log import CALIBRATION_STEPS, track_log
 from gbptorch.geometry import compose, relative, wrap_angle
 from gbptorch.maps.grid import OccupancyGrid
+from gbptorch.motion import fit_motion_noise
 from gbptorch.plotting import plot_map, save_figure
 
 __all__ = ["run", "ReplayLog", "load_log", "replay"]
@@ -80,7 +93,8 @@ __all__ = ["run", "ReplayLog", "load_log", "replay"]
 _LOG = logging.getLogger("gbptorch")
 
 _ODOMETRY = ("auto", "log", "rebuilt")
-_GROUND_TRUTH = ("auto", "laser", "none")
+_GROUND_TRUTH = ("auto", "laser", "none")  # or a ROS bag's pose topic
+_MOTION = ("auto", "fit", "config")
 _FORMATS = ("auto", "carmen", "rosbag")
 _BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 
@@ -126,12 +140,22 @@ def load_log(path, log_format: str = "auto", odometry: str = "auto", ground_trut
     if fmt == "rosbag":
         from gbptorch.data.rosbag import read_rosbag
 
+        bag_args = dict(rosbag or {})
+        if ground_truth not in _GROUND_TRUTH:
+            bag_args["truth_topic"] = ground_truth
         try:
-            data = read_rosbag(p, **dict(rosbag or {}))
+            data = read_rosbag(p, **bag_args)
         except TypeError as exc:
             raise ValueError(f"experiment.rosbag: {exc} (read_rosbag's arguments)") from None
+        except ValueError as exc:
+            if ground_truth not in _GROUND_TRUTH:
+                raise ValueError(f"experiment.ground_truth={ground_truth}: {exc}") from None
+            raise
         recs = data.laser
     else:
+        if ground_truth not in _GROUND_TRUTH:
+            raise ValueError(f"experiment.ground_truth must be one of {list(_GROUND_TRUTH)} or, for a ROS bag, a "
+                             f"pose topic; {p} is a CARMEN log, got {ground_truth!r}")
         data = read_carmen(p)
         recs = data.flaser if data.flaser is not None else data.robotlaser
     if recs is None or len(recs) == 0:
@@ -143,7 +167,10 @@ def load_log(path, log_format: str = "auto", odometry: str = "auto", ground_trut
         if odometry == "rebuilt":
             raise ValueError("experiment.odometry=rebuilt needs a corrected CARMEN log; a bag's odometry is 'log'")
         source, odom = "log", laser_poses  # the laser pose in the odometry frame
-        truth = laser_poses if ground_truth == "laser" else None
+        if ground_truth not in _GROUND_TRUTH:
+            truth = data.truth_poses.to(torch.float64)
+        else:
+            truth = laser_poses if ground_truth == "laser" else None
     else:
         corrected = False
         if data.odom is not None and len(data.odom):
@@ -213,33 +240,46 @@ def _load_grid(map_spec: Any, grid: Optional[OccupancyGrid], data: ReplayLog, ma
     return load_map(p)
 
 
-def replay(filt, data: ReplayLog, steps: Sequence[int]) -> tuple[torch.Tensor, list]:
-    """Run ``filt`` over the rows ``steps`` of ``data`` from its current belief: the estimates
-    ``(S, 3)`` float64 and the :class:`~gbptorch.filters.UpdateInfo` of each update
-    (:meth:`ParticleFilter.run <gbptorch.filters.ParticleFilter.run>` with ``return_info``; any
-    other filter through the :class:`~gbptorch.filters.Filter` protocol)."""
-    from gbptorch.filters import ParticleFilter
+def replay(filt, data: ReplayLog, steps: Sequence[int], calibration_steps: int = CALIBRATION_STEPS
+           ) -> tuple[torch.Tensor, list, dict]:
+    """Run any filter (:class:`~gbptorch.filters.Filter`) over the rows ``steps`` of ``data`` from
+    its current belief, the model calibrated on the first ``calibration_steps`` scans
+    (:func:`~gbptorch.experiments.real_log.track_log`): the estimates ``(S, 3)`` float64, the
+    :class:`~gbptorch.filters.UpdateInfo` of each update and the model's learned values."""
+    return track_log(filt, data.odometry, data.scans, steps, calibration_steps, source=Path(data.path).name)
 
-    if isinstance(filt, ParticleFilter):
-        return filt.run(data.odometry, data.scans, steps, return_info=True)
-    est, infos = [], []
-    for k, i in enumerate(steps):
-        if k:
-            filt.predict(data.odometry[steps[k - 1]], data.odometry[i])
-        infos.append(filt.update(data.scans[i]))
-        est.append(filt.estimate()[0].to(torch.float64).cpu())
-    return torch.stack(est), infos
+
+def _fit_motion(data: ReplayLog, steps: Sequence[int], stride: int, mode: str) -> Optional[dict]:
+    """The motion noise fitted to the log's ground truth (module docstring), or ``None``."""
+    if mode == "config" or (mode == "auto" and data.truth is None):
+        return None
+    if data.truth is None:
+        raise ValueError(f"experiment.motion=fit needs ground truth, and {data.path} has none; set "
+                         f"experiment.motion=config (the filter.motion settings) or name the ground truth")
+    if stride > 1:
+        rows, used = list(range((steps[0] + 1) % stride, len(data), stride)), "records between the tracked ones"
+    else:
+        rows, used = list(steps), "the tracked records"
+    if len(rows) < 5:
+        rows, used = list(steps), "the tracked records"
+    try:
+        fit = fit_motion_noise(data.odometry[rows], data.truth[rows])
+    except ValueError as exc:
+        raise ValueError(f"experiment.motion={mode}: fitting the motion noise to the ground truth of {data.path} "
+                         f"failed: {exc}") from None
+    _LOG.info("replay: motion noise fitted on %d %s: %s", len(rows), used, fit)
+    return dict(motion=fit.settings(), records=len(rows), fitted_on=used)
 
 
 @experiment(ReplayConfig)
-def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
+def run(grid: Optional[OccupancyGrid], sensor: Mapping[str, Any], output_dir, seed: int = 0, device="cpu", *,
         model: Optional[Mapping[str, Any]] = None, model_library: Optional[Mapping[str, Any]] = None,
         filter: Optional[Mapping[str, Any]] = None, models: Any, log: Optional[str], log_format: str, map: Any,
         map_stride: int, map_offset: int, map_settings: Optional[Mapping[str, Any]], num_beams: Optional[int],
         num_particles: Optional[int], odometry: str, ground_truth: str, range_max: Optional[float],
         range_min: Optional[float], start: int, stride: int, max_steps: Optional[int], init: Any,
         init_std: Sequence[float], caster: Optional[str], rosbag: Optional[Mapping[str, Any]],
-        cache_dir: Optional[str]) -> dict:
+        motion: str, calibration_steps: int, cache_dir: Optional[str]) -> dict:
     """Replay the log (module docstring); returns the results dict (also in ``results.json``)."""
     params = dict(locals())
     check_device(device)
@@ -249,8 +289,12 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         raise ValueError(f"experiment.log_format must be one of {list(_FORMATS)}, got {log_format!r}")
     if odometry not in _ODOMETRY:
         raise ValueError(f"experiment.odometry must be one of {list(_ODOMETRY)}, got {odometry!r}")
-    if ground_truth not in _GROUND_TRUTH:
-        raise ValueError(f"experiment.ground_truth must be one of {list(_GROUND_TRUTH)}, got {ground_truth!r}")
+    if not isinstance(ground_truth, str) or not ground_truth.strip():
+        raise ValueError(f"experiment.ground_truth must be one of {list(_GROUND_TRUTH)} or a ROS bag's pose topic, "
+                         f"got {ground_truth!r}")
+    if motion not in _MOTION:
+        raise ValueError(f"experiment.motion must be one of {list(_MOTION)}, got {motion!r}")
+    check_int("experiment.calibration_steps", calibration_steps, minimum=0)
     if map is None or (isinstance(map, str) and not map.strip()):
         raise ValueError("experiment.map must be a map_server yaml path, 'build' or 'config', got "
                          f"{map!r}")
@@ -285,6 +329,8 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     if not steps:
         raise ValueError(f"experiment.start={start} leaves no steps of the {len(data)} scans with odometry")
     the_map = _load_grid(map, grid, data, map_stride, map_offset, map_settings or {}, out).to(device)
+    _LOG.info("replay %s (%d steps, %s odometry, %s) on map %s", data.path, len(steps), data.odometry_source,
+              "with ground truth" if data.truth is not None else "no ground truth", the_map)
     scans = data.scans if num_beams is None else _subsample(data.scans, num_beams)
     scans = scans.to(device=device, dtype=torch.get_default_dtype())
     data.scans = scans
@@ -296,6 +342,9 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
     sens = Sensor(scans.angles, rc, ScanSimulator(rc, range_min=float(scans.range_min)), float(scans.range_min),
                   float(scans.range_max))
 
+    fitted = _fit_motion(data, steps, stride, motion)
+    if fitted is not None:
+        fcfg["motion"] = {**dict(fcfg.get("motion") or {}), **fitted["motion"]}
     settings = run_signature(params, the_map, filter=fcfg, log_fingerprint=_fingerprint(Path(log)),
                              map_source=str(map), caster=caster_kind, odometry_used=data.odometry_source)
     store = ResultsStore(out / "results.json", settings,
@@ -318,9 +367,11 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
             mean = data.truth[first] if init == "truth" else torch.tensor(init_pose, dtype=torch.float64)
             filt.initialize_gaussian(mean, torch.diag(std ** 2))
         t0 = time.perf_counter()
-        est, infos = replay(filt, data, steps)
+        est, infos, calibrated = replay(filt, data, steps, calibration_steps)
         sec = (time.perf_counter() - t0) / len(steps)
         unit = _unit(name, data, steps, est.cpu(), infos, sec)
+        unit["learned"] = dict(motion=fitted, calibration=calibrated)
+        write_json(dict(model=name, **unit["learned"]), out / f"learned_{_safe(name)}.json")
         store.put(name, unit, usig)
         s = unit["summary"]
         _LOG.info("replay %-16s %d steps: mean error %s, %d reinitialisations, mean ESS %s (%.3f s/step)", name,
@@ -332,7 +383,7 @@ def run(grid: OccupancyGrid, sensor: Mapping[str, Any], output_dir, seed: int = 
         _plot_steps(name, u, out / f"replay_{_safe(name)}.png")
     write_csv([dict(model=name, **u["summary"]) for name, u in units.items()], out / "replay.csv")
     _plot_trajectory(the_map, data, steps, units, out / "replay_trajectory.png")
-    store.update(summary={name: u["summary"] for name, u in units.items()},
+    store.update(summary={name: u["summary"] for name, u in units.items()}, motion_fit=fitted,
                  total_seconds=time.perf_counter() - t_start)
     return store.data
 
@@ -342,8 +393,11 @@ def _safe(name: str) -> str:
 
 
 def _subsample(scans, num_beams: int):
-    if num_beams > scans.num_beams:
-        raise ValueError(f"experiment.num_beams={num_beams} exceeds the log's {scans.num_beams} beams")
+    if num_beams >= scans.num_beams:
+        if num_beams > scans.num_beams:
+            _LOG.info("replay: the log has %d beams (experiment.num_beams=%d): all of them are used", scans.num_beams,
+                      num_beams)
+        return scans
     return scans.subsample(num_beams)
 
 
