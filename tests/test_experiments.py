@@ -85,6 +85,46 @@ def test_wilson_and_mean_ci():
     assert ci["mean"] == 2.0 and ci["ci_low"] < 2.0 < ci["ci_high"]
 
 
+def test_wilson_interval_equals_the_closed_form():
+    """Wilson score interval by hand: centre (p + z^2/2n) / (1 + z^2/n), half-width
+    z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n), z the 97.5 % normal quantile."""
+    z = 1.959963984540054
+    for k, n in [(5, 10), (3, 7), (1, 20)]:
+        p = k / n
+        den = 1 + z * z / n
+        centre = (p + z * z / (2 * n)) / den
+        half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+        assert common.wilson_interval(k, n) == pytest.approx((centre - half, centre + half), rel=1e-12)
+    # k = 0: the lower bound is 0, the upper one (z^2/n) / (1 + z^2/n)
+    assert common.wilson_interval(0, 10) == pytest.approx((0.0, (z * z / 10) / (1 + z * z / 10)), rel=1e-12)
+    assert common.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_exact_proportion_interval_equals_the_closed_form():
+    """Clopper-Pearson with k = 0 or k = n: the bound is (alpha / 2)^(1/n)."""
+    assert common.proportion_interval(0, 10, method="exact") == pytest.approx((0.0, 1 - 0.025 ** 0.1), rel=1e-12)
+    assert common.proportion_interval(10, 10, method="exact") == pytest.approx((0.025 ** 0.1, 1.0), rel=1e-12)
+    assert common.proportion_interval(4, 0, method="exact") == (0.0, 1.0)
+
+
+def test_mean_ci_equals_the_closed_form():
+    """Student-t with 2 degrees of freedom has the quantile (2q - 1) / sqrt(2 q (1 - q))."""
+    q = 0.975
+    t2 = (2 * q - 1) / math.sqrt(2 * q * (1 - q))
+    ci = common.mean_ci([1.0, 2.0, 6.0])  # mean 3, std sqrt(7), sem sqrt(7/3)
+    assert (ci["mean"], ci["n"]) == (3.0, 3) and ci["std"] == pytest.approx(math.sqrt(7.0), rel=1e-14)
+    half = t2 * math.sqrt(7.0 / 3.0)
+    assert (ci["ci_low"], ci["ci_high"]) == pytest.approx((3.0 - half, 3.0 + half), rel=1e-12)
+    q = 0.95  # level 0.9
+    half = (2 * q - 1) / math.sqrt(2 * q * (1 - q)) * math.sqrt(7.0 / 3.0)
+    ci = common.mean_ci([1.0, 2.0, 6.0], level=0.9)
+    assert (ci["ci_low"], ci["ci_high"]) == pytest.approx((3.0 - half, 3.0 + half), rel=1e-12)
+    assert common.mean_ci([4.0]) == dict(mean=4.0, std=0.0, n=1, ci_low=4.0, ci_high=4.0)
+    assert common.mean_ci([2.5, 2.5, 2.5]) == dict(mean=2.5, std=0.0, n=3, ci_low=2.5, ci_high=2.5)
+    empty = common.mean_ci([])
+    assert empty["n"] == 0 and all(math.isnan(empty[k]) for k in ("mean", "std", "ci_low", "ci_high"))
+
+
 # ------------------------------------------------------------------------------ kld
 def test_kl_binary_and_uniform_closed_form():
     c, eps = 7, 1e-3

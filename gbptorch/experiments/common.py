@@ -42,8 +42,8 @@ from gbptorch.validation import integer, number
 __all__ = [
     "Sensor", "build_sensor", "write_json", "to_jsonable", "build_model", "build_filter", "build_motion",
     "make_generator", "derive_seed", "grid_key", "ResultsStore", "write_csv", "mean_ci", "wilson_interval",
-    "model_configs", "filter_fraction_within", "filter_estimate", "progress", "check_device", "check_int",
-    "check_ints", "check_float", "check_floats", "run_signature", "model_signature",
+    "proportion_interval", "model_configs", "filter_fraction_within", "filter_estimate", "progress", "check_device",
+    "check_int", "check_ints", "check_float", "check_floats", "run_signature", "model_signature",
 ]
 
 log = logging.getLogger("gbptorch")
@@ -396,7 +396,17 @@ def filter_fraction_within(filt, pose: torch.Tensor, radius: float) -> float:
 
 # ------------------------------------------------------------------------------ statistics
 def mean_ci(values: Sequence[float], level: float = 0.95) -> dict:
-    """Mean, standard deviation and a Student-t confidence interval of ``values``."""
+    """Mean, standard deviation (``ddof=1``) and the Student-t confidence interval of the mean.
+
+    The interval is ``scipy.stats.t.interval(level, n - 1, loc=mean, scale=scipy.stats.sem(x))``.
+    One value gives the degenerate interval ``(mean, mean)`` with ``std = 0``, as do identical
+    values (zero standard error); no values give NaN throughout.
+
+    Example:
+        >>> ci = mean_ci([1.0, 2.0, 3.0])
+        >>> ci["mean"], ci["std"], ci["n"], round(ci["ci_low"], 6), round(ci["ci_high"], 6)
+        (2.0, 1.0, 3, -0.484138, 4.484138)
+    """
     from scipy import stats
 
     x = np.asarray([float(v) for v in values], dtype=np.float64)
@@ -404,25 +414,47 @@ def mean_ci(values: Sequence[float], level: float = 0.95) -> dict:
     if n == 0:
         return {"mean": float("nan"), "std": float("nan"), "n": 0, "ci_low": float("nan"), "ci_high": float("nan")}
     mean = float(x.mean())
-    std = float(x.std(ddof=1)) if n > 1 else 0.0
-    half = float(stats.t.ppf(0.5 + level / 2, n - 1) * std / math.sqrt(n)) if n > 1 else 0.0
-    return {"mean": mean, "std": std, "n": int(n), "ci_low": mean - half, "ci_high": mean + half}
+    if n == 1:
+        return {"mean": mean, "std": 0.0, "n": 1, "ci_low": mean, "ci_high": mean}
+    std = float(x.std(ddof=1))
+    sem = float(stats.sem(x))
+    if sem == 0.0:  # scipy's interval is NaN for a zero scale
+        lo = hi = mean
+    else:
+        lo, hi = (float(b) for b in stats.t.interval(level, n - 1, loc=mean, scale=sem))
+    return {"mean": mean, "std": std, "n": int(n), "ci_low": lo, "ci_high": hi}
 
 
-def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``)."""
+def proportion_interval(successes: int, n: int, level: float = 0.95, method: str = "wilson") -> tuple[float, float]:
+    """Confidence interval of a binomial proportion ``successes / n``: ``(0, 1)`` for ``n = 0``.
+
+    Calls ``scipy.stats.binomtest(successes, n).proportion_ci(level, method)``; ``method`` is
+    ``"wilson"`` (Wilson score interval), ``"wilsoncc"`` (with continuity correction) or
+    ``"exact"`` (Clopper-Pearson).
+
+    Example:
+        >>> lo, hi = proportion_interval(0, 10, method="exact")
+        >>> lo, round(hi, 6)
+        (0.0, 0.308497)
+    """
     from scipy import stats
 
     if n == 0:
         return 0.0, 1.0
-    z = float(stats.norm.ppf(0.5 + level / 2))
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == n else min(1.0, centre + half)
-    return lo, hi
+    ci = stats.binomtest(int(successes), int(n)).proportion_ci(confidence_level=level, method=method)
+    return float(ci.low), float(ci.high)
+
+
+def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (``(0, 1)`` for ``n = 0``): the
+    ``method="wilson"`` interval of ``scipy.stats.binomtest(...).proportion_ci`` (see
+    :func:`proportion_interval`).
+
+    Example:
+        >>> [round(b, 6) for b in wilson_interval(5, 10)]
+        [0.236593, 0.763407]
+    """
+    return proportion_interval(successes, n, level, "wilson")
 
 
 # ------------------------------------------------------------------------------ output
