@@ -172,7 +172,8 @@ def test_kld_bound_formula():
 
 def test_kld_adapts_particle_count(room):
     kld = dict(epsilon=0.2, z=2.33, bin_size=(0.5, 0.5, math.radians(10)), min_particles=50, max_particles=20_000)
-    pf = ParticleFilter(_PointModel(1e6), MOTION, 20_000, generator=_gen(5), grid=room, kld=kld)
+    # local_share=0: the count is that of the resampled particles, before any local move
+    pf = ParticleFilter(_PointModel(1e6), MOTION, 20_000, generator=_gen(5), grid=room, kld=kld, local_share=0.0)
     pf.initialize_global()
     pf.update(torch.tensor([3.0, 2.0]))  # flat likelihood: still spread over the room
     n_spread = pf.num_particles
@@ -372,3 +373,20 @@ def test_augmented_local_injection_needs_no_grid():
     assert float((pf.estimate()[0][:2] - torch.tensor([1.8, 1.0])).norm()) < 0.3
     with pytest.raises(ValueError, match="injection"):
         ParticleFilter(_PointModel(0.2), MOTION, 10, injection="everywhere")
+
+
+def test_min_ess_tempers_a_likelihood_sharper_than_the_cloud():
+    def run(min_ess):
+        pf = ParticleFilter(_PointModel(0.005), OdometryMotionModel(0, 0, 0, 0), 1000, generator=_gen(12),
+                            min_ess=min_ess)
+        pf.initialize_gaussian([0.0, 0.0, 0.0], [0.25, 0.25, 0.01])
+        return pf, pf.update(torch.tensor([0.1, 0.0]))
+
+    pf, info = run(0.0)
+    assert info.ess < 5 and info.tempering == 1.0
+    pf, info = run(0.2)
+    assert 0 < info.tempering < 1 and info.ess == pytest.approx(200.0, rel=0.02)
+    # the untempered evidence is reported either way
+    assert info.log_marginal == pytest.approx(run(0.0)[1].log_marginal, rel=1e-9)
+    with pytest.raises(ValueError, match="min_ess"):
+        ParticleFilter(_PointModel(0.2), MOTION, 10, min_ess=1.5)

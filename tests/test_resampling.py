@@ -83,3 +83,25 @@ def test_ess_and_float32_large_p():
     lw = torch.zeros(p, dtype=torch.float32)
     idx = systematic(lw, generator=torch.Generator().manual_seed(0))
     assert torch.equal(torch.sort(idx).values, torch.arange(p))
+
+
+# ------------------------------------------------------------------------------ adaptive tempering
+def test_tempering_exponent_keeps_the_requested_ess():
+    from gbptorch.filters.resampling import effective_sample_size, tempering_exponent
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2000, generator=g, dtype=torch.float64)
+    prior = torch.zeros(2000, dtype=torch.float64)
+    ll = -0.5 * (x / 0.01) ** 2  # far sharper than the particles' spread
+    assert float(effective_sample_size(prior + ll)) < 60  # ~28 expected (formula below)
+    beta = tempering_exponent(prior, ll, 200.0)
+    assert 0 < beta < 1
+    assert float(effective_sample_size(prior + beta * ll)) == pytest.approx(200.0, rel=0.01)
+    # a Gaussian likelihood of std 0.01 tempered by beta is one of std 0.01 / sqrt(beta); for a
+    # standard normal cloud the ESS share of N(0, s^2) weights is sqrt(1 + 2/s^2) / (1 + 1/s^2)
+    s = 0.01 / math.sqrt(beta)
+    assert math.sqrt(1 + 2 / s ** 2) / (1 + 1 / s ** 2) == pytest.approx(0.1, rel=0.05)
+    assert tempering_exponent(prior, -0.5 * x ** 2, 200.0) == 1.0  # the full update keeps it
+    ll[:10] = -math.inf
+    beta = tempering_exponent(prior, ll, 200.0)
+    assert float(effective_sample_size(prior + torch.where(torch.isfinite(ll), beta * ll, ll))) >= 199.0

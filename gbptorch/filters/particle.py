@@ -48,7 +48,9 @@ import torch
 from torch import Tensor
 
 from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, psd_factor, run_steps
-from gbptorch.filters.resampling import effective_sample_size, log_normalize, normalize_log_weights, resample
+from gbptorch.filters.resampling import (
+    effective_sample_size, log_normalize, normalize_log_weights, resample, tempering_exponent,
+)
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.motion import OdometryMotionModel, check_odometry
@@ -194,6 +196,12 @@ class ParticleFilter:
             filter that tracks survives an odometry failure its motion noise does not cover,
             such as a robot reversing while its odometry reports forward motion).
         injection_spread: ``(m, m, rad)`` std of the local moves.
+        min_ess: adaptive tempering: when an update would leave fewer than ``min_ess * P``
+            effective particles, the scan's log-likelihoods are multiplied by the largest
+            ``beta < 1`` that keeps that many (:func:`~gbptorch.filters.resampling.tempering_exponent`;
+            ``UpdateInfo.tempering``). A likelihood sharper than the cloud can represent (a
+            precise model, a cloud lagging behind the odometry) then narrows the cloud over a few
+            scans instead of collapsing it onto one particle; ``0``: the plain Bayes update.
         kld: ``None`` or ``dict(epsilon, z, bin_size, min_particles, max_particles)``.
         generator: ``torch.Generator`` for every random draw (motion, resampling, injection).
         grid: the map: global initialisation, injection, re-initialisation.
@@ -238,7 +246,7 @@ class ParticleFilter:
     def __init__(self, model, motion: OdometryMotionModel, num_particles: int = 500, resampling: str = "systematic",
                  ess_threshold: float = 0.5, augmented: Optional[Sequence[float]] = None,
                  injection: str = "global", local_share: float = 0.05,
-                 injection_spread: Sequence[float] = (0.5, 0.5, 0.25),
+                 injection_spread: Sequence[float] = (0.5, 0.5, 0.25), min_ess: float = 0.0,
                  kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
                  grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,
                  clearance: float = 0.0, map_prior: Optional[str] = None) -> None:
@@ -278,6 +286,7 @@ class ParticleFilter:
         self.injection = injection
         self.local_share = number(local_share, "local_share", low=0.0, high=1.0)
         self.injection_spread = positive_numbers(injection_spread, "injection_spread", 3, " (m, m, rad)")
+        self.min_ess = number(min_ess, "min_ess", low=0.0, high=1.0)
         self.kld: Optional[_KLD] = _KLD.from_config(kld, num_particles) if kld is not None else None
         self.num_particles_init = int(num_particles)
         self.log_w_slow: Optional[float] = None
@@ -411,7 +420,14 @@ class ParticleFilter:
         if info.nonfinite:
             warn_invalid_log_likelihoods(ll, "particles")
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
-        lw, total = log_normalize(self.log_weights.to(torch.float64) + ll)  # float64, max-subtracted
+        prior = self.log_weights.to(torch.float64)
+        lw, total = log_normalize(prior + ll)  # float64, max-subtracted
+        if self.min_ess > 0 and bool(torch.isfinite(total)):
+            target = min(self.min_ess * self.num_particles, 0.999 * float(effective_sample_size(prior)))
+            beta = tempering_exponent(prior, ll, target)
+            if beta < 1.0:
+                info.tempering = beta
+                lw, _ = log_normalize(prior + torch.where(torch.isfinite(ll), beta * ll, ll))
         if not bool(torch.isfinite(total)):
             info.reinitialized = True
             self.num_reinitializations += 1

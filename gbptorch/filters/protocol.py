@@ -57,6 +57,7 @@ class UpdateInfo:
     step: int = 0  # updates so far, this one included
     log_marginal: Union[float, Tensor, None] = None  # log p(z_t | z_{1:t-1}), the evidence of the observation
     ess: Optional[float] = None  # particle filter: effective sample size after weighting, before resampling
+    tempering: float = 1.0  # particle filter: the exponent the scan's likelihood entered with (min_ess)
     reinitialized: bool = False  # the belief had no mass left and was re-initialised
     nonfinite: int = 0  # poses / cells / runs whose log-likelihood was NaN or +inf (weight 0)
     resampled: bool = False  # particle filter

@@ -29,8 +29,8 @@ from torch import Tensor
 
 from gbptorch.validation import integer
 
-__all__ = ["log_normalize", "normalize_log_weights", "effective_sample_size", "systematic", "stratified", "multinomial",
-           "resample", "SCHEMES"]
+__all__ = ["log_normalize", "normalize_log_weights", "effective_sample_size", "tempering_exponent", "systematic",
+           "stratified", "multinomial", "resample", "SCHEMES"]
 
 
 def log_normalize(log_weights: Tensor) -> tuple[Tensor, Tensor]:
@@ -74,6 +74,37 @@ def effective_sample_size(log_weights: Tensor) -> Tensor:
     tensor, clamped to ``[1, P]`` against rounding)."""
     lw, _ = log_normalize(log_weights)
     return torch.exp(-torch.logsumexp(2.0 * lw, dim=-1)).clamp(min=1.0, max=float(max(lw.shape[-1], 1)))
+
+
+def tempering_exponent(log_prior: Tensor, log_likelihood: Tensor, min_ess: float, iterations: int = 30,
+                       smallest: float = 1e-4) -> float:
+    """The largest ``beta`` in ``[smallest, 1]`` whose weights ``log_prior + beta * log_likelihood``
+    (both ``(P,)``) keep an effective sample size of at least ``min_ess`` (adaptive tempering, as
+    in tempered sequential Monte Carlo: the scan's information is let in as far as the particles
+    can represent it).
+
+    ``1.0`` when the full update keeps the ESS; else bisection on ``log beta`` (``iterations``
+    halvings), assuming the ESS falls as ``beta`` grows, which holds for a likelihood that
+    sharpens a flat or resampled prior. ``-inf`` likelihoods stay ``-inf`` for every ``beta``."""
+    prior = log_prior.to(torch.float64)
+    ll = log_likelihood.to(torch.float64)
+
+    def ess(beta: float) -> float:
+        z = prior + torch.where(torch.isfinite(ll), beta * ll, ll)
+        return float(effective_sample_size(z))
+
+    if ess(1.0) >= min_ess:
+        return 1.0
+    lo, hi = math.log(smallest), 0.0
+    if ess(smallest) < min_ess:
+        return smallest
+    for _ in range(int(iterations)):
+        mid = 0.5 * (lo + hi)
+        if ess(math.exp(mid)) >= min_ess:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(lo)
 
 
 def _cdf(log_weights: Tensor) -> Tensor:
