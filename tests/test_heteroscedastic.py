@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 
+import gpytorch
 import numpy as np
 import pytest
 import torch
 
-from gbptorch.gp.heteroscedastic import MostLikelyHeteroscedasticGP
+from gbptorch.gp import heteroscedastic
+from gbptorch.gp.heteroscedastic import ConstantMeanExactGP, MostLikelyHeteroscedasticGP, fit_exact_gp, lbfgs
+from gbptorch.gp.kernels import AngularMaternKernel
 
 DT = torch.float64
 
@@ -203,6 +206,90 @@ def test_errors():
         gp.fit(torch.zeros(5, 1, dtype=DT), torch.tensor([0, 1, float("nan"), 2, 3], dtype=DT))
     with pytest.raises(ValueError):
         MostLikelyHeteroscedasticGP(residual_variance="sampled")
+    with pytest.raises(ValueError, match="optimizer must be 'lbfgs' or 'adam'"):
+        MostLikelyHeteroscedasticGP(optimizer="sgd")
+
+
+# ------------------------------------------------------------------------------ optimiser
+class _NanGradientKernel(gpytorch.kernels.ScaleKernel):
+    """A scaled Matérn kernel whose covariance is finite but whose outputscale gradient is NaN
+    (``0 * d sqrt(u) / du`` at ``u = 0``): the objective is finite, the first step is not."""
+
+    def forward(self, x1, x2, **kw):
+        k = gpytorch.kernels.ScaleKernel.forward(self, x1, x2, **kw).to_dense()
+        return k * (1 + 0 * torch.sqrt(self.outputscale - self.outputscale))
+
+
+def _small_gp(y: torch.Tensor, kernel=None) -> ConstantMeanExactGP:
+    x = torch.linspace(-1, 1, y.numel(), dtype=DT)[:, None]
+    lik = gpytorch.likelihoods.GaussianLikelihood().to(DT)
+    kernel = kernel if kernel is not None else gpytorch.kernels.ScaleKernel(AngularMaternKernel(nu=2.5))
+    return ConstantMeanExactGP(x, y, lik, kernel).to(DT)
+
+
+def test_lbfgs_minimises_and_raises_on_a_non_finite_objective():
+    w = torch.zeros(2, dtype=DT, requires_grad=True)
+    target = torch.tensor([1.0, -2.0], dtype=DT)
+    assert lbfgs([w], lambda: ((w - target) ** 2).sum(), 50) == pytest.approx(0, abs=1e-14)
+    torch.testing.assert_close(w.detach(), target)
+    w = torch.ones(1, dtype=DT, requires_grad=True)
+    with pytest.raises(FloatingPointError, match=r"L-BFGS fit of the offset: non-finite objective inf at evaluation 1"):
+        lbfgs([w], lambda: (w / 0.0).sum(), 10, what="the offset")
+    # finite at the start, non-finite once L-BFGS steps outside the domain: named, not skipped
+    w = torch.full((1,), 0.5, dtype=DT, requires_grad=True)
+    with pytest.raises(FloatingPointError, match=r"L-BFGS fit of a log barrier: non-finite objective nan"):
+        lbfgs([w], lambda: (torch.log(1.0 - w) - 20.0 * w).sum(), 20, what="a log barrier")
+    w = torch.zeros(1, dtype=DT, requires_grad=True)
+    with pytest.raises(FloatingPointError, match=r"non-finite gradient of parameter 0 \(shape \(1,\)\) at evaluation"):
+        lbfgs([w], lambda: torch.sqrt(w).sum(), 10)
+
+
+@pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
+def test_fit_exact_gp_raises_on_a_non_finite_objective(optimizer, monkeypatch):
+    """No silent switch of optimiser: NaN targets raise, naming the GP and the optimiser."""
+    def no_adam(*args, **kwargs):
+        raise AssertionError("Adam was used without being asked for")
+
+    if optimizer == "lbfgs":
+        monkeypatch.setattr(torch.optim, "Adam", no_adam)
+    y = torch.sin(torch.linspace(0, 3, 12, dtype=DT))
+    y[4] = math.nan
+    name = "L-BFGS" if optimizer == "lbfgs" else "Adam"
+    with pytest.raises(FloatingPointError, match=rf"{name} fit of the test GP: non-finite objective nan at evaluation"):
+        fit_exact_gp(_small_gp(y), optimizer=optimizer, max_steps=5, what="the test GP")
+    with pytest.raises(FloatingPointError, match=rf"{name} fit of the GP: non-finite gradient of parameter"):
+        fit_exact_gp(_small_gp(y.nan_to_num(), _NanGradientKernel(AngularMaternKernel(nu=2.5))),
+                     optimizer=optimizer, max_steps=5)
+
+
+def test_fit_exact_gp_adam_when_asked_for():
+    g = torch.Generator().manual_seed(0)
+    y = torch.sin(3 * torch.linspace(-1, 1, 30, dtype=DT)) + 0.1 * torch.randn(30, generator=g, dtype=DT)
+    gp = _small_gp(y)
+    before = heteroscedastic.exact_log_marginal_likelihood(gp)
+    after = fit_exact_gp(gp, optimizer="adam", max_steps=60, lr=0.05)
+    assert math.isfinite(after) and after > before
+    assert after == pytest.approx(heteroscedastic.exact_log_marginal_likelihood(gp), rel=1e-12)
+
+
+def test_fits_name_the_gp_that_broke_down():
+    """fit and fit_replicates raise FloatingPointError naming the step (no optimiser fallback)."""
+    g = torch.Generator().manual_seed(2)
+    x, y, _ = make_data(40, g, hetero=False)
+    gp = MostLikelyHeteroscedasticGP(range_kernel=_NanGradientKernel(AngularMaternKernel(nu=2.5)), max_steps=5)
+    with pytest.raises(FloatingPointError, match=r"L-BFGS fit of the homoscedastic range GP: non-finite gradient"):
+        gp.fit(x, y)
+    gp = MostLikelyHeteroscedasticGP(optimizer="adam", range_kernel=_NanGradientKernel(AngularMaternKernel(nu=2.5)),
+                                     max_steps=5)
+    with pytest.raises(FloatingPointError, match=r"Adam fit of the homoscedastic range GP: non-finite gradient"):
+        gp.fit(x, y)
+    b = 10
+    angles = torch.linspace(-1.5, 1.5, b, dtype=DT)
+    ranges = 3 + torch.cos(angles) + 0.1 * torch.randn(3, 4, b, generator=g, dtype=DT)
+    gp = MostLikelyHeteroscedasticGP(range_kernel=_NanGradientKernel(AngularMaternKernel(nu=2.5)), max_steps=5)
+    with pytest.raises(FloatingPointError, match=r"L-BFGS fit of the homoscedastic range GP \(replicates\)"):
+        gp.fit_replicates(angles, ranges, gpytorch.means.ConstantMean().to(DT),
+                          gpytorch.likelihoods.GaussianLikelihood().to(DT))
 
 
 @pytest.mark.slow

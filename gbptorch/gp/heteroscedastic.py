@@ -45,8 +45,9 @@ This form optimises the GPyTorch modules it is given *in place* (the model's own
 :meth:`~MostLikelyHeteroscedasticGP.fit` (one data set, each point its own noise, ``O(n^3)``)
 works on copies and keeps the fitted GPs.
 
-Fitting is deterministic (L-BFGS or Adam from data-driven initial values); no random numbers
-are drawn.
+Fitting is deterministic (L-BFGS, or Adam when asked for, from data-driven initial values); no
+random numbers are drawn. A non-finite objective or gradient raises ``FloatingPointError`` naming
+the GP being fitted: the fit never switches optimiser on its own.
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ from gbptorch.gp.batched import replicate_log_likelihood_correction
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
 
 __all__ = ["ConstantMeanExactGP", "MostLikelyHeteroscedasticGP", "fit_exact_gp", "exact_log_marginal_likelihood",
-           "ReplicateFitRecord"]
+           "ReplicateFitRecord", "lbfgs"]
 
 
 #: -E log(0.5 (chi2_1 + 1)): makes the true noise the fixed point of the "target" iteration
@@ -126,16 +127,25 @@ def fit_exact_gp(
     max_steps: int = 200,
     lr: float = 0.05,
     max_cholesky_size: int = 10_000,
+    what: str = "the GP",
 ) -> float:
     """Maximise the exact marginal likelihood of ``model`` in place; returns it (total nats).
 
     Args:
         model: the GP; its trainable parameters are optimised.
-        optimizer: ``"lbfgs"`` (``torch.optim.LBFGS`` with strong-Wolfe line search; falls back to
-            Adam from the initial values if it produces a non-finite objective) or ``"adam"``.
+        optimizer: ``"lbfgs"`` (:func:`lbfgs`: ``torch.optim.LBFGS`` with strong-Wolfe line
+            search) or ``"adam"`` (``torch.optim.Adam``, ``max_steps`` steps at rate ``lr``).
+            Either raises ``FloatingPointError`` when the objective or its gradient becomes
+            non-finite; neither switches to the other.
         max_steps: L-BFGS iterations or Adam steps.
         lr: Adam learning rate.
         max_cholesky_size: use Cholesky (not CG) up to this many points.
+        what: the name of the GP in error messages.
+
+    Raises:
+        FloatingPointError: non-finite objective or gradient (the message names ``what`` and
+            the value). A covariance that is not positive definite raises linear_operator's
+            ``NotPSDError``.
     """
     if optimizer not in ("lbfgs", "adam"):
         raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
@@ -144,38 +154,27 @@ def fit_exact_gp(
         mll = ExactMarginalLogLikelihood(model.likelihood, model)
         params = [p for p in model.parameters() if p.requires_grad]
         x, y = model.train_inputs, model.train_targets
-        start = copy.deepcopy(model.state_dict())
 
         def loss_fn() -> Tensor:
             return -mll(model(*x), y)
 
         if optimizer == "lbfgs":
-            opt = torch.optim.LBFGS(
-                params, lr=1.0, max_iter=max_steps, line_search_fn="strong_wolfe",
-                tolerance_grad=1e-9, tolerance_change=1e-12, history_size=20,
-            )
-
-            def closure() -> Tensor:
-                opt.zero_grad()
-                loss = loss_fn()
-                loss.backward()
-                return loss
-
-            try:
-                opt.step(closure)
-                final = loss_fn().item()
-            except Exception:  # linear_operator NotPSDError, NaN in the line search, ...
-                final = float("nan")
-            if math.isfinite(final):
-                return -final * y.shape[-1]
-            model.load_state_dict(start)
+            final = lbfgs(params, loss_fn, max_steps, what=what, tolerance_grad=1e-9, tolerance_change=1e-12,
+                          history_size=20, max_cholesky_size=max_cholesky_size)
+            return -final * y.shape[-1]
         opt = torch.optim.Adam(params, lr=lr)
-        for _ in range(max_steps):
+        for step in range(max_steps):
             opt.zero_grad()
             loss = loss_fn()
+            _check_finite(loss, params, what, "Adam", step + 1)
             loss.backward()
+            _check_finite(loss, params, what, "Adam", step + 1, grad=True)
             opt.step()
-        return exact_log_marginal_likelihood(model)
+        out = exact_log_marginal_likelihood(model)
+        if not math.isfinite(out):
+            raise FloatingPointError(f"Adam fit of {what}: non-finite log marginal likelihood {out} after "
+                                     f"{max_steps} steps")
+        return out
 
 
 def _constraint_range(module, name: str) -> tuple[float, float]:
@@ -241,24 +240,70 @@ class _SharedBatchGP(gpytorch.models.ExactGP):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
 
-def lbfgs(params, loss_fn, max_iter: int) -> float:
+def _check_finite(loss: Tensor, params, what: str, method: str, evaluation: int, grad: bool = False) -> None:
+    """Raise ``FloatingPointError`` naming ``what`` when ``loss`` (or, with ``grad``, the
+    gradient of a parameter) is not finite."""
+    value = float(loss.detach())
+    if not grad:
+        if not math.isfinite(value):
+            raise FloatingPointError(f"{method} fit of {what}: non-finite objective {value} at evaluation "
+                                     f"{evaluation}; check the data (NaN, all equal) and the initial values")
+        return
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads or bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
+        return
+    for i, p in enumerate(params):
+        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
+            raise FloatingPointError(f"{method} fit of {what}: non-finite gradient of parameter {i} "
+                                     f"(shape {tuple(p.shape)}) at evaluation {evaluation}, objective {value}")
+
+
+def lbfgs(params, loss_fn, max_iter: int, *, what: str = "the objective", tolerance_grad: float = 1e-7,
+          tolerance_change: float = 1e-10, history_size: int = 100, max_cholesky_size: int = 100_000) -> float:
     """Minimise ``loss_fn()`` over ``params`` with strong-Wolfe L-BFGS; returns the final loss.
-    Raises ``FloatingPointError`` naming the problem when the loss becomes non-finite."""
+
+    The one L-BFGS driver of the GP fits (:func:`fit_exact_gp`,
+    :meth:`MostLikelyHeteroscedasticGP.fit_replicates`, the GBP's range offset).
+    ``torch.optim.LBFGS(lr=1, max_iter=max_iter, line_search_fn="strong_wolfe")`` with the given
+    tolerances and history, under Cholesky solves up to ``max_cholesky_size`` points.
+
+    Raises:
+        FloatingPointError: the loss (at any evaluation, line search included, or at the end) or
+            a parameter's gradient is not finite; the message names ``what`` and the value. There
+            is no fallback to another optimiser: the caller decides what a broken fit means.
+
+    Example:
+        >>> import torch
+        >>> w = torch.zeros(2, dtype=torch.float64, requires_grad=True)
+        >>> round(lbfgs([w], lambda: ((w - 3.0) ** 2).sum(), 50), 12)
+        0.0
+        >>> lbfgs([w], lambda: torch.log(w - 10.0).sum(), 5, what="a log")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        FloatingPointError: L-BFGS fit of a log: non-finite objective nan at evaluation 1; ...
+    """
+    params = list(params)
     opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe",
-                            tolerance_grad=1e-7, tolerance_change=1e-10)
+                            tolerance_grad=tolerance_grad, tolerance_change=tolerance_change,
+                            history_size=history_size)
+    evaluations = 0
 
     def closure():
+        nonlocal evaluations
+        evaluations += 1
         opt.zero_grad()
         loss = loss_fn()
-        if not torch.isfinite(loss):
-            raise FloatingPointError("the marginal likelihood became non-finite")
+        _check_finite(loss, params, what, "L-BFGS", evaluations)
         loss.backward()
+        _check_finite(loss, params, what, "L-BFGS", evaluations, grad=True)
         return loss
 
-    with _settings(100_000):
+    with _settings(max_cholesky_size):
         opt.step(closure)
         with torch.no_grad():
-            return float(loss_fn())
+            final = loss_fn()
+        _check_finite(final, params, what, "L-BFGS", evaluations + 1)
+        return float(final)
 
 
 class MostLikelyHeteroscedasticGP:
@@ -283,7 +328,10 @@ class MostLikelyHeteroscedasticGP:
             ``history[0]`` holds the homoscedastic GP's log marginal likelihood for comparison.
         tol: minimal improvement of the log marginal likelihood, in nats per training point, for
             an iteration to count as better; the loop stops at the first that is not.
-        optimizer, max_steps, lr: marginal-likelihood optimiser (see :func:`fit_exact_gp`).
+        optimizer, max_steps, lr: marginal-likelihood optimiser of :meth:`fit` (see
+            :func:`fit_exact_gp`: ``"lbfgs"`` or ``"adam"``; a non-finite objective raises
+            ``FloatingPointError``). :meth:`fit_replicates` always uses :func:`lbfgs` with
+            ``max_steps`` iterations.
         init: initial values, keys ``range_lengthscale`` (default 0.3 rad),
             ``noise_lengthscale`` (1.0 rad); outputscales, means and noises start from the data.
         noise_floor: added inside the logarithm of the empirical noise.
@@ -329,6 +377,8 @@ class MostLikelyHeteroscedasticGP:
     ):
         if residual_variance not in ("target", "latent"):
             raise ValueError(f"residual_variance must be 'target' or 'latent', got {residual_variance!r}")
+        if optimizer not in ("lbfgs", "adam"):
+            raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
         self.range_kernel = range_kernel if range_kernel is not None else ScaleKernel(AngularMaternKernel(nu=2.5))
         self.noise_kernel = noise_kernel if noise_kernel is not None else ScaleKernel(AngularRBFKernel())
         self.residual_variance = residual_variance
@@ -420,7 +470,7 @@ class MostLikelyHeteroscedasticGP:
         lik = GaussianLikelihood(noise_constraint=GreaterThan(1e-10))
         lik.noise = 0.25 * y_var
         homo = self._new_gp(x, y, lik, kern, y.mean().item())
-        mll0 = fit_exact_gp(homo, **fit_kw)
+        mll0 = fit_exact_gp(homo, what="the homoscedastic range GP", **fit_kw)
         self.homoscedastic_gp = homo
         noise = homo.likelihood.noise.detach().expand(n)
         self.history = [FitRecord(0, mll0, True, math.log(noise[0].item()))]
@@ -444,14 +494,14 @@ class MostLikelyHeteroscedasticGP:
             else:
                 noise_gp = copy.deepcopy(noise_gp)
                 noise_gp.set_train_data(x, z, strict=False)
-            fit_exact_gp(noise_gp, **fit_kw)
+            fit_exact_gp(noise_gp, what=f"the noise GP (iteration {it})", **fit_kw)
             g = self._noise_mean_at(noise_gp, x)
             new_noise = g.exp()
             # (4) range GP with the noise fixed to exp(g)
             flik = FixedNoiseGaussianLikelihood(noise=new_noise, learn_additional_noise=False)
             range_gp = self._new_gp(x, y, flik, copy.deepcopy(current.covar_module),
                                     current.mean_module.constant.item())
-            mll = fit_exact_gp(range_gp, **fit_kw)
+            mll = fit_exact_gp(range_gp, what=f"the range GP (iteration {it})", **fit_kw)
             accepted = mll > best_mll + self.tol * n
             self.history.append(FitRecord(it, mll, accepted, g.mean().item()))
             if not accepted:
@@ -540,7 +590,8 @@ class MostLikelyHeteroscedasticGP:
             ll = hom(gp(xb)).log_prob(yc).sum() + replicate_log_likelihood_correction(y, c.expand(n, b)).sum()
             return -ll / npts
 
-        obj = -lbfgs(list(kernel.parameters()) + list(hom.parameters()), hom_loss, self.max_steps)
+        obj = -lbfgs(list(kernel.parameters()) + list(hom.parameters()), hom_loss, self.max_steps,
+                     what="the homoscedastic range GP (replicates)")
         noise_v = (hom.noise.detach().reshape(()) * s).expand(n, b)
         records.append(ReplicateFitRecord("homoscedastic", obj, True, dict(values(), noise=float(noise_v[0, 0]))))
 
@@ -565,7 +616,8 @@ class MostLikelyHeteroscedasticGP:
             ngp = _SharedBatchGP(xb, z, noise_likelihood, noise_mean, nkernel).to(dt)
             ngp.train()
             lbfgs(list(noise_mean.parameters()) + list(nkernel.parameters()) + list(noise_likelihood.parameters()),
-                   lambda: -noise_likelihood(ngp(xb)).log_prob(z).sum() / (n * b), self.max_steps)
+                  lambda: -noise_likelihood(ngp(xb)).log_prob(z).sum() / (n * b), self.max_steps,
+                  what=f"the noise GP (round {it + 1}, replicates)")
             with torch.no_grad(), _settings(self.max_cholesky_size):
                 kg = nkernel(x).to_dense()
                 a = kg + noise_likelihood.noise.reshape(()) * torch.eye(b, dtype=dt, device=x.device)
@@ -579,7 +631,7 @@ class MostLikelyHeteroscedasticGP:
             rgp.train()
             corr = replicate_log_likelihood_correction(y, v).sum()
             obj = -lbfgs(list(kernel.parameters()), lambda: -(het(rgp(xb)).log_prob(yc).sum() + corr) / npts,
-                          self.max_steps)
+                         self.max_steps, what=f"the range GP (round {it + 1}, replicates)")
             improved = best is None or obj > best[0] + self.tol * max(1.0, abs(best[0]))
             records.append(ReplicateFitRecord(f"heteroscedastic {it + 1}", obj, improved, values()))
             if best is None or obj > best[0]:
