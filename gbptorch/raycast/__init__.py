@@ -8,7 +8,7 @@ ranges per (cell, heading bin)). ``make_caster(name, grid, range_max, **kw)`` bu
 
 from __future__ import annotations
 
-import warnings
+import inspect
 from typing import Optional
 
 from gbptorch.maps.grid import OccupancyGrid
@@ -26,15 +26,24 @@ CASTERS: dict[str, type] = {"exact": ExactCaster, "marching": MarchingCaster, "l
 def make_caster(name: str, grid: OccupancyGrid, range_max: Optional[float] = None, **kwargs) -> RayCaster:
     """Build the caster called ``name`` (``"exact"``, ``"marching"``, ``"lut"``) for ``grid``
     with maximum range ``range_max`` (m); ``kwargs`` go to its constructor (e.g.
-    ``unknown_is_occupied``, ``theta_bins``). ``max_range=`` is the deprecated name of
-    ``range_max``."""
-    if "max_range" in kwargs:
-        warnings.warn("make_caster(max_range=...) is deprecated; use range_max=", DeprecationWarning, stacklevel=2)
-        legacy = kwargs.pop("max_range")
-        range_max = legacy if range_max is None else range_max
-    if range_max is None:
-        raise TypeError("make_caster() needs range_max (the maximum range in metres)")
+    ``unknown_is_occupied``, ``theta_bins``).
+
+    Raises:
+        ValueError: an unknown caster name.
+        TypeError: ``range_max`` is missing, or a keyword argument the caster's constructor does
+            not take (named, with the ones it takes).
+    """
     key = str(name).lower()
     if key not in CASTERS:
         raise ValueError(f"unknown ray caster {name!r}; choose one of {sorted(CASTERS)}")
-    return CASTERS[key](grid, range_max, **kwargs)
+    cls = CASTERS[key]
+    params = inspect.signature(cls.__init__).parameters
+    takes = [p for p in params if p not in ("self", "grid", "range_max")]
+    open_ended = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    unknown = [] if open_ended else sorted(set(kwargs) - set(takes))
+    if unknown:
+        raise TypeError(f"make_caster({name!r}) got unexpected keyword argument(s) {unknown}; "
+                        f"{cls.__name__} takes range_max and {takes}")
+    if range_max is None:
+        raise TypeError("make_caster() needs range_max (the maximum range in metres)")
+    return cls(grid, range_max, **kwargs)

@@ -19,7 +19,10 @@ method of a measurement model that takes ``poses``):
     converted to float32; bool and complex inputs raise ``TypeError`` naming the argument and
     its dtype. Casters also take float16 / bfloat16 poses (the cast runs in float32, the ranges
     come back in the poses' dtype); measurement models reject them (their per-beam arithmetic
-    runs in the poses' dtype, where half precision cannot index a map cell).
+    runs in the poses' dtype, where half precision cannot index a map cell). Float64 headings
+    and beam angles outside ``[-pi, pi]`` (e.g. ``1e9`` rad) are wrapped to ``[-pi, pi)`` in
+    float64 before anything is converted to float32, so the ray points the way the float64 angle
+    says (``cast_rays`` of every caster does the same for float64 ``theta``).
 
 Gradients:
     Casts are not differentiable: the traversals are discrete (integer cell steps, in-place
@@ -32,7 +35,6 @@ from __future__ import annotations
 import functools
 import inspect
 import math
-import warnings
 from abc import ABC, abstractmethod
 from typing import Any, Callable, Optional
 
@@ -40,13 +42,51 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gbptorch.geometry import wrap_angle
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.validation import boolean, check_finite, number
 
-__all__ = ["RayCaster", "as_poses", "accepts_poses"]
+__all__ = ["RayCaster", "as_poses", "accepts_poses", "clip_rays_to_box", "safe_direction", "wrap_float64_angles"]
 
 _FLOATS = (torch.float32, torch.float64)
 _HALF = (torch.float16, torch.bfloat16)
+
+
+# ---------------------------------------------------------------------------- ray geometry
+def safe_direction(d: Tensor) -> Tensor:
+    """``d`` with zeros replaced by a signed ``1e-20`` (so ``1 / d`` is finite, keeps the sign)."""
+    return torch.copysign(torch.clamp(d.abs(), min=1e-20), d)
+
+
+def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: float, height: float
+                     ) -> tuple[Tensor, Tensor]:
+    """Slab test of rays ``p + t d`` (``t >= 0``) against the box ``[0, width] x [0, height]``.
+
+    Returns ``(t_enter, t_exit)`` (same units as ``p``, for a unit ``d``): ``t_enter >= 0`` is
+    where the ray is first inside the box (0 for a start inside) and ``t_exit`` where it leaves;
+    ``t_exit <= t_enter`` means the ray misses the box. Branch-free (no ``torch.where``, which is
+    slow on CPU): an axis-parallel ray gets a huge finite slab interval.
+    """
+    ivx = 1.0 / safe_direction(dx)
+    ivy = 1.0 / safe_direction(dy)
+    ax, bx = (0.0 - px) * ivx, (width - px) * ivx
+    ay, by = (0.0 - py) * ivy, (height - py) * ivy
+    t_enter = torch.maximum(torch.minimum(ax, bx), torch.minimum(ay, by)).clamp_(min=0.0)
+    t_exit = torch.minimum(torch.maximum(ax, bx), torch.maximum(ay, by))
+    return t_enter, t_exit
+
+
+def wrap_float64_angles(theta: Tensor) -> Tensor:
+    """``theta (...)`` with its float64 entries outside ``[-pi, pi]`` wrapped to ``[-pi, pi)`` in
+    float64, so that the float32 arithmetic of the casters keeps the ray's direction (``1e9`` rad
+    in float32 is off by up to 32 rad). Float32 / half tensors, and float64 tensors within
+    ``[-pi, pi]`` (the usual case, one reduction), come back unchanged."""
+    if theta.dtype != torch.float64 or theta.numel() == 0:
+        return theta
+    top = _abs_max(theta)
+    if not top > math.pi:  # NaN (the caller's business) and angles within a turn: unchanged
+        return theta
+    return torch.where(theta.abs() > math.pi, wrap_angle(theta), theta)
 
 
 def as_poses(value: Any, name: str = "poses", device: Optional[torch.device] = None,
@@ -160,8 +200,10 @@ def _cast_inputs(fn: Callable) -> Callable:
 def _finite_cast_inputs(caster: "RayCaster", poses: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
     """``ValueError`` for NaN / infinite poses or angles (they have no map cell); positions so far
     off the map that their grid coordinates could overflow (3e38 m in float32) are clamped to a
-    distance still beyond ``range_max`` of the map, which leaves their ranges unchanged. One
-    reduction each for poses and angles."""
+    distance still beyond ``range_max`` of the map, which leaves their ranges unchanged; float64
+    headings and beam angles outside ``[-pi, pi]`` are wrapped in float64
+    (:func:`wrap_float64_angles`), so that a cast in float32 points the ray the right way. One
+    reduction each for poses and angles (and one for float64 headings beyond pi)."""
     if poses.numel():
         top = _abs_max(poses)  # NaN / inf propagate
         if not math.isfinite(top):
@@ -170,9 +212,16 @@ def _finite_cast_inputs(caster: "RayCaster", poses: Tensor, angles: Tensor) -> t
         if top > far:
             xy = poses[..., :2].clamp(-far, far)
             poses = torch.cat([xy, poses[..., 2:]], dim=-1)
+        # float64 headings far outside [-pi, pi): wrapped before a float32 grid transform
+        if top > math.pi and poses.dtype == torch.float64 and poses.shape[-1] == 3:
+            heading = poses[..., 2]
+            wrapped = wrap_float64_angles(heading)
+            if wrapped is not heading:
+                poses = torch.cat([poses[..., :2], wrapped[..., None]], dim=-1)
     if angles.numel() and not math.isfinite(_abs_max(angles)):
         check_finite(angles.detach(), "angles")
-    return poses, angles
+    # float64 beam angles far outside [-pi, pi): wrapped in float64 before the casters' float32 rays
+    return poses, wrap_float64_angles(angles)
 
 
 def _abs_max(t: Tensor) -> float:
@@ -236,19 +285,11 @@ class RayCaster(ABC):
         occ = self.grid.occupied
         return occ | self.grid.unknown if self.unknown_is_occupied else occ
 
-    @property
-    def max_range(self) -> float:
-        """Deprecated name of :attr:`range_max`."""
-        warnings.warn("RayCaster.max_range is deprecated; use range_max", DeprecationWarning, stacklevel=2)
-        return self.range_max
-
     def stop_at_map_edge(self, x: Tensor, y: Tensor, theta: Tensor, ranges: Tensor) -> Tensor:
         """``ranges (N,)`` clamped to where the grid-frame rays ``x, y, theta (N,)`` leave the map
         (0 for a ray starting off the map) when ``unknown_is_occupied``; unchanged otherwise."""
         if not self.unknown_is_occupied:
             return ranges
-        from gbptorch.raycast.exact import clip_rays_to_box
-
         h, w = self.grid.shape
         res = self.grid.resolution
         px, py = x.to(ranges.dtype) / res, y.to(ranges.dtype) / res

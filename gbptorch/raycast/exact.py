@@ -25,34 +25,13 @@ import torch
 from torch import Tensor
 
 from gbptorch.maps.grid import OccupancyGrid
-from gbptorch.raycast.base import RayCaster
+from gbptorch.raycast.base import RayCaster, clip_rays_to_box, safe_direction, wrap_float64_angles
 
-__all__ = ["ExactCaster", "clip_rays_to_box", "traverse_cells"]
+# clip_rays_to_box and safe_direction live in gbptorch.raycast.base (shared by every caster) and
+# are re-exported here
+__all__ = ["ExactCaster", "clip_rays_to_box", "safe_direction", "traverse_cells"]
 
 _BIG = 1e30
-
-
-def safe_direction(d: Tensor) -> Tensor:
-    """``d`` with zeros replaced by a signed ``1e-20`` (so ``1 / d`` is finite, keeps the sign)."""
-    return torch.copysign(torch.clamp(d.abs(), min=1e-20), d)
-
-
-def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: float, height: float
-                     ) -> tuple[Tensor, Tensor]:
-    """Slab test of rays ``p + t d`` (``t >= 0``) against the box ``[0, width] x [0, height]``.
-
-    Returns ``(t_enter, t_exit)`` (same units as ``p``, for a unit ``d``): ``t_enter >= 0`` is
-    where the ray is first inside the box (0 for a start inside) and ``t_exit`` where it leaves;
-    ``t_exit <= t_enter`` means the ray misses the box. Branch-free (no ``torch.where``, which is
-    slow on CPU): an axis-parallel ray gets a huge finite slab interval.
-    """
-    ivx = 1.0 / safe_direction(dx)
-    ivy = 1.0 / safe_direction(dy)
-    ax, bx = (0.0 - px) * ivx, (width - px) * ivx
-    ay, by = (0.0 - py) * ivy, (height - py) * ivy
-    t_enter = torch.maximum(torch.minimum(ax, bx), torch.minimum(ay, by)).clamp_(min=0.0)
-    t_exit = torch.minimum(torch.maximum(ax, bx), torch.maximum(ay, by))
-    return t_enter, t_exit
 
 
 def _dda_setup(px: Tensor, py: Tensor, theta: Tensor, w: int, h: int):
@@ -120,6 +99,7 @@ class ExactCaster(RayCaster):
         device, dt = x.device, self.dtype
         shape = x.shape
         # the traversal updates its state in place: it is not differentiable, inputs are detached
+        theta = wrap_float64_angles(theta.detach())
         x, y, theta = (v.detach().reshape(-1).to(dt) for v in (x, y, theta))
         n = x.numel()
         out = torch.full((n,), self.range_max, dtype=dt, device=device)
@@ -194,6 +174,7 @@ def traverse_cells(x: Tensor, y: Tensor, theta: Tensor, t_max: Tensor, shape: tu
     dt = x.dtype
     h, w = int(shape[0]), int(shape[1])
     x, y, theta, t_max = (v.detach() for v in (x, y, theta, t_max))  # in-place state: not differentiable
+    theta = wrap_float64_angles(theta)
     px, py = x.reshape(-1) / resolution, y.reshape(-1) / resolution
     theta = theta.reshape(-1).to(dt)
     t_enter, t_exit, ix, iy, tmx0, tmy0, tdx, tdy, stx, sty = _dda_setup(px, py, theta, w, h)

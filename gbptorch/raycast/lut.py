@@ -68,7 +68,7 @@ from torch import Tensor
 from gbptorch._jit import HAVE_NUMBA, njit, prange, sync_threads, use_numba
 from gbptorch.geometry import inverse
 from gbptorch.maps.grid import OccupancyGrid
-from gbptorch.raycast.base import RayCaster
+from gbptorch.raycast.base import RayCaster, wrap_float64_angles
 from gbptorch.raycast.marching import MarchingCaster
 from gbptorch.validation import boolean, integer
 
@@ -571,6 +571,7 @@ class LookupTableCaster(RayCaster):
         results.
         """
         shape = x.shape
+        theta = wrap_float64_angles(theta)
         x, y, theta = (v.reshape(-1).to(torch.float32) for v in (x, y, theta))
         if x.numel() == 0:
             return torch.empty(0, dtype=torch.float32, device=x.device).reshape(shape)

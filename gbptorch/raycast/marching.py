@@ -44,8 +44,7 @@ from torch import Tensor
 
 from gbptorch._jit import njit, prange, sync_threads, use_numba
 from gbptorch.maps.grid import OccupancyGrid
-from gbptorch.raycast.base import RayCaster
-from gbptorch.raycast.exact import clip_rays_to_box, safe_direction
+from gbptorch.raycast.base import RayCaster, clip_rays_to_box, safe_direction, wrap_float64_angles
 from gbptorch.validation import integer
 
 __all__ = ["MarchingCaster", "safe_step_table"]
@@ -138,6 +137,7 @@ class MarchingCaster(RayCaster):
         """Ranges (m) ``(N,)`` for grid-frame rays ``x, y, theta (N,)``."""
         shape = x.shape
         # the march updates its state in place: it is not differentiable, inputs are detached
+        theta = wrap_float64_angles(theta.detach())
         x, y, theta = (v.detach().reshape(-1).to(torch.float32) for v in (x, y, theta))
         if use_numba(x, y, theta):
             ranges = self._march_numba(x, y, theta)
@@ -148,6 +148,7 @@ class MarchingCaster(RayCaster):
     def cast_rays_torch(self, x: Tensor, y: Tensor, theta: Tensor) -> Tensor:
         """The plain-torch march (the reference of the Numba kernel; any device)."""
         shape = x.shape
+        theta = wrap_float64_angles(theta.detach())
         x, y, theta = (v.detach().reshape(-1).to(torch.float32) for v in (x, y, theta))
         return self.stop_at_map_edge(x, y, theta, self._march(x, y, theta)).reshape(shape)
 
