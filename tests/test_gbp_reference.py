@@ -15,12 +15,16 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 
 import gpytorch
 import pytest
 import torch
 
-from gbptorch.gp.batched import reduced_posterior, replicate_log_likelihood_correction
+from gbptorch.gp.batched import (
+    NotPositiveDefiniteError, cholesky_jitter, masked_smooth_log_noise, reduced_posterior,
+    replicate_log_likelihood_correction,
+)
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
 from gbptorch.models.gbp import GBPModel
 from gbptorch.scans import LaserScan, beam_angles
@@ -341,3 +345,72 @@ def test_state_space_equals_dense_solver(num_beams):
                for solver in ("dense", "state_space", "auto")}
         assert _rel(lls["state_space"], lls["dense"]) < 1e-9
         assert _rel(lls["auto"], lls["state_space"]) == 0.0
+
+
+# ------------------------------------------------------------------------------ cholesky_jitter
+def _escalated_cholesky(a: torch.Tensor) -> torch.Tensor:
+    """Reference: plain Cholesky, else the first relative jitter 1e-10 ... 1e-4 that works."""
+    lower, info = torch.linalg.cholesky_ex(a)
+    if int(info) == 0:
+        return lower
+    scale = a.diagonal().mean().abs()
+    for j in (1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4):
+        lower, info = torch.linalg.cholesky_ex(a + j * scale * torch.eye(a.shape[-1], dtype=a.dtype))
+        if int(info) == 0:
+            return lower
+    raise AssertionError("reference: not positive definite")
+
+
+def test_cholesky_jitter_escalates_per_matrix_relative_to_its_scale():
+    g = torch.Generator().manual_seed(0)
+    n = 6
+    q = torch.randn(4, n, n, generator=g, dtype=DT)
+    a = q @ q.mT + n * torch.eye(n, dtype=DT)  # positive definite
+    low_rank = torch.randn(2, n, 2, generator=g, dtype=DT)
+    a[1] = 100.0 * (low_rank[0] @ low_rank[0].mT)  # rank 2, scale 100: needs jitter
+    a[3] = 1e-6 * (low_rank[1] @ low_rank[1].mT)  # rank 2, scale 1e-6
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the jitter attempts are silent
+        lower = cholesky_jitter(a.reshape(2, 2, n, n)).reshape(4, n, n)
+    torch.testing.assert_close(lower[[0, 2]], torch.linalg.cholesky(a[[0, 2]]), rtol=0, atol=0)
+    for i in (1, 3):
+        ref = _escalated_cholesky(a[i])
+        scale = float(a[i].diagonal().mean())
+        added = (lower[i] @ lower[i].mT - a[i]) / scale  # j * I, the same j as the reference's
+        added_ref = (ref @ ref.mT - a[i]) / scale
+        j = float(added_ref.diagonal().mean())
+        assert 1e-11 < j <= 1.1e-4, i
+        torch.testing.assert_close(added, j * torch.eye(n, dtype=DT), rtol=0, atol=1e-3 * j)
+
+
+def test_cholesky_jitter_error_names_the_matrix():
+    n = 4
+    a = torch.eye(n, dtype=DT).repeat(3, 4, 1, 1)
+    a[2, 1, 0, 0] = -1.0  # indefinite at flattened index 2 * 4 + 1 = 9
+    with pytest.raises(NotPositiveDefiniteError, match=r"^noise GP: covariance not positive definite for pose "
+                                                       r"index 9 \(flattened batch index; 1 matrices failed\)"):
+        cholesky_jitter(a, name="noise GP")
+    with pytest.raises(NotPositiveDefiniteError, match=r"pose index 109 "):
+        cholesky_jitter(a, index_offset=100)
+    a[2, 1, 0, 0] = 1.0
+    a[1, 3, 2, 1] = math.nan  # lower triangle: the factorisation fails
+    with pytest.raises(NotPositiveDefiniteError, match=r"^GBP: covariance has NaN or infinite entries for pose "
+                                                       r"index 7 "):
+        cholesky_jitter(a)
+
+
+def test_callers_name_the_matrix_that_is_not_positive_definite():
+    """reduced_posterior / masked_smooth_log_noise pass their name and the batch index on."""
+    b = 5
+    angles = torch.linspace(-1.0, 1.0, b, dtype=DT)
+    k = torch.exp(-0.5 * (angles[:, None] - angles[None]) ** 2 / 0.3 ** 2)
+    v = torch.full((3, b), 0.01, dtype=DT)
+    v[1, 2] = -50.0  # a negative noise variance: K + D is indefinite for element 1
+    with pytest.raises(NotPositiveDefiniteError, match=r"range GP: covariance not positive definite for pose index 1"):
+        reduced_posterior(k, torch.ones(3, b, dtype=DT), v, 4, torch.ones(3, dtype=DT), name="range GP")
+    mask = torch.ones(3, b, dtype=torch.bool)
+    mask[1, 2] = False  # the masked angle's entry is replaced by the identity: fine
+    reduced_posterior(k, torch.ones(3, b, dtype=DT), v, 4, torch.ones(3, dtype=DT), mask=mask)
+    with pytest.raises(NotPositiveDefiniteError, match=r"GBP noise GP: covariance not positive definite for pose "
+                                                       r"index 0"):
+        masked_smooth_log_noise(torch.zeros(2, b, dtype=DT), -k, 0.1, 0.0, torch.ones(2, b, dtype=torch.bool))

@@ -33,9 +33,13 @@ Convention:
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional
 
 import torch
+from linear_operator.utils.cholesky import psd_safe_cholesky
+from linear_operator.utils.errors import NotPSDError
+from linear_operator.utils.warnings import NumericalWarning
 from torch import Tensor
 
 __all__ = [
@@ -50,7 +54,9 @@ __all__ = [
     "NotPositiveDefiniteError",
 ]
 
-_JITTERS = (0.0, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
+#: relative jitters of :func:`cholesky_jitter` after the plain attempt (``psd_safe_cholesky``'s
+#: ``jitter * 10 ** i``, ``i < len``)
+_JITTERS = (1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5, 1e-4)
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -113,11 +119,18 @@ class LowRankSmoother:
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:
-    """Batched lower Cholesky factor of ``a (..., n, n)`` with jitter escalation.
+    """Batched lower Cholesky factor of ``a (..., n, n)`` with relative jitter escalation.
 
-    Tries ``a`` as it is, then adds ``j * mean(diag(a)) * I`` for ``j`` in 1e-10 ... 1e-4 to the
-    matrices that failed (only those, still batched). Raises :class:`NotPositiveDefiniteError`
-    naming ``name`` and the (flattened batch) index of the first matrix that still fails."""
+    The factorisation and the jitter loop are linear_operator's
+    :func:`~linear_operator.utils.cholesky.psd_safe_cholesky` (GPyTorch's): ``a`` as it is first,
+    then, for the matrices that failed only (still batched), ``j * mean(diag(a)) * I`` added for
+    ``j`` in 1e-10 ... 1e-4 (each matrix is divided by its mean diagonal so that
+    ``psd_safe_cholesky``'s absolute jitter is relative to the matrix's scale; its
+    ``NumericalWarning`` per attempt is not passed on). What this wrapper adds is the error:
+    :class:`NotPositiveDefiniteError` naming ``name`` and the flattened batch index (plus
+    ``index_offset``: the pose index of a chunk's first matrix) of the first matrix that is not
+    positive definite even with the largest jitter, or has NaN or infinite entries, instead of
+    linear_operator's ``NotPSDError`` / ``NanError`` for the whole batch."""
     lower, info = torch.linalg.cholesky_ex(a)
     if not bool((info != 0).any()):
         return lower
@@ -126,21 +139,29 @@ def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tens
     flat_a = a.reshape(-1, n, n)
     flat_l = lower.reshape(-1, n, n).clone()
     bad = torch.nonzero(info.reshape(-1) != 0).squeeze(1)
-    eye = torch.eye(n, dtype=a.dtype, device=a.device)
-    for jitter in _JITTERS[1:]:
-        sub = flat_a[bad]
-        scale = sub.diagonal(dim1=-2, dim2=-1).mean(-1).abs().clamp_min(torch.finfo(a.dtype).tiny)
-        l_sub, info_sub = torch.linalg.cholesky_ex(sub + (jitter * scale)[:, None, None] * eye)
-        ok = info_sub == 0
-        flat_l[bad[ok]] = l_sub[ok]
-        bad = bad[~ok]
-        if bad.numel() == 0:
-            return flat_l.reshape(*batch, n, n)
-    idx = int(bad[0]) + index_offset
-    raise NotPositiveDefiniteError(
-        f"{name}: covariance not positive definite for pose index {idx} (flattened batch index; "
-        f"{bad.numel()} matrices failed) even with relative jitter {_JITTERS[-1]:g}; "
-        f"check the hyper-parameters (lengthscale, variance floor) and for NaN ranges")
+    sub = flat_a[bad]
+    finite = torch.isfinite(sub).flatten(1).all(1)
+    if not bool(finite.all()):
+        raise NotPositiveDefiniteError(
+            f"{name}: covariance has NaN or infinite entries for pose index {int(bad[~finite][0]) + index_offset} "
+            f"(flattened batch index; {int((~finite).sum())} such matrices); check the hyper-parameters and for "
+            f"NaN ranges")
+    scale = sub.diagonal(dim1=-2, dim2=-1).mean(-1).abs().clamp_min(torch.finfo(a.dtype).tiny)[:, None, None]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            l_sub = psd_safe_cholesky(sub / scale, jitter=_JITTERS[0], max_tries=len(_JITTERS))
+    except NotPSDError:
+        eye = torch.eye(n, dtype=a.dtype, device=a.device)
+        _, info_last = torch.linalg.cholesky_ex(sub + _JITTERS[-1] * scale * eye)
+        still = bad[info_last != 0]
+        still = still if still.numel() else bad  # rounding: the scaled matrix failed, this one did not
+        raise NotPositiveDefiniteError(
+            f"{name}: covariance not positive definite for pose index {int(still[0]) + index_offset} (flattened "
+            f"batch index; {still.numel()} matrices failed) even with relative jitter {_JITTERS[-1]:g}; "
+            f"check the hyper-parameters (lengthscale, variance floor) and for NaN ranges") from None
+    flat_l[bad] = l_sub * scale.sqrt()
+    return flat_l.reshape(*batch, n, n)
 
 
 def masked_smooth_log_noise(z: Tensor, kg: Tensor, noise: Tensor | float, mean: Tensor | float,
