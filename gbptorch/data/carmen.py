@@ -31,6 +31,12 @@ TRUEPOS, ...) are skipped; known messages with a wrong field count, a non-numeri
 beams raise ``ValueError`` naming the file and the line number, and so does a truncated or
 corrupt gzip file (naming the last line read).
 
+Encoding: logs are ASCII (UTF-8, a byte-order mark allowed) text. A file in another encoding
+(UTF-16 / UTF-32, with or without a byte-order mark) or binary data raises ``ValueError`` ("not
+a CARMEN text log: ... encoding"), as does a file with undecodable bytes and no record, instead
+of reading as an empty log; a few undecodable bytes within a text log are replaced (a record
+holding one is malformed, naming its line).
+
 Max range: ROBOTLASER1 / RAWLASER1 records state the sensor's max range and
 :func:`to_laser_scan` uses it; a stated max range that is not a positive number (some loggers
 write 0) raises ``ValueError`` naming the file and the record's line, unless ``range_max`` is
@@ -66,6 +72,7 @@ __all__ = [
     "LaserRecords",
     "OdometryRecords",
     "RawLaserRecords",
+    "RawOdometry",
     "CarmenLog",
     "read_carmen",
     "flaser_angles",
@@ -183,6 +190,25 @@ class RawLaserRecords:
 
 
 @dataclass
+class RawOdometry:
+    """Raw wheel odometry per laser record of a log (:func:`raw_odometry_from_corrected`,
+    :func:`gbptorch.data.datasets.read_raw_odometry`).
+
+    Attributes:
+        flaser_index: ``(T,)`` long, the laser record each row belongs to.
+        logger_timestamps: ``(T,)`` float64 (s), equal to the FLASER records' logger timestamps.
+        poses: ``(T, 3)`` float64 raw odometry poses (theta wrapped to ``[-pi, pi)``).
+    """
+
+    flaser_index: Tensor
+    logger_timestamps: Tensor
+    poses: Tensor
+
+    def __len__(self) -> int:
+        return int(self.poses.shape[0])
+
+
+@dataclass
 class CarmenLog:
     """The records of one CARMEN log. Empty record types are ``None``.
 
@@ -205,13 +231,58 @@ class CarmenLog:
     skipped: dict = field(default_factory=dict)
 
 
+_SNIFF_BYTES = 4096
+_BOMS = ((b"\xff\xfe\x00\x00", "UTF-32-LE"), (b"\x00\x00\xfe\xff", "UTF-32-BE"), (b"\xff\xfe", "UTF-16-LE"),
+         (b"\xfe\xff", "UTF-16-BE"))
+
+
+def _foreign_encoding(head: bytes) -> Optional[str]:
+    """What the first bytes of a log show when it is not ASCII / UTF-8 text (a byte-order mark
+    of UTF-16 / UTF-32, or NUL bytes: UTF-16 without a mark, or binary data), else ``None``."""
+    for bom, name in _BOMS:
+        if head.startswith(bom):
+            return f"{name} (byte-order mark {bom.hex(' ')})"
+    nul = head.count(0)
+    if nul * 100 <= len(head):  # ASCII text has none; a stray NUL is left to the line checks
+        return None
+    even, odd = head[0::2].count(0), head[1::2].count(0)
+    if odd * 4 >= len(head) and even * 4 <= odd:
+        return "UTF-16-LE (no byte-order mark: every second byte is NUL)"
+    if even * 4 >= len(head) and odd * 4 <= even:
+        return "UTF-16-BE (no byte-order mark: every second byte is NUL)"
+    return f"binary, not text ({nul} NUL bytes in the first {len(head)})"
+
+
+def _not_text(path: Path, what: str) -> ValueError:
+    hint = ""
+    if what.startswith("UTF-"):  # iconv's name of the encoding
+        hint = f" (convert it: iconv -f {what.split(' ')[0].replace('-LE', 'LE').replace('-BE', 'BE')} -t UTF-8)"
+    return ValueError(f"{path}: not a CARMEN text log: its encoding is {what}; CARMEN logs are ASCII (UTF-8) "
+                      f"text{hint}")
+
+
 def _open(path: Path):
-    """``(text file, compressed)``: gzip is recognised by its magic bytes, not the name."""
+    """``(text file, compressed)``: gzip is recognised by its magic bytes, not the name.
+
+    Raises:
+        ValueError: the (decompressed) file starts like UTF-16 / UTF-32 or binary data.
+    """
     with open(path, "rb") as fh:
-        magic = fh.read(2)
-    if magic == b"\x1f\x8b":
-        return gzip.open(path, "rt", encoding="utf-8", errors="replace"), True
-    return open(path, "rt", encoding="utf-8", errors="replace"), False
+        head = fh.read(_SNIFF_BYTES)
+    compressed = head[:2] == b"\x1f\x8b"
+    if compressed:
+        try:
+            with gzip.open(path, "rb") as fh:
+                head = fh.read(_SNIFF_BYTES)
+        except (EOFError, OSError, zlib.error):  # a damaged gzip file: the reader names it
+            head = b""
+    what = _foreign_encoding(head)
+    if what is not None:
+        raise _not_text(path, what)
+    # utf-8-sig: a UTF-8 byte-order mark is dropped (it would hide the first line's message type)
+    if compressed:
+        return gzip.open(path, "rt", encoding="utf-8-sig", errors="replace"), True
+    return open(path, "rt", encoding="utf-8-sig", errors="replace"), False
 
 
 class _Fail(ValueError):
@@ -329,8 +400,10 @@ def read_carmen(path: PathLike) -> CarmenLog:
     Raises:
         FileNotFoundError: ``path`` does not exist.
         ValueError: a FLASER/ODOM/ROBOTLASER1/RAWLASER1 line is malformed or has no beams
-            (``path:line: why``), the beam count changes between records of one type, or a
-            gzip file is truncated or corrupt (``path: ... after line N``).
+            (``path:line: why``), the beam count changes between records of one type, a
+            gzip file is truncated or corrupt (``path: ... after line N``), or the file is not
+            ASCII / UTF-8 text (``path: not a CARMEN text log: its encoding is ...``: UTF-16,
+            UTF-32, binary data).
     """
     path = Path(path)
     if not path.is_file():
@@ -342,9 +415,12 @@ def read_carmen(path: PathLike) -> CarmenLog:
     params: dict[str, str] = {}
     skipped: dict[str, int] = {}
     lineno = 0
+    undecodable = 0  # lines with bytes that are not UTF-8 (replaced by U+FFFD)
     fh, compressed = _open(path)
     try:
         for lineno, line in enumerate(fh, start=1):
+            if "\ufffd" in line:
+                undecodable += 1
             tok = line.split()
             if not tok or tok[0].startswith("#"):
                 continue
@@ -380,6 +456,9 @@ def read_carmen(path: PathLike) -> CarmenLog:
                          f"({type(exc).__name__}: {exc})") from exc
     finally:
         fh.close()
+    if undecodable and not (fl["r"] or od["p"] or rl["r"] or rw["r"] or params):
+        raise _not_text(path, f"not ASCII / UTF-8 ({undecodable} of {lineno} lines hold undecodable bytes) "
+                              f"and no CARMEN record was found")
 
     log = CarmenLog(path=str(path), params=params, skipped=skipped)
     f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
@@ -497,7 +576,9 @@ def interpolate_poses(times: Tensor, poses: Tensor, query: Tensor, outside: str 
     if t.numel() == 0 or t.numel() != p.shape[0]:
         raise ValueError(f"{what}: need N >= 1 times and (N, 3) poses, got {tuple(t.shape)} and {tuple(p.shape)}")
     if t.numel() > 1 and bool((t[1:] < t[:-1]).any()):
-        raise ValueError(f"{what}: sample times must be non-decreasing")
+        i = int(torch.nonzero(t[1:] < t[:-1])[0, 0]) + 1
+        raise ValueError(f"{what}: sample times must be non-decreasing: the timestamps decrease at sample {i} "
+                         f"({float(t[i]):.6f} s after {float(t[i - 1]):.6f} s)")
     if not (bool(torch.isfinite(t).all()) and bool(torch.isfinite(p).all()) and bool(torch.isfinite(q).all())):
         raise ValueError(f"{what}: times, poses and query times must be finite")
     inside = (q >= t[0]) & (q <= t[-1])
@@ -621,6 +702,45 @@ def rebuild_raw_odometry(log: CarmenLog, tol: float = 1e-6) -> OdometryRecords:
                            None if odom.line_numbers is None else odom.line_numbers.clone())
 
 
+def _time_order_error(log: CarmenLog, recs: LaserRecords, laser: str, raw: OdometryRecords, k: Tensor,
+                      inside: Tensor) -> Optional[str]:
+    """Why laser records lie before the first / after the last ODOM record in the file when the
+    cause is that the timestamps decrease, else ``None``: a record before the first ODOM record
+    but later than it in time (or after the last, earlier). ``k (T,)``: the index of the ODOM
+    record before each laser record in the file (-1: none); ``inside (T,)``: covered records."""
+    kind = "FLASER" if laser == "flaser" else "ROBOTLASER1"
+    ts, n = raw.timestamps, len(raw)
+    olines = raw.line_numbers
+    tail = ("; the raw odometry is interpolated between the ODOM records around each laser record in the file, so "
+            "the records must be written in time order (the timestamps must not decrease)")
+    for i in torch.nonzero(~inside).squeeze(1).tolist():
+        t, line = float(recs.timestamps[i]), int(recs.line_numbers[i])
+        if int(k[i]) < 0 and t > float(ts[0]):
+            return (f"{log.path}:{line}: the timestamps decrease: {kind} record {i} ({t:.6f} s) comes before ODOM "
+                    f"record 0 (line {int(olines[0])}, {float(ts[0]):.6f} s) in the file but after it in time" + tail)
+        if int(k[i]) >= n - 1 and t < float(ts[n - 1]):
+            return (f"{log.path}:{line}: the timestamps decrease: {kind} record {i} ({t:.6f} s) comes after ODOM "
+                    f"record {n - 1} (line {int(olines[n - 1])}, {float(ts[n - 1]):.6f} s) in the file but before "
+                    f"it in time" + tail)
+    return None
+
+
+def _check_odometry_runs_forward(log: CarmenLog, raw: OdometryRecords) -> None:
+    """``ValueError`` naming the first decreasing ODOM record when the ODOM records run backwards
+    in time over the log (the last earlier than the first: a log written in reverse, or
+    timestamps that count down). Local jitter (the Intel log's ODOM timestamps go back by up to
+    0.6 s) passes."""
+    ts, n = raw.timestamps, len(raw)
+    if n > 1 and float(ts[-1]) < float(ts[0]):
+        j = int(torch.nonzero(ts[1:] < ts[:-1])[0, 0]) + 1
+        line = f":{int(raw.line_numbers[j])}" if raw.line_numbers is not None else ""
+        raise ValueError(f"{log.path}{line}: the timestamps decrease: ODOM record {j} ({float(ts[j]):.6f} s) comes "
+                         f"after ODOM record {j - 1} ({float(ts[j - 1]):.6f} s), and the ODOM records run backwards "
+                         f"in time (from {float(ts[0]):.6f} s at the first to {float(ts[-1]):.6f} s at the last); "
+                         f"the raw odometry is interpolated in time between the ODOM records, which must be written "
+                         f"in time order")
+
+
 def raw_odometry_from_corrected(log: Union[CarmenLog, PathLike], laser: str = "flaser",
                                 outside: str = "error", tol: float = 1e-6):
     """Raw odometry at the laser records' times, rebuilt from a corrected log's ODOM records.
@@ -644,16 +764,19 @@ def raw_odometry_from_corrected(log: Union[CarmenLog, PathLike], laser: str = "f
         tol: pose tolerance (m, rad) of the restart detection.
 
     Returns:
-        :class:`gbptorch.data.datasets.RawOdometry` (as :func:`~gbptorch.data.datasets.intel_raw_odometry`):
+        :class:`RawOdometry` (as :func:`~gbptorch.data.datasets.read_raw_odometry`):
         ``flaser_index (T,)`` the laser records' indices, ``logger_timestamps (T,)`` theirs,
         ``poses (T, 3)`` float64 raw odometry in the frame of the log's first ODOM record.
 
     Raises:
         ValueError: no ODOM or no such laser records (naming the file), or laser records outside
-            the ODOM time span with ``outside="error"``.
+            the ODOM records with ``outside="error"``: the message says the timestamps decrease
+            (naming the record, its index and line) when that is why (a laser record before the
+            first ODOM record in the file but later in time, or after the last but earlier, or
+            ODOM records that run backwards in time), else that the records lie outside; ODOM
+            records that run backwards in time (the last earlier than the first) with any
+            ``outside``, naming the first ODOM record whose timestamp decreases.
     """
-    from gbptorch.data.datasets import RawOdometry
-
     if not isinstance(log, CarmenLog):
         log = read_carmen(log)
     if outside not in _OUTSIDE:
@@ -664,6 +787,7 @@ def raw_odometry_from_corrected(log: Union[CarmenLog, PathLike], laser: str = "f
     if recs is None or len(recs) == 0:
         raise ValueError(f"{log.path}: no {'FLASER' if laser == 'flaser' else 'ROBOTLASER1'} records")
     raw = rebuild_raw_odometry(log, tol)
+    _check_odometry_runs_forward(log, raw)
     n = len(raw)
     if recs.line_numbers is None:
         raise ValueError(f"{log.path}: laser records without line numbers (read the log with read_carmen)")
@@ -686,6 +810,9 @@ def raw_odometry_from_corrected(log: Union[CarmenLog, PathLike], laser: str = "f
                        (p0[:, 2] + a * wrap_angle(p1[:, 2] - p0[:, 2]))[:, None]], dim=1)
     poses[:, 2] = wrap_angle(poses[:, 2])
     if outside == "error" and not bool(inside.all()):
+        decrease = _time_order_error(log, recs, laser, raw, k, inside)
+        if decrease is not None:
+            raise ValueError(decrease)
         bad = int((~inside).sum())
         first = int(recs.line_numbers[~inside][0])
         raise ValueError(f"{log.path}:{first}: {bad} laser record(s) lie before the first or after the last ODOM "

@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import csv
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 import torch
 from torch import Tensor
 
+from gbptorch.data.carmen import CarmenLog, RawOdometry, read_carmen
 from gbptorch.geometry import wrap_angle
 
 __all__ = [
@@ -37,7 +37,7 @@ __all__ = [
     "shared_log_path",
     "read_shared_log",
     "read_raw_odometry",
-    "RawOdometry",
+    "RawOdometry",  # defined in gbptorch.data.carmen, re-exported here
     "willow_map",
     "REAL_MAP_OCCUPIED_THRESH",
     "stata_map",
@@ -85,29 +85,9 @@ def shared_log_path(name: str) -> Path:
     return dataset_path(*SHARED_LOGS[name])
 
 
-def read_shared_log(name: str):
+def read_shared_log(name: str) -> CarmenLog:
     """The parsed shared log ``name`` (:func:`gbptorch.data.carmen.read_carmen`)."""
-    from gbptorch.data.carmen import read_carmen
-
     return read_carmen(shared_log_path(name))
-
-
-@dataclass
-class RawOdometry:
-    """Raw wheel odometry per laser record of a log.
-
-    Attributes:
-        flaser_index: ``(T,)`` long, the laser record each row belongs to.
-        logger_timestamps: ``(T,)`` float64 (s), equal to the FLASER records' logger timestamps.
-        poses: ``(T, 3)`` float64 raw odometry poses (theta wrapped to ``[-pi, pi)``).
-    """
-
-    flaser_index: Tensor
-    logger_timestamps: Tensor
-    poses: Tensor
-
-    def __len__(self) -> int:
-        return int(self.poses.shape[0])
 
 
 def read_raw_odometry(path: os.PathLike) -> RawOdometry:

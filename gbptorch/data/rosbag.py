@@ -29,9 +29,12 @@ Convention (as :mod:`gbptorch.data.carmen`):
     Beam angles are ``angle_min + i * angle_increment`` wrapped to ``[-pi, pi)`` and made strictly
     increasing (counter-clockwise), as :class:`~gbptorch.scans.LaserScan` needs: a scan with a
     negative increment is reversed and a 360 degree scan that crosses ``+-pi`` is rotated; the
-    ranges are permuted with the angles. Ranges keep their REP-117 values (``+inf`` no return,
-    ``-inf`` too close, ``NaN`` invalid); ``range_max`` and ``range_min`` are the messages'
-    ``range_max`` / ``range_min`` and :func:`~gbptorch.data.carmen.to_laser_scan` applies them.
+    ranges are permuted with the angles. A scan whose ``angle_max`` is not its last beam's angle
+    ``angle_min + angle_increment * (n - 1)`` (to within half an increment) is rejected with a
+    ``ValueError`` naming the topic, the scan and the fields. Ranges keep their REP-117 values
+    (``+inf`` no return, ``-inf`` too close, ``NaN`` invalid); ``range_max`` and ``range_min``
+    are the messages' ``range_max`` / ``range_min`` and
+    :func:`~gbptorch.data.carmen.to_laser_scan` applies them.
 
     Timestamps: ``timestamps`` are the scans' header stamps (s, float64: about 0.2 us resolution
     at present-day epoch times; interpolation uses exact integer nanoseconds), and
@@ -309,13 +312,32 @@ def _stamp_ns(header) -> int:
     return int(s.sec) * 1_000_000_000 + int(s.nanosec)
 
 
+def _check_angle_max(angle_min: float, angle_max: float, inc: float, n: int, where: str) -> None:
+    """``ValueError`` naming the fields when a scan's ``angle_max`` is not its last beam's angle
+    ``angle_min + angle_increment * (n - 1)`` to within half an increment (plus float32 rounding of
+    the message's fields): the header then contradicts its ranges (a wrong beam count, increment
+    or field of view), and the angles it implies are not the sensor's."""
+    if not (math.isfinite(angle_min) and (n == 1 or math.isfinite(inc))):
+        return  # _beam_order names the bad field
+    if not math.isfinite(angle_max):
+        raise ValueError(f"{where}: angle_max is {angle_max}")
+    last = angle_min + inc * (n - 1) if n > 1 else angle_min
+    # float32 fields: angle_min, angle_increment and angle_max each carry ~1e-7 relative rounding
+    rounding = 1e-6 * (abs(angle_min) + abs(inc) * n + abs(angle_max)) + 1e-9
+    tol = 0.5 * abs(inc) + rounding if math.isfinite(inc) else rounding
+    if not abs(angle_max - last) <= tol:
+        raise ValueError(f"{where}: angle_max {angle_max} disagrees with angle_min + angle_increment * (n - 1) = "
+                         f"{angle_min} + {inc} * {n - 1} = {last} (by {angle_max - last:+.6g} rad, more than half an "
+                         f"increment): the scan's angle fields do not fit its {n} ranges")
+
+
 def _beam_order(angle_min: float, inc: float, n: int, where: str) -> tuple[np.ndarray, np.ndarray]:
     """``(angles (n,) float64 in [-pi, pi) strictly increasing, permutation (n,))``."""
     if n > 1 and not (math.isfinite(inc) and inc != 0.0):
         raise ValueError(f"{where}: angle_increment is {inc}; the beams need distinct angles")
     if not math.isfinite(angle_min):
         raise ValueError(f"{where}: angle_min is {angle_min}")
-    raw = angle_min + np.arange(n, dtype=np.float64) * inc
+    raw = angle_min + np.arange(n, dtype=np.float64) * (inc if n > 1 else 0.0)
     a = wrap_angle(torch.tensor(raw, dtype=torch.float64)).numpy()
     perm = np.arange(n)
     if inc < 0:
@@ -396,7 +418,8 @@ def read_rosbag(
         ImportError: rosbags is not installed (``pip install gbptorch[ros]``).
         FileNotFoundError: ``path`` does not exist.
         ValueError: naming the bag (and topic or frames): not a readable bag; a topic missing or
-            of another type; no scans; scans whose beam count, angles or range limits change;
+            of another type; no scans; scans whose beam count, angles or range limits change, or
+            whose ``angle_max`` disagrees with ``angle_min + angle_increment * (n - 1)``;
             no odometry or truth messages; a truth topic whose ``child_frame_id`` is not the base
             frame; no transform between the frames needed; the laser mounted upside down; scans
             outside the poses' time span with ``outside="error"``.
@@ -486,6 +509,7 @@ def read_rosbag(
         if (float(m.angle_min), float(m.angle_increment)) != head:
             raise ValueError(f"{where}: beam angles change (angle_min {m.angle_min}, angle_increment "
                              f"{m.angle_increment}; first scan {head[0]}, {head[1]})")
+        _check_angle_max(float(m.angle_min), float(m.angle_max), float(m.angle_increment), n, where)
         if (float(m.range_min), float(m.range_max)) != limits:
             raise ValueError(f"{where}: range limits change ({m.range_min}, {m.range_max}; first scan "
                              f"{limits[0]}, {limits[1]})")
