@@ -1,5 +1,5 @@
 """Regressions of the 25 defects the fuzz campaign listed as remaining (docs/fuzz.md, "Remaining
-defects"; ``benchmarks/fuzz_campaign.py --case ID`` reproduces each). Every bad input is a
+defects"; ``tests/tools/fuzz_campaign.py --case ID`` reproduces each). Every bad input is a
 ``ValueError`` / ``TypeError`` naming the argument (or config key / file), or gives the correct
 result. The numbers in the test names are the defect numbers of that list."""
 
@@ -381,7 +381,7 @@ def test_23_carmen_nan_pose_is_an_error_naming_file_and_line(tmp_path, line):
 # ------------------------------------------------------------------ 24: rosbag without scans
 def test_24_rosbag_topic_without_messages(tmp_path):
     pytest.importorskip("rosbags")
-    spec = importlib.util.spec_from_file_location("fuzz_campaign", ROOT / "benchmarks" / "fuzz_campaign.py")
+    spec = importlib.util.spec_from_file_location("fuzz_campaign", ROOT / "tests" / "tools" / "fuzz_campaign.py")
     fc = importlib.util.module_from_spec(spec)
     sys.modules["fuzz_campaign"] = fc  # its dataclasses look their module up
     try:

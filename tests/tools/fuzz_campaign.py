@@ -1,5 +1,7 @@
 """A reproducible fuzz campaign: bad and unusual inputs at gbptorch's public entry points and at
-``train_eval.py``, as a new user would try them (issue 9's campaign, rerun after the fixes).
+``train_eval.py``, as a new user would try them. A test harness run as a script (not collected by
+pytest: ``tests/tools/conftest.py``); ``tests/test_fuzz_*.py`` hold the regression tests of the
+defects it found.
 
 Every case is built from fixed seeds (no wall-clock or machine dependence) and classified by an
 oracle written for its family:
@@ -31,14 +33,16 @@ damaged files), ``carmen`` (logs written to a temporary folder), ``rosbag`` (mis
 bags), ``train_eval`` (Hydra overrides, run in-process through ``compose`` +
 ``train_eval.run_experiment``; a handful through a subprocess).
 
-    .venv/bin/python benchmarks/fuzz_campaign.py                    # all 1637 cases, ~75-90 s on 1 thread
-    .venv/bin/python benchmarks/fuzz_campaign.py --quick            # every 5th case
-    .venv/bin/python benchmarks/fuzz_campaign.py --families maps,scans
-    .venv/bin/python benchmarks/fuzz_campaign.py --case models/beam/max_bin_huge   # one case + traceback
+    .venv/bin/python tests/tools/fuzz_campaign.py                    # all 1637 cases, ~75-90 s on 1 thread
+    .venv/bin/python tests/tools/fuzz_campaign.py --quick            # every 5th case
+    .venv/bin/python tests/tools/fuzz_campaign.py --families maps,scans
+    .venv/bin/python tests/tools/fuzz_campaign.py --case models/beam/max_bin_huge   # one case + traceback
 
-Results and the remaining defects, each with a reproduction: docs/fuzz.md. Prints a table per family and in total, lists every case that is neither fine nor a clear
-error, and writes every case (id, family, description, outcome, exception type, first line of
-its message) to ``benchmarks/results/fuzz_campaign.json``.
+Results and the remaining defects, each with a reproduction: docs/fuzz.md. Prints a table per
+family and in total, lists every case that is neither fine nor a clear error, and writes every
+case (id, family, description, outcome, exception type, first line of its message) to
+``benchmarks/results/fuzz_campaign.json`` (the results folder of the repository's scripts,
+ignored by git).
 """
 
 from __future__ import annotations
@@ -71,10 +75,10 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the repository (tests/tools/ -> ..)
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.common import markdown_table, set_threads, write_results  # noqa: E402
+from benchmarks.common import RESULTS_DIR, markdown_table, set_threads, write_results  # noqa: E402
 
 FINE, CLEAR, SILENT, NAN, CRASH = "fine", "clear error", "silent wrong", "NaN output", "crash"
 OUTCOMES = (FINE, CLEAR, SILENT, NAN, CRASH)
@@ -1836,8 +1840,9 @@ def gbp_io_cases() -> list[Case]:
         cases.append(Case("gbp_io", f"gbp_io/{cid}", desc, run, check, names, all_names=all_names))
 
     def original():
-        return cached("gbp_io_model", lambda: make_model("gbp", outlier_probability=0.05, range_lengthscale=0.3,
-                                                         noise_mean=-5.0, sigma_x=(0.04, 0.03, 0.02)))
+        return cached("gbp_io_model", lambda: make_model(
+            "gbp", outlier_probability=0.05, hyperparameters=dict(range_lengthscale=0.3, noise_mean=-5.0),
+            sigma_x=(0.04, 0.03, 0.02)))
 
     def saved_bytes() -> bytes:
         def build():
@@ -1867,6 +1872,15 @@ def gbp_io_cases() -> list[Case]:
         b = body()
         b.pop("checksum", None)
         edit(b)
+        return json.dumps(b).encode()
+
+    def resigned(edit) -> bytes:
+        """The saved body edited, with the checksum recomputed: the loader's field checks."""
+        from gbptorch.models.gbp.io import _checksum
+        b = body()
+        b.pop("checksum", None)
+        edit(b)
+        b["checksum"] = _checksum(b)
         return json.dumps(b).encode()
 
     add("clean", "save then load: same hyper-parameters and log-likelihoods", load("clean.json", saved_bytes()),
@@ -1924,11 +1938,12 @@ def gbp_io_cases() -> list[Case]:
         ("hyper_list", lambda b: b.__setitem__("hyperparameters", [1, 2]), ["hyperparameters"]),
     ]):
         alts = [n for n in names]
-        add(f"edit_{cid}", f"an unsigned saved model with {cid.replace('_', ' ')} (the message names the file and "
-            f"{' or '.join(alts)})", (lambda k=k, edit=edit: GBPModel.load(write(f"e{k}.json", unsigned(edit)), caster())),
+        add(f"edit_{cid}", f"a saved model edited to {cid.replace('_', ' ')}, checksum recomputed (the message "
+            f"names the file and {' or '.join(alts)})",
+            (lambda k=k, edit=edit: GBPModel.load(write(f"e{k}.json", resigned(edit)), caster())),
             should_raise(cid), [f"e{k}.json", alts[0]], all_names=True)
-    add("unsigned_ok", "a saved model without its checksum (valid)", load("nosum.json", unsigned(lambda b: None)),
-        same_model, ["nosum.json"])
+    add("unsigned", "a saved model without its checksum", load("nosum.json", unsigned(lambda b: None)),
+        should_raise("no checksum"), ["nosum.json", "checksum"], all_names=True)
     add("pickle_body", "a pickle of the saved body", load("body.pkl", pickle.dumps(body())),
         should_raise("a pickle"), ["body.pkl"])
     add("pickle_model", "a pickle of the GBPModel object", lambda: GBPModel.load(
@@ -1962,7 +1977,7 @@ def gbp_io_cases() -> list[Case]:
     add("save_onto_dir", "save onto an existing folder", lambda: original().save(_tmpdir()),
         should_raise("a folder as file"), ["<tmp>"])
     add("save_nan_state", "a model whose raw parameter was set to NaN is saved, then loaded",
-        lambda: (lambda m, p: (torch.nn.init.constant_(m.range_offset, math.nan), m.save(p), GBPModel.load(p, caster()))[2])(
+        lambda: (lambda m, p: (torch.nn.init.constant_(m.hyper.range_offset, math.nan), m.save(p), GBPModel.load(p, caster()))[2])(
             make_model("gbp"), _tmpdir() / "nanstate.json"), should_raise("a NaN parameter"),
         ["range_offset", "nanstate.json"])
     return cases
@@ -2759,8 +2774,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         why = f"{r['exception']}: {r['message']}" if r.get("exception") else r.get("detail", "")
         print(f"- [{r['outcome']}] {r['id']}: {r['description']} -> {why}")
     full = not args.quick and set(fams) == set(FAMILIES)
-    out = args.out or str(Path(__file__).resolve().parent / "results"
-                          / ("fuzz_campaign.json" if full else "fuzz_campaign_partial.json"))
+    out = args.out or str(RESULTS_DIR / ("fuzz_campaign.json" if full else "fuzz_campaign_partial.json"))
     path = write_results("fuzz_campaign", records, extra={
         "summary": rows, "seed": SEED, "threads": args.threads, "quick": args.quick, "families": fams,
         "seconds": round(time.perf_counter() - t_start, 1), "not_fine_or_clear": [r["id"] for r in bad]}, path=out)
