@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Union
 
@@ -69,6 +70,67 @@ def _image_error(path: Path, exc: Exception) -> str:
     return f"malformed image ({msg})"
 
 
+_NETPBM_CHANNELS = {b"P2": 1, b"P5": 1, b"P3": 3, b"P6": 3}
+
+
+def _netpbm_header(data: bytes) -> tuple[int, int, int, int] | None:
+    """``(width, height, maxval, raster offset)`` of a netpbm (P2/P3/P5/P6) file's bytes, or
+    ``None`` when the header does not parse (Pillow then says what is wrong)."""
+    pos, fields = 2, []
+    while len(fields) < 3:
+        while pos < len(data) and (data[pos:pos + 1].isspace() or data[pos:pos + 1] == b"#"):
+            if data[pos:pos + 1] == b"#":
+                end = data.find(b"\n", pos)
+                pos = len(data) if end < 0 else end
+            pos += 1
+        start = pos
+        while pos < len(data) and data[pos:pos + 1].isdigit():
+            pos += 1
+        if pos == start:
+            return None
+        fields.append(int(data[start:pos]))
+    if pos >= len(data) or not data[pos:pos + 1].isspace():
+        return None
+    return fields[0], fields[1], fields[2], pos + 1  # one whitespace byte ends the header
+
+
+def _check_netpbm_maxval(path: Path) -> None:
+    """``ValueError`` naming the file and the values when a PGM / PPM (P2, P3, P5, P6) holds
+    pixel values above its header's maxval (Pillow clips them to white silently in P5 files).
+    Files whose header or raster does not parse are left to Pillow's checks."""
+    with open(path, "rb") as fh:
+        magic = fh.read(2)
+    channels = _NETPBM_CHANNELS.get(magic)
+    if channels is None:
+        return
+    data = path.read_bytes()
+    head = _netpbm_header(data)
+    if head is None:
+        return
+    w, h, maxval, offset = head
+    if not 0 < maxval < 65536 or w * h == 0:
+        return
+    count = w * h * channels
+    if magic in (b"P5", b"P6"):
+        dtype = np.dtype("u1") if maxval < 256 else np.dtype(">u2")
+        raster = data[offset:offset + count * dtype.itemsize]
+        if len(raster) < count * dtype.itemsize:
+            return  # truncated
+        values = np.frombuffer(raster, dtype=dtype).astype(np.int64)
+    else:
+        tokens = re.sub(rb"#[^\n]*", b" ", data[offset:]).split()[:count]
+        if len(tokens) < count or not all(t.isdigit() for t in tokens):
+            return  # truncated or malformed
+        values = np.array([int(t) for t in tokens], dtype=np.int64)
+    over = values > maxval
+    if over.any():
+        first = int(np.flatnonzero(over)[0]) // channels
+        kind = "PGM" if channels == 1 else "PPM"
+        raise ValueError(f"{path}: malformed {kind}: {int(over.sum())} pixel value(s) exceed the header's maxval "
+                         f"{maxval} (largest {int(values.max())}; the first at image row {first // w} from the top, "
+                         f"column {first % w}); the values must lie in 0 .. maxval")
+
+
 def read_image(path: PathLike) -> tuple[np.ndarray, int, np.ndarray | None]:
     """Read a map image (any format Pillow reads: PGM/PPM/PBM, PNG, ...) -> ``(grey (H, W)
     float64, maxval, alpha (H, W) float64 in [0, 1] or None)``; row 0 is the top of the image;
@@ -80,11 +142,13 @@ def read_image(path: PathLike) -> tuple[np.ndarray, int, np.ndarray | None]:
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: an empty, truncated, malformed or unrecognised image (the message names it).
+        ValueError: an empty, truncated, malformed or unrecognised image (the message names it),
+            or a PGM / PPM whose pixel values exceed its header's maxval (naming the values).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"map image not found: {path}")
+    _check_netpbm_maxval(path)
     alpha = None
     try:
         with Image.open(path) as img:
