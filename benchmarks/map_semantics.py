@@ -1,7 +1,7 @@
 """Map semantics, on evidence: do unknown cells (and the map edge) stop rays, and which
 occupancy threshold makes a greyscale SLAM map's obstacles obstacles?
 
-Two questions of issue 9 item 3, answered with the data the project has:
+Two questions, answered with the data the project has:
 
 1. **Real map files** (Willow, Stata; ../shared/datasets/maps). The reference queries
    (``raycast_reference_queries.npz``: 1000 rays per map from known-free cells, ranges of an
@@ -10,14 +10,16 @@ Two questions of issue 9 item 3, answered with the data the project has:
    for the yaml's ``occupied_thresh`` 0.65 and for 0.5, with unknown cells passing rays
    (``unknown_is_occupied=False``) or stopping them (True, AMCL). Also: the share of dark pixels
    (p > 0.5) that the thresholds leave UNKNOWN.
-2. **A real log** (Intel, validation split: map from the scans 0 mod 4, the scans 2 mod 4 scored
-   at their corrected poses and tracked from raw odometry). The beam model and the GBP (fitted on
-   the validation split, S = 16 casts per particle) score the scans with unknown cells passing
-   or stopping rays: mean log-likelihood per scan at the true pose, and the share of scans where
-   stopping scores higher; the beam model also tracks the scans (500 particles, 3 seeds).
+2. **Real logs** (Intel, ACES, fr079; the protocol of :mod:`gbptorch.experiments.real_log`: map
+   from the even scans, odd scans at their corrected poses and tracked from the raw odometry).
+   The beam model with unknown cells passing or stopping rays, and the GBP with
+   ``unknown_cells`` free / occupied / mixture, at their defaults otherwise: the mean
+   log-likelihood per scan at the true pose (every 5th odd scan), the gain over passing (free)
+   and the share of scans where it is higher; each variant also tracks the odd scans (500
+   particles, 3 seeds).
 
-    .venv/bin/python benchmarks/map_semantics.py --threads 2       # ~5 min
-    .venv/bin/python benchmarks/map_semantics.py --skip-intel
+    .venv/bin/python benchmarks/map_semantics.py --threads 1       # maps and three logs
+    .venv/bin/python benchmarks/map_semantics.py --logs            # the map files only
 
 Writes ``benchmarks/results/map_semantics.json``.
 """
@@ -64,38 +66,33 @@ def map_rows(root: Path) -> list[dict]:
     return rows
 
 
-def intel_rows(beams: int, seeds: list[int], cache_dir: str) -> list[dict]:
-    from gbptorch.experiments.real_log import build_model, intel_setup, summarize, track_errors
-    from gbptorch.models import BeamModel, GBPModel
+def log_rows(log: str, beams: int, seeds: list[int], cache_dir: str, stride: int = 5) -> list[dict]:
+    """Unknown cells passing or stopping rays on a real log's map (the even scans'): every
+    ``stride``-th odd scan scored at its corrected pose by the beam model and by the GBP with
+    ``unknown_cells`` free / occupied / mixture, and both models tracking the odd scans."""
+    from gbptorch.experiments.real_log import log_setup, make_model, summarize, track
 
-    setup = intel_setup()
-    grid, index = setup.val_grid, setup.val_index
+    setup = log_setup(log, max_steps=1200 if log == "fr079" else None)
     sub = setup.scans.subsample(beams)
-    rm = float(setup.scans.range_max)
-    hp = build_model(setup, "gbp", beams, cache_dir=cache_dir, split="val").hyperparameters()
-    for key in ("samples", "moments", "sigma_x"):
-        hp.pop(key, None)
-    scans = sub[index]
-    truth = setup.truth[index].float()
+    index = setup.track_index[::stride]
+    scans, truth = sub[index], setup.truth[index].float()
+    variants = [("beam", "pass", dict(unknown_is_occupied=False)), ("beam", "stop", dict(unknown_is_occupied=True))]
+    variants += [("gbp", u, dict(unknown_cells=u)) for u in ("free", "occupied", "mixture")]
     scores, rows = {}, []
-    for stop in (False, True):
-        caster = make_caster("lut", grid, rm, unknown_is_occupied=stop, cache_dir=cache_dir)
-        beam = BeamModel(caster, sigma_hit=0.1)
-        gbp = GBPModel(caster, sigma_x=(0.05, 0.05, 0.01), samples=16, **hp)
-        for label, model in (("beam", beam), ("gbp", gbp)):
-            ll = torch.stack([model.log_likelihood(scans[i], truth[i:i + 1])[0].double()
-                              for i in range(len(index))])
-            scores[(label, stop)] = ll
-        runs = [track_errors(setup, beam, beams, seed, split="val") for seed in seeds]
-        s = summarize(runs)
-        rows.append(dict(model="beam", unknown_stops=stop, what="tracking", median_m=s["median"],
-                         seeds_gt_1m=s["runs_over_1m"], seeds=len(seeds)))
-    for label in ("beam", "gbp"):
-        a, b = scores[(label, False)], scores[(label, True)]
-        rows.append(dict(model=label, what="log p(z | truth)", mean_ll_pass=float(a.mean()),
-                         mean_ll_stop=float(b.mean()), mean_gain_stop=float((b - a).mean()),
-                         frac_scans_stop_better=float((b > a).double().mean()),
-                         frac_scans_equal=float((b == a).double().mean()), scans=len(index)))
+    for label, unknown, kw in variants:
+        model = make_model(setup, label, beams, cache_dir=cache_dir, **kw)
+        ll = torch.stack([model.log_likelihood(scans[i], truth[i:i + 1])[0].double() for i in range(len(index))])
+        scores[(label, unknown)] = ll
+        s = summarize([track(setup, model, beams, seed) for seed in seeds])
+        rows.append(dict(log=log, model=label, unknown=unknown, what="tracking", median_m=s["median"], p95_m=s["p95"],
+                         over_0_5m=s["share_over"], seeds_gt_1m=s["runs_over_1m"], seeds=len(seeds),
+                         ms_per_update=s["ms_per_step"]))
+        print(f"  {log} {label} unknown {unknown}: mean log p(z | truth) {float(ll.mean()):.2f}, {rows[-1]}", flush=True)
+    for (label, unknown), ll in scores.items():
+        ref = scores[(label, "pass" if label == "beam" else "free")]
+        rows.append(dict(log=log, model=label, unknown=unknown, what="log p(z | truth)", mean_ll=float(ll.mean()),
+                         mean_gain=float((ll - ref).mean()), frac_scans_better=float((ll > ref).double().mean()),
+                         scans=len(index)))
     return rows
 
 
@@ -104,7 +101,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--beams", type=int, default=61)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--skip-intel", action="store_true")
+    p.add_argument("--logs", nargs="*", default=["intel", "aces", "fr079"], help="real logs (none: maps only)")
     p.add_argument("--cache-dir", default="outputs/cache")
     args = p.parse_args()
     threads = set_threads(args.threads)
@@ -115,13 +112,13 @@ def main() -> None:
     rows = map_rows(Path(root))
     print(f"## reference queries (threads {threads})\n")
     print(markdown_table(rows))
-    intel = [] if args.skip_intel else intel_rows(args.beams, args.seeds, args.cache_dir)
-    if intel:
-        print(f"\n## Intel, validation split, {args.beams} beams\n")
-        print(markdown_table([r for r in intel if r["what"] != "tracking"]))
+    logs = [r for log in args.logs for r in log_rows(log, args.beams, args.seeds, args.cache_dir)]
+    if logs:
+        print(f"\n## real logs, {args.beams} beams\n")
+        print(markdown_table([r for r in logs if r["what"] != "tracking"]))
         print()
-        print(markdown_table([r for r in intel if r["what"] == "tracking"]))
-    write_results("map_semantics", rows + intel, extra=dict(threads=threads, beams=args.beams))
+        print(markdown_table([r for r in logs if r["what"] == "tracking"]))
+    write_results("map_semantics", rows + logs, extra=dict(threads=threads, beams=args.beams))
 
 
 if __name__ == "__main__":

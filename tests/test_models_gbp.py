@@ -342,11 +342,13 @@ def test_load_rejects_bad_files_by_name(tmp_path):
         with pytest.raises(ValueError, match=name.replace(".", r"\.")):
             GBPModel.load(tmp_path / name, model.caster)
     # a consistent checksum over an invalid value still fails, naming the field
-    for field, value in (("config", {"samples": 0}), ("state", [1, 2])):
+    sigma_key = next(k for k in body["state"] if k.endswith("sigma_x"))
+    for field, value in (("config", {"samples": 0}), ("state", [1, 2]), ("hyperparameters", [1, 2]),
+                         ("state", {**body["state"], sigma_key: [-0.05, 0.05, 0.01]})):
         edited = dict(no_sum, **{field: value})
         edited["checksum"] = hashlib.sha256(json.dumps(edited, sort_keys=True).encode()).hexdigest()
         (tmp_path / "edited.json").write_text(json.dumps(edited))
-        with pytest.raises(ValueError, match=r"edited\.json"):
+        with pytest.raises(ValueError, match=r"edited\.json.*(config|state|hyperparameters|sigma_x)"):
             GBPModel.load(tmp_path / "edited.json", model.caster)
     with pytest.warns(UserWarning, match="saved for map"):
         GBPModel.load(good, BruteForceCaster(small_test_grid(0.1), 5.0))

@@ -27,8 +27,10 @@ import math
 from typing import Any, Optional, Sequence
 
 import torch
+from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
+from gbptorch.gp.batched import NotPositiveDefiniteError
 from gbptorch.gp.heteroscedastic import MostLikelyHeteroscedasticGP, lbfgs
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.models.gbp.hyper import GP_HYPERPARAMETERS
@@ -114,7 +116,7 @@ def fit_gbp(model, angles: Tensor, poses: Optional[Tensor] = None, grid: Optiona
     try:
         records = mlhgp.fit_replicates(fit_angles.to(torch.float64), ranges, hyper.noise_mean_module,
                                        hyper.noise_likelihood, noise_targets=noise_targets, floor=floor)
-    except FloatingPointError as exc:
+    except (FloatingPointError, NotPSDError, NotPositiveDefiniteError) as exc:
         raise GBPFitError(f"fit_gbp: the GP fit broke down ({exc}) on {poses.shape[0]} poses x {s} casts x "
                           f"{fit_angles.numel()} beams; check the casts (NaN, all equal) and the variance floor "
                           f"({floor})") from None
@@ -188,9 +190,9 @@ def fit_range_offset(model, scans: LaserScan, poses: Tensor, max_iter: int = 60,
     try:
         with torch.no_grad():
             before = float(objective())
-        after = lbfgs([model.hyper.range_offset], objective, max_iter)
+        after = lbfgs([model.hyper.range_offset], objective, max_iter, what="the range offset")
         why = None if after <= before else "no improvement"
-    except (FloatingPointError, RuntimeError, ValueError) as exc:
+    except (FloatingPointError, NotPSDError, NotPositiveDefiniteError) as exc:
         after, why = math.nan, f"broke down: {exc}"
     finally:
         model.hyper.eval()

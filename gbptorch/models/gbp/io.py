@@ -62,6 +62,7 @@ def load_model(path: Union[str, Path], caster: RayCaster, **overrides: Any):
     version, no checksum or a failed one, a missing or malformed field, a state that does not fit).
     Warns when ``caster`` is not for the map (or max range) the model was saved with."""
     from gbptorch.models.gbp.model import GBPModel
+    from gbptorch.models.gbp.moments import check_sigma_x
 
     path = Path(path)
     if not path.exists():
@@ -80,7 +81,8 @@ def load_model(path: Union[str, Path], caster: RayCaster, **overrides: Any):
     want = body.pop("checksum")
     if _checksum(body) != want:
         raise ValueError(f"{path}: GBPModel file is corrupted (checksum mismatch)")
-    for field, kind in (("config", dict), ("state", dict), ("fitted_for", dict), ("learned", dict)):
+    for field, kind in (("config", dict), ("state", dict), ("fitted_for", dict), ("learned", dict),
+                        ("hyperparameters", dict)):
         if not isinstance(body.get(field), kind):
             raise ValueError(f"{path}: GBPModel field {field!r} must be a mapping, got "
                              f"{type(body.get(field)).__name__}")
@@ -100,8 +102,12 @@ def load_model(path: Union[str, Path], caster: RayCaster, **overrides: Any):
         model.load_state_dict({k: torch.tensor(v, dtype=own[k].dtype).reshape(own[k].shape) for k, v in state.items()})
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: GBPModel state does not fit the model: {exc}") from None
+    try:
+        check_sigma_x(model.sigma_x.tolist())
+    except ValueError as exc:
+        raise ValueError(f"{path}: GBPModel state: {exc}") from None
     got = model.hyperparameters()
-    for k, v in body.get("hyperparameters", {}).items():
+    for k, v in body["hyperparameters"].items():
         if isinstance(v, float) and k in got and isinstance(got[k], float):
             if not (math.isfinite(got[k]) and abs(got[k] - v) <= 1e-9 * max(1.0, abs(v))):
                 raise ValueError(f"{path}: GBPModel state and hyperparameters disagree on {k} ({got[k]} vs {v})")
