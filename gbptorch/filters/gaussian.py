@@ -67,13 +67,17 @@ def _symmetrise(c: Tensor) -> Tensor:
     return 0.5 * (c + c.transpose(-1, -2))
 
 
-def _log_gauss2(nu: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
-    """``log N(nu; 0, s)`` and ``nu^T s^-1 nu`` for ``nu (R, 2)``, ``s (R, 2, 2)``."""
-    chol = torch.linalg.cholesky(s)
+def _log_gauss2(nu: Tensor, chol: Tensor) -> tuple[Tensor, Tensor]:
+    """``log N(nu; 0, s)`` and ``nu^T s^-1 nu`` for ``nu (R, 2)`` and the Cholesky factor
+    ``chol (R, 2, 2)`` of ``s``."""
     y = torch.linalg.solve_triangular(chol, nu[..., None], upper=False)[..., 0]
     maha = (y * y).sum(-1)
     logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
     return -0.5 * (maha + logdet + 2 * _LOG_2PI), maha
+
+
+def _show_matrix(m: Tensor) -> str:
+    return "[" + ", ".join("[" + ", ".join(f"{float(v):.4g}" for v in row) + "]" for row in m) + "]"
 
 
 class _GaussianFilter:
@@ -117,8 +121,13 @@ class _GaussianFilter:
     def initialize_gaussian(self, mean, cov) -> None:
         """Belief ``N(mean, cov)``: ``mean (3,)`` (or ``(R, 3)`` when batched), ``cov (3, 3)``,
         ``(3,)`` variances, or per run ``(R, 3, 3)`` / ``(R, 3)``; finite, symmetric, positive
-        semi-definite (``ValueError`` naming the argument otherwise)."""
-        m, c = check_mean_cov(mean, cov, batch=self.num_runs)
+        semi-definite (``ValueError`` naming the argument otherwise, also for a covariance too
+        large for float64 arithmetic)."""
+        try:
+            m, c = check_mean_cov(mean, cov, batch=self.num_runs)
+        except torch.linalg.LinAlgError as exc:  # eigenvalues of entries near the float64 limit
+            raise ValueError(f"{type(self).__name__}: cov is too large for float64 arithmetic (its eigenvalues "
+                             f"cannot be computed: {exc}); initialise the filter with a smaller covariance") from None
         if not self.batched:
             m, c = m[None], c[None]
         m = m.to(self.device).clone()
@@ -222,6 +231,51 @@ class _GaussianFilter:
                          torch.stack([one, zero, one], -1)], -2)
         return g, v
 
+    # ------------------------------------------------------------------ numerical checks
+    def _innovation_factor(self, s: Tensor, k: int, ok: Tensor) -> Tensor:
+        """The Cholesky factor ``(R, 2, 2)`` of the innovation covariances ``s (R, 2, 2)`` of
+        feature ``k``; runs outside ``ok (R,)`` (whose update is discarded) get the identity where
+        ``s`` does not factor.
+
+        Raises:
+            ValueError: ``s`` of a run in ``ok`` is not finite or not positive definite: the
+                belief's covariance is too large (or degenerate) for float64 arithmetic.
+        """
+        chol, info = torch.linalg.cholesky_ex(s)
+        bad = (info != 0) | ~torch.isfinite(chol).flatten(-2).all(-1)
+        if bool((bad & ok).any()):
+            r = int(torch.nonzero(bad & ok)[0, 0])
+            raise ValueError(
+                f"{type(self).__name__}.update: the innovation covariance S = H cov H^T + Q of feature {k} is not "
+                f"positive definite{f' in run {r}' if self.batched else ''} (S = {_show_matrix(s[r])}); the belief's "
+                f"covariance (largest entry {float(self.cov[r].abs().max()):.4g}) is too large or degenerate for "
+                f"float64 arithmetic: initialise the filter with a smaller covariance")
+        if bool(bad.any()):
+            chol = torch.where(bad[:, None, None], torch.eye(2, dtype=s.dtype, device=s.device), chol)
+        return chol
+
+    def _check_posterior(self, cov: Tensor, k: int, ok: Tensor) -> None:
+        """``ValueError`` when the updated covariance ``cov (R, 3, 3)`` of a run in ``ok`` is not
+        finite or not positive semi-definite (to ``1e-9`` of its largest entry, as
+        :func:`~gbptorch.filters.protocol.check_mean_cov`): rounding in the update of a huge
+        covariance, which the next update would carry on."""
+        finite = torch.isfinite(cov).flatten(-2).all(-1)
+        scale = torch.where(finite, cov.abs().amax(dim=(-2, -1)), torch.ones_like(finite, dtype=cov.dtype))
+        # eigenvalues of cov / its largest entry: no overflow whatever the covariance's size
+        unit = torch.where(finite[:, None, None], cov / scale.clamp(min=1e-300)[:, None, None],
+                           torch.eye(3, dtype=cov.dtype, device=cov.device))
+        eig = torch.linalg.eigvalsh(unit)
+        bad = ok & (~finite | (eig.min(dim=-1).values < -1e-9))
+        if bool(bad.any()):
+            r = int(torch.nonzero(bad)[0, 0])
+            shown = ("non-finite entries" if not bool(finite[r]) else
+                     f"eigenvalues {_show_matrix(eig[r:r + 1] * scale[r])[1:-1]}")
+            raise ValueError(
+                f"{type(self).__name__}.update: the covariance after feature {k} is not positive definite"
+                f"{f' in run {r}' if self.batched else ''} ({shown}); the belief's covariance before it (largest "
+                f"entry {float(self.cov[r].abs().max()):.4g}) is too large for float64 arithmetic: initialise the "
+                f"filter with a smaller covariance")
+
     # ------------------------------------------------------------------ filtering
     def predict(self, odom_prev, odom_now) -> None:
         """Motion update with the odometry reading ``odom_prev -> odom_now`` (``(3,)``, or
@@ -237,9 +291,25 @@ class _GaussianFilter:
         """Measurement update with the landmark observation ``obs`` (ranges ``(K,)``, shared by
         all runs, or ``(R, K)`` per run); returns (and stores in :attr:`last_update`) an
         :class:`~gbptorch.filters.UpdateInfo` with ``log_marginal``, ``nis`` (float / ``(R,)``)
-        and ``num_observations``."""
+        and ``num_observations``.
+
+        Raises:
+            ValueError: the innovation covariance, or the updated covariance, of a run is not
+                positive definite (a covariance too large for float64 arithmetic, e.g. ``1e300``);
+                the belief is left as it was before the call.
+        """
         r_obs, phi_obs, s_obs, valid, lm = self._observation(obs)
         self._check_ready("update")
+        prior = (self.mean, self.cov, self.num_updates)
+        try:
+            return self._update(r_obs, phi_obs, s_obs, valid, lm)
+        except ValueError:
+            self.mean, self.cov, self.num_updates = prior  # a failed update leaves the belief as it was
+            raise
+
+    def _update(self, r_obs: Tensor, phi_obs: Tensor, s_obs: Tensor, valid: Tensor, lm: Tensor) -> UpdateInfo:
+        """:meth:`update` on the checked observation (``(R, K)`` ranges, bearings, signatures and
+        valid flags, ``(K, 3)`` landmarks)."""
         self.num_updates += 1
         log_m = torch.zeros(self._r, dtype=torch.float64, device=self.device)
         nis = torch.zeros_like(log_m)
@@ -250,7 +320,8 @@ class _GaussianFilter:
             ok = valid[:, k] & (self.measure(self.mean, landmark)[:, 0] >= _MIN_RANGE)
             if not bool(ok.any()):
                 continue
-            mean, cov, ll, maha = self._update_one(z, landmark)
+            mean, cov, ll, maha = self._update_one(z, landmark, k, ok)
+            self._check_posterior(cov, k, ok)
             self.mean = torch.where(ok[:, None], mean, self.mean)
             self.cov = torch.where(ok[:, None, None], cov, self.cov)
             if self.model.use_signatures:
@@ -320,7 +391,9 @@ class _GaussianFilter:
     def _predict(self, rot1: Tensor, trans: Tensor, rot2: Tensor, m: Tensor) -> None:
         raise NotImplementedError
 
-    def _update_one(self, z: Tensor, landmark: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _update_one(self, z: Tensor, landmark: Tensor, k: int, ok: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The update by feature ``k`` (``z (R, 2)``, ``landmark (R, 3)``) of every run; only the
+        runs in ``ok (R,)`` are kept (and checked)."""
         raise NotImplementedError
 
 
@@ -359,15 +432,16 @@ class ExtendedKalmanFilter(_GaussianFilter):
         self.mean = self.motion_function(self.mean, rot1, trans, rot2)
         self.cov = g @ self.cov @ g.transpose(-1, -2) + (v * m[:, None, :]) @ v.transpose(-1, -2)
 
-    def _update_one(self, z, landmark):
+    def _update_one(self, z, landmark, k, ok):
         h = self.measurement_jacobian(self.mean, landmark)  # (R, 2, 3)
         z_hat = self.measure(self.mean, landmark)
         nu = z - z_hat
         nu[:, 1] = wrap_angle(nu[:, 1])
         ph = self.cov @ h.transpose(-1, -2)  # (R, 3, 2)
         s = _symmetrise(h @ ph + self._q)
-        ll, maha = _log_gauss2(nu, s)
-        gain = torch.linalg.solve(s, ph.transpose(-1, -2)).transpose(-1, -2)  # P H^T S^-1 (S symmetric)
+        chol = self._innovation_factor(s, k, ok)
+        ll, maha = _log_gauss2(nu, chol)
+        gain = torch.cholesky_solve(ph.transpose(-1, -2), chol).transpose(-1, -2)  # P H^T S^-1 (S symmetric)
         mean = self.mean + (gain @ nu[..., None])[..., 0]
         mean[:, 2] = wrap_angle(mean[:, 2])
         a = torch.eye(3, dtype=torch.float64, device=self.device) - gain @ h
@@ -451,7 +525,7 @@ class UnscentedKalmanFilter(_GaussianFilter):
         self.mean = mean
         self.cov = (wc[None, :, None, None] * d[..., :, None] * d[..., None, :]).sum(1)
 
-    def _update_one(self, z, landmark):
+    def _update_one(self, z, landmark, k, ok):
         scale, wm, wc = self._weights(3)
         pts = self._sigma_points(self.mean, self.cov, scale)  # (R, 7, 3)
         zs = self.measure(pts, landmark[:, None, :].expand(-1, pts.shape[1], -1))  # (R, 7, 2)
@@ -462,8 +536,9 @@ class UnscentedKalmanFilter(_GaussianFilter):
         pxz = (wc[None, :, None, None] * dx[..., :, None] * dz[..., None, :]).sum(1)  # (R, 3, 2)
         nu = z - z_hat
         nu[:, 1] = wrap_angle(nu[:, 1])
-        ll, maha = _log_gauss2(nu, s)
-        gain = torch.linalg.solve(s, pxz.transpose(-1, -2)).transpose(-1, -2)
+        chol = self._innovation_factor(s, k, ok)
+        ll, maha = _log_gauss2(nu, chol)
+        gain = torch.cholesky_solve(pxz.transpose(-1, -2), chol).transpose(-1, -2)
         mean = self.mean + (gain @ nu[..., None])[..., 0]
         mean[:, 2] = wrap_angle(mean[:, 2])
         cov = _symmetrise(self.cov - gain @ s @ gain.transpose(-1, -2))
