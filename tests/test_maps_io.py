@@ -242,7 +242,8 @@ def test_truncated_and_unreadable_images(tmp_path):
     (b"P5\n4 3\n0\n" + bytes(12), "malformed.*maxval"),
     (b"P5\n4 3\n70000\n" + bytes(24), "malformed.*maxval"),
     (b"P2\n2 1\n255\n1 x\n", "malformed"),  # non-integer ASCII pixel
-    (b"P2\n2 1\n10\n1 11\n", "malformed"),  # ASCII pixel above maxval
+    (b"P2\n2 1\n10\n1 11\n", r"malformed PGM: 1 pixel value\(s\) exceed the header's maxval 10 \(largest 11"),
+    (b"P5\n2 1\n10\n" + bytes([1, 11]), r"malformed PGM: .*maxval 10 \(largest 11"),  # binary: Pillow clips it
 ])
 def test_bad_pgm_errors_name_the_file(tmp_path, data, match):
     y = _map(tmp_path)
