@@ -326,9 +326,10 @@ def _check_angle_max(angle_min: float, angle_max: float, inc: float, n: int, whe
     rounding = 1e-6 * (abs(angle_min) + abs(inc) * n + abs(angle_max)) + 1e-9
     tol = 0.5 * abs(inc) + rounding if math.isfinite(inc) else rounding
     if not abs(angle_max - last) <= tol:
-        raise ValueError(f"{where}: angle_max {angle_max} disagrees with angle_min + angle_increment * (n - 1) = "
-                         f"{angle_min} + {inc} * {n - 1} = {last} (by {angle_max - last:+.6g} rad, more than half an "
-                         f"increment): the scan's angle fields do not fit its {n} ranges")
+        # (the fields are float32: 7 significant digits show them)
+        raise ValueError(f"{where}: angle_max {angle_max:.7g} disagrees with angle_min + angle_increment * (n - 1) = "
+                         f"{angle_min:.7g} + {inc:.7g} * {n - 1} = {last:.7g} (by {angle_max - last:+.4g} rad, more "
+                         f"than half an increment): the scan's angle fields do not fit its {n} ranges")
 
 
 def _beam_order(angle_min: float, inc: float, n: int, where: str) -> tuple[np.ndarray, np.ndarray]:
