@@ -20,9 +20,10 @@ method of a measurement model that takes ``poses``):
     its dtype. Casters also take float16 / bfloat16 poses (the cast runs in float32, the ranges
     come back in the poses' dtype); measurement models reject them (their per-beam arithmetic
     runs in the poses' dtype, where half precision cannot index a map cell). Float64 headings
-    and beam angles outside ``[-pi, pi]`` (e.g. ``1e9`` rad) are wrapped to ``[-pi, pi)`` in
-    float64 before anything is converted to float32, so the ray points the way the float64 angle
-    says (``cast_rays`` of every caster does the same for float64 ``theta``).
+    and beam angles far outside ``[-pi, pi)`` (beyond :data:`WRAP_BEYOND` = 64 rad, e.g. ``1e9``
+    rad) are wrapped to ``[-pi, pi)`` in float64 before anything is converted to float32, so the
+    ray points the way the float64 angle says (``cast_rays`` of every caster does the same for
+    float64 ``theta``); within 64 rad a float64 angle casts as its float32 value does.
 
 Gradients:
     Casts are not differentiable: the traversals are discrete (integer cell steps, in-place
@@ -46,7 +47,8 @@ from gbptorch.geometry import wrap_angle
 from gbptorch.maps.grid import OccupancyGrid
 from gbptorch.validation import boolean, check_finite, number
 
-__all__ = ["RayCaster", "as_poses", "accepts_poses", "clip_rays_to_box", "safe_direction", "wrap_float64_angles"]
+__all__ = ["RayCaster", "as_poses", "accepts_poses", "clip_rays_to_box", "safe_direction", "wrap_float64_angles",
+           "WRAP_BEYOND"]
 
 _FLOATS = (torch.float32, torch.float64)
 _HALF = (torch.float16, torch.bfloat16)
@@ -76,17 +78,24 @@ def clip_rays_to_box(px: Tensor, py: Tensor, dx: Tensor, dy: Tensor, width: floa
     return t_enter, t_exit
 
 
+#: float64 angles beyond this (rad) are wrapped in float64 before a cast: float32 keeps angles
+#: below it to 4e-6 rad (its spacing at 64 is 3.8e-6), far beyond it not at all (1e9 rad in
+#: float32 is off by up to 32 rad)
+WRAP_BEYOND = 64.0
+
+
 def wrap_float64_angles(theta: Tensor) -> Tensor:
-    """``theta (...)`` with its float64 entries outside ``[-pi, pi]`` wrapped to ``[-pi, pi)`` in
-    float64, so that the float32 arithmetic of the casters keeps the ray's direction (``1e9`` rad
-    in float32 is off by up to 32 rad). Float32 / half tensors, and float64 tensors within
-    ``[-pi, pi]`` (the usual case, one reduction), come back unchanged."""
+    """``theta (...)`` with its float64 entries beyond :data:`WRAP_BEYOND` in magnitude wrapped to
+    ``[-pi, pi)`` in float64, so that the float32 arithmetic of the casters keeps the ray's
+    direction. Float32 / half tensors and float64 tensors within ``WRAP_BEYOND`` (the usual case,
+    one reduction) come back unchanged, so a float64 angle that is a float32 value casts as that
+    float32 value does."""
     if theta.dtype != torch.float64 or theta.numel() == 0:
         return theta
     top = _abs_max(theta)
-    if not top > math.pi:  # NaN (the caller's business) and angles within a turn: unchanged
+    if not top > WRAP_BEYOND:  # NaN (the caller's business) and angles of a few turns: unchanged
         return theta
-    return torch.where(theta.abs() > math.pi, wrap_angle(theta), theta)
+    return torch.where(theta.abs() > WRAP_BEYOND, wrap_angle(theta), theta)
 
 
 def as_poses(value: Any, name: str = "poses", device: Optional[torch.device] = None,
@@ -201,9 +210,9 @@ def _finite_cast_inputs(caster: "RayCaster", poses: Tensor, angles: Tensor) -> t
     """``ValueError`` for NaN / infinite poses or angles (they have no map cell); positions so far
     off the map that their grid coordinates could overflow (3e38 m in float32) are clamped to a
     distance still beyond ``range_max`` of the map, which leaves their ranges unchanged; float64
-    headings and beam angles outside ``[-pi, pi]`` are wrapped in float64
+    headings and beam angles far outside ``[-pi, pi)`` are wrapped in float64
     (:func:`wrap_float64_angles`), so that a cast in float32 points the ray the right way. One
-    reduction each for poses and angles (and one for float64 headings beyond pi)."""
+    reduction each for poses and angles (and one for float64 headings beyond ``WRAP_BEYOND``)."""
     if poses.numel():
         top = _abs_max(poses)  # NaN / inf propagate
         if not math.isfinite(top):
@@ -213,7 +222,7 @@ def _finite_cast_inputs(caster: "RayCaster", poses: Tensor, angles: Tensor) -> t
             xy = poses[..., :2].clamp(-far, far)
             poses = torch.cat([xy, poses[..., 2:]], dim=-1)
         # float64 headings far outside [-pi, pi): wrapped before a float32 grid transform
-        if top > math.pi and poses.dtype == torch.float64 and poses.shape[-1] == 3:
+        if top > WRAP_BEYOND and poses.dtype == torch.float64 and poses.shape[-1] == 3:
             heading = poses[..., 2]
             wrapped = wrap_float64_angles(heading)
             if wrapped is not heading:
