@@ -305,7 +305,9 @@ def test_gaussian_filters_agree_with_a_particle_filter_on_a_landmark_map(cls):
     model, motion = _model(), _motion()
     dists, worst_sd = [], 0.0
     for r in range(runs):
-        pf = ParticleFilter(model, motion, 20000, generator=torch.Generator().manual_seed(r), dtype=torch.float64)
+        # the plain Bayes filter (local_share=0: no defensive moves, which widen the posterior)
+        pf = ParticleFilter(model, motion, 20000, generator=torch.Generator().manual_seed(r), dtype=torch.float64,
+                            local_share=0.0)
         pf.initialize_gaussian(START, INIT_COV)
         est_pf = []
         for t in range(steps):

@@ -138,7 +138,7 @@ def test_resampling_threshold_and_determinism():
 
 
 def test_predict_moves_particles_with_odometry():
-    pf = ParticleFilter(_PointModel(), OdometryMotionModel(0, 0, 0, 0), 10, generator=_gen())
+    pf = ParticleFilter(_PointModel(), OdometryMotionModel(0, 0, 0, 0), 10, generator=_gen(), local_share=0.0)
     pf.initialize(torch.tensor([[1.0, 1.0, math.pi / 2]]).repeat(10, 1))
     # odometry frame rotated against the map: only the relative motion counts
     pf.predict(torch.tensor([5.0, 5.0, -math.pi / 2]), torch.tensor([5.0, 4.5, -math.pi / 2]))
@@ -333,19 +333,22 @@ def test_map_prior_zero_weight_and_ruled_out_particles_are_not_scored(prior):
 
 
 # ------------------------------------------------------------------------------ local moves
-def test_local_share_moves_that_share_of_the_resampled_particles():
+def test_local_share_moves_that_share_of_the_predicted_particles():
     pf = ParticleFilter(_PointModel(0.3), OdometryMotionModel(0, 0, 0, 0), 4000, generator=_gen(9),
-                        ess_threshold=1.0, local_share=0.1, injection_spread=(0.5, 0.5, 0.25))
+                        local_share=0.1, injection_spread=(0.5, 0.5, 0.25))
     pf.initialize(torch.zeros(4000, 3))
-    pf.update(torch.tensor([0.0, 0.0]))
+    pf.predict(torch.zeros(3), torch.zeros(3))
     moved = pf.particles.abs().sum(-1) > 0
     assert abs(float(moved.float().mean()) - 0.1) < 0.02
     spread = pf.particles[moved].std(0)
     assert torch.allclose(spread, torch.tensor([0.5, 0.5, 0.25]), rtol=0.15)
+    # the moved particles are weighed by the next scan like the others: the estimate stays put
+    pf.update(torch.tensor([0.0, 0.0]))
+    assert float(pf.estimate()[0][:2].norm()) < 0.02
     pf0 = ParticleFilter(_PointModel(0.3), OdometryMotionModel(0, 0, 0, 0), 4000, generator=_gen(9),
-                         ess_threshold=1.0, local_share=0.0)
+                         local_share=0.0)
     pf0.initialize(torch.zeros(4000, 3))
-    pf0.update(torch.tensor([0.0, 0.0]))
+    pf0.predict(torch.zeros(3), torch.zeros(3))
     assert bool((pf0.particles == 0).all())
 
 
@@ -357,7 +360,7 @@ def test_local_share_recovers_an_odometry_jump(local_share):
                         local_share=local_share)
     pf.initialize_gaussian([1.0, 1.0, 0.0], [0.01, 0.01, 0.01])
     for _ in range(20):
-        pf.update(torch.tensor([2.0, 1.0]))
+        pf.step(torch.zeros(3), torch.zeros(3), torch.tensor([2.0, 1.0]))
     err = float((pf.estimate()[0][:2] - torch.tensor([2.0, 1.0])).norm())
     assert (err < 0.3) == (local_share > 0), err
 

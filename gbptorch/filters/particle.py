@@ -191,10 +191,11 @@ class ParticleFilter:
             map's free space, the book's; needs ``grid``) or ``"local"`` (resampled particles moved
             by Gaussian noise of std ``injection_spread``: the cloud expands when it stops
             fitting the scans, as expansion resetting does).
-        local_share: at every resampling this share of the resampled particles is moved by
-            Gaussian noise of std ``injection_spread`` (a defensive mixture in the proposal: a
-            filter that tracks survives an odometry failure its motion noise does not cover,
-            such as a robot reversing while its odometry reports forward motion).
+        local_share: at every prediction this share of the particles gets an extra Gaussian
+            move of std ``injection_spread`` (a defensive mixture in the proposal, weighed by the
+            next scan like every other draw: a filter that tracks survives an odometry failure
+            its motion noise does not cover, such as wheel slip along a corridor or a robot
+            reversing while its odometry reports forward motion).
         injection_spread: ``(m, m, rad)`` std of the local moves.
         min_ess: adaptive tempering: when an update would leave fewer than ``min_ess * P``
             effective particles, the scan's log-likelihoods are multiplied by the largest
@@ -245,8 +246,8 @@ class ParticleFilter:
 
     def __init__(self, model, motion: OdometryMotionModel, num_particles: int = 500, resampling: str = "systematic",
                  ess_threshold: float = 0.5, augmented: Optional[Sequence[float]] = None,
-                 injection: str = "global", local_share: float = 0.05,
-                 injection_spread: Sequence[float] = (0.5, 0.5, 0.25), min_ess: float = 0.0,
+                 injection: str = "global", local_share: float = 0.1,
+                 injection_spread: Sequence[float] = (0.5, 0.5, 0.1), min_ess: float = 0.0,
                  kld: Optional[dict] = None, generator: Optional[torch.Generator] = None,
                  grid: Optional[OccupancyGrid] = None, device=None, dtype: torch.dtype = torch.float32,
                  clearance: float = 0.0, map_prior: Optional[str] = None) -> None:
@@ -383,14 +384,24 @@ class ParticleFilter:
 
     # ------------------------------------------------------------------ filtering
     def predict(self, odom_prev: Tensor, odom_now: Tensor) -> None:
-        """Motion update: sample ``x_t ~ p(x_t | x_{t-1}, u_t)`` for every particle.
+        """Motion update: sample ``x_t ~ p(x_t | x_{t-1}, u_t)`` for every particle (and move
+        a share ``local_share`` of them further, see the class docstring).
 
         ``odom_prev``, ``odom_now``: odometry poses ``(3,)`` (or ``(P, 3)``), any frame; they must
         be finite with coordinates within :data:`gbptorch.motion.MAX_ODOMETRY` (``ValueError``
         naming the argument)."""
         odom_prev = check_odometry(odom_prev, "odom_prev")
         odom_now = check_odometry(odom_now, "odom_now")
-        self._particles = self.motion.sample(self._particles, odom_prev, odom_now, self.generator)
+        particles = self.motion.sample(self._particles, odom_prev, odom_now, self.generator)
+        if self.local_share > 0:
+            moved = self._rand((particles.shape[0],), torch.float64) < self.local_share
+            k = int(moved.sum())
+            if k:
+                spread = torch.tensor(self.injection_spread, dtype=particles.dtype, device=particles.device)
+                new = particles[moved] + self._rand((k, 3), particles.dtype, normal=True) * spread
+                particles = particles.clone()
+                particles[moved] = torch.cat([new[:, :2], wrap_angle(new[:, 2:])], dim=-1)
+        self._particles = particles
 
     def update(self, scan, resample_if_needed: bool = True) -> UpdateInfo:
         """Measurement update with ``scan`` (one scan, ``ranges (B,)``); returns (and stores in
@@ -512,14 +523,6 @@ class ParticleFilter:
             idx = resample(self.log_weights, self.resampling, self.num_particles, self.generator)
         particles = self._particles[idx.to(self.device)]
         injected = 0
-        if self.local_share > 0:
-            moved = self._rand((particles.shape[0],), torch.float64) < self.local_share
-            k = int(moved.sum())
-            if k:
-                spread = torch.tensor(self.injection_spread, dtype=self.dtype, device=self.device)
-                new = particles[moved] + self._rand((k, 3), self.dtype, normal=True) * spread
-                particles = particles.clone()
-                particles[moved] = torch.cat([new[:, :2], wrap_angle(new[:, 2:])], dim=-1)
         p_inj = self.inject_probability()
         if p_inj > 0:
             mask = self._rand((particles.shape[0],), torch.float64) < p_inj

@@ -97,12 +97,14 @@ class GBPModel(MeasurementModel):
         outlier_probability: ``eps`` of the outlier mixture (0: the paper's model); learned from
             scans by :func:`~gbptorch.models.gbp.fit.calibrate`.
         outlier_density: ``u`` (1/m) of an outlier; ``None``: ``1 / range_max``.
-        effective_beams: ``N_eff`` of the tempering (``None``: untempered); learned by
-            :func:`~gbptorch.models.gbp.fit.calibrate`.
-        unknown_cells: ``"caster"`` (unknown cells as the caster has them: free, unless
-            ``unknown_is_occupied``), ``"free"``, ``"occupied"`` (with the map edge, as AMCL), or
-            ``"mixture"``: the scan's density is ``1/2 p(z | unknown free) + 1/2 p(z | unknown
-            occupied)`` (two moment sources).
+        effective_beams: ``N_eff`` of the tempering: the scan's joint log-density is multiplied
+            by ``N_eff / B`` (a composite likelihood: real residuals are correlated along the scan
+            beyond what the model's covariance says, so ``B`` beams carry the evidence of about
+            ``N_eff`` independent ones); ``None``: untempered (the paper's model).
+        unknown_cells: ``"occupied"`` (default: unknown cells and the map edge stop rays, as in
+            AMCL), ``"free"``, ``"caster"`` (as the caster has them), or ``"mixture"``: the scan's
+            density is ``1/2 p(z | unknown free) + 1/2 p(z | unknown occupied)`` (two moment
+            sources, twice the cost).
         max_range_readings: ``"score"`` (as ``range_max``) or ``"drop"``.
         solver: ``"auto"``, ``"state_space"``, ``"dense"`` or ``"gpytorch"``
             (:mod:`gbptorch.models.gbp.density`).
@@ -124,7 +126,7 @@ class GBPModel(MeasurementModel):
         outlier_probability: float = 0.05,
         outlier_density: Optional[float] = None,
         effective_beams: Optional[float] = 8.0,
-        unknown_cells: str = "mixture",
+        unknown_cells: str = "occupied",
         max_range_readings: str = "score",
         solver: str = "auto",
         dtype: Union[torch.dtype, str] = torch.float64,
