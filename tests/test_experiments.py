@@ -168,17 +168,23 @@ def test_kld_end_to_end_and_resume(room, sensor_cfg, library, tmp_path):
     full = kld.run(room, sensor_cfg, tmp_path / "full", models=names, model_library=library, num_beams=[5, 9],
                    **KLD_TINY)
     res = json.loads((tmp_path / "full" / "results.json").read_text())
-    assert set(res["units"]) == {f"{m}/{b}" for m in names for b in (5, 9)}
+    # a study with a GBP also scores the untempered GBP and the oracle Gaussian beside it
+    assert set(res["units"]) == {f"{m}/{b}" for m in names + ["gbp_untempered", "oracle_gaussian"] for b in (5, 9)}
     c = res["num_cells"]
     for u in res["units"].values():
         assert u["kld"]["mean"] >= 0 and len(u["kld_per_true_cell"]) == 4
     eps = KLD_TINY.get("epsilon", 1e-10)
+    direction = res["protocol"]["direction"]
     for b in (5, 9):
-        assert res["units"][f"uniform/{b}"]["kld"]["mean"] == pytest.approx(kld.uniform_kld(c, eps), rel=1e-9)
-    z = 1 + (c - 1) * eps  # the default direction: KL(uniform || truth) = -log C + log z - (C - 1) / C log eps
-    assert res["uniform_kld_exact"] == pytest.approx(-math.log(c) + math.log(z) - (c - 1) / c * math.log(eps))
+        assert res["units"][f"uniform/{b}"]["kld"]["mean"] == pytest.approx(kld.uniform_kld(c, eps, direction),
+                                                                            rel=1e-9)
+    z = 1 + (c - 1) * eps
+    # KL(uniform || truth) = -log C + log z - (C - 1) / C log eps; KL(truth || uniform) = log C - H(p)
+    assert res["uniform_kld_exact_variants"]["model_truth/sum"] == pytest.approx(
+        -math.log(c) + math.log(z) - (c - 1) / c * math.log(eps))
     assert res["uniform_kld_exact_variants"]["truth_model/product"] == pytest.approx(
         math.log(c) - (math.log(z) - (c - 1) * eps * math.log(eps) / z))
+    assert res["uniform_kld_exact"] == res["uniform_kld_exact_variants"][f"{direction}/{res['protocol']['aggregation']}"]
     for u in res["units"].values():
         assert all(math.isfinite(v) and v >= -1e-9 for v in u["neg_log_q_true_per_cell"])
     assert (tmp_path / "full" / "kld.png").stat().st_size > 5000 and (tmp_path / "full" / "kld.csv").exists()
@@ -186,7 +192,7 @@ def test_kld_end_to_end_and_resume(room, sensor_cfg, library, tmp_path):
     part = tmp_path / "part"
     kld.run(room, sensor_cfg, part, models=["beam", "gbp"], model_library=library, num_beams=[5], **KLD_TINY)
     first = json.loads((part / "results.json").read_text())
-    assert set(first["units"]) == {"beam/5", "gbp/5"}
+    assert set(first["units"]) == {"beam/5", "gbp/5", "gbp_untempered/5", "oracle_gaussian/5"}
     kld.run(room, sensor_cfg, part, models=names, model_library=library, num_beams=[5, 9], **KLD_TINY)
     resumed = json.loads((part / "results.json").read_text())
     assert resumed["units"]["beam/5"]["seconds"] == first["units"]["beam/5"]["seconds"]  # not recomputed

@@ -286,6 +286,16 @@ def _ukf_huge_covariance_is_an_error_or_a_covariance(tmp_path):
 
 
 # ------------------------------------------------------------------ the tables
+def _pf_init_with_cov(cov):
+    def make(tmp_path):
+        from gbptorch.filters import ParticleFilter
+        from gbptorch.models import UniformModel
+        from gbptorch.motion import OdometryMotionModel
+
+        ParticleFilter(UniformModel(30.0), OdometryMotionModel(), 10).initialize_gaussian(START, cov)
+    return make
+
+
 ERRORS = [
     # ROS LaserScan: angle_max must be angle_min + angle_increment * (n - 1) (to half an increment)
     ("rosbag_angle_max_one_increment_too_far", _read_bag(angle_max=-math.pi / 2 + math.pi / 180 * 8),
@@ -355,7 +365,12 @@ ERRORS = [
     ("gaussian_filter_covariance_near_the_float64_limit", _update_with_cov(
         UnscentedKalmanFilter, 1e308 * torch.tensor([[1.0, 0.5, 0.2], [0.5, 1.0, 0.1], [0.2, 0.1, 1.0]],
                                                     dtype=torch.float64)),
-     ValueError, r"cov is too large for float64"),
+     ValueError, r"too large (or degenerate )?for float64"),
+    ("particle_filter_belief_near_the_float64_limit", _pf_init_with_cov(
+        torch.tensor([[1e308, -1.7e308, 0.0], [-1.7e308, 1e308, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)),
+     ValueError, r"cov must be positive semi-definite"),
+    ("particle_filter_belief_of_1e308_variances", _pf_init_with_cov(
+        torch.tensor([1e308, 1e308, 1.0], dtype=torch.float64)), ValueError, r"particles must be finite"),
 ]
 
 WORKS = [

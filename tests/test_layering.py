@@ -39,12 +39,7 @@ CHAIN = ("maps", "raycast", "models", "filters", "experiments")
 #: Module import edges (importer, imported) that close a cycle and are still to be removed: each
 #: names one remaining edge, and :func:`test_allowed_cycle_edges_still_exist` fails once it is
 #: gone (remove the entry then). Nothing else may close a cycle.
-ALLOWED_CYCLE_EDGES = {
-    # GBPModel.save / GBPModel.load delegate to io.save_model / io.load_model (function-local),
-    # and io.load_model builds a GBPModel (function-local): models.gbp.io <-> models.gbp.model
-    ("gbptorch.models.gbp.model", "gbptorch.models.gbp.io"),
-    ("gbptorch.models.gbp.io", "gbptorch.models.gbp.model"),
-}
+ALLOWED_CYCLE_EDGES: set[tuple[str, str]] = set()
 
 
 def _module_name(path: Path, root: Path = ROOT) -> str:

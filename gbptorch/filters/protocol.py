@@ -142,9 +142,16 @@ def check_mean_cov(mean, cov, batch: Optional[int] = None) -> tuple[Tensor, Tens
     asym = (c - c.transpose(-1, -2)).abs().amax(dim=(-2, -1))
     if bool((asym > 1e-6 * scale).any()):  # float32 rounding passes
         raise ValueError(f"cov must be symmetric, got {c.tolist() if n == 1 else 'asymmetric matrices'}")
-    c = 0.5 * (c + c.transpose(-1, -2))
-    eig = torch.linalg.eigvalsh(c)
-    if bool((eig.min(dim=-1).values < -1e-9 * scale.clamp(min=1e-300)).any()):
+    c = 0.5 * c + 0.5 * c.transpose(-1, -2)  # (c + c^T) / 2 overflows near float64's maximum
+    unit = scale.clamp(min=1e-300)[..., None]
+    try:  # on the matrix scaled to a largest entry of 1: no overflow near float64's maximum
+        cs = c / unit[..., None]
+        cs = torch.where(cs.abs() < 1e-200, torch.zeros_like(cs), cs)  # subnormal ratios stall eigh
+        eig = torch.linalg.eigvalsh(cs) * unit
+    except RuntimeError as exc:  # torch.linalg.LinAlgError
+        raise ValueError(f"cov has no eigendecomposition ({exc}); it must be a finite positive semi-definite "
+                         f"matrix") from None
+    if bool((eig.min(dim=-1).values < -1e-9 * unit[..., 0]).any()):
         raise ValueError(f"cov must be positive semi-definite, its eigenvalues are "
                          f"{eig.tolist() if n == 1 else 'negative for some runs'}")
     if batch is None:

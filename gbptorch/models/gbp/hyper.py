@@ -26,7 +26,7 @@ Convention:
 
 Example:
     >>> hyper = GBPHyperparameters(range_max=10.0, range_lengthscale=0.1)
-    >>> float(hyper.range_lengthscale)
+    >>> round(float(hyper.range_lengthscale), 9)
     0.1
     >>> sorted(hyper.as_dict())[:3]
     ['noise_lengthscale', 'noise_mean', 'noise_noise']

@@ -54,14 +54,14 @@ def save_model(model, path: Union[str, Path]) -> None:
     tmp.replace(path)
 
 
-def load_model(path: Union[str, Path], caster: RayCaster, **overrides: Any):
-    """Rebuild the model saved at ``path`` for ``caster`` (``overrides`` replace config entries).
+def load_model(path: Union[str, Path], caster: RayCaster, model_class: type, **overrides: Any):
+    """Rebuild the model saved at ``path`` for ``caster`` as a ``model_class`` (``GBPModel.load``
+    passes itself; ``overrides`` replace config entries).
 
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file and the
     field for anything that is not an intact saved model (not JSON, another format or a newer
     version, no checksum or a failed one, a missing or malformed field, a state that does not fit).
     Warns when ``caster`` is not for the map (or max range) the model was saved with."""
-    from gbptorch.models.gbp.model import GBPModel
     from gbptorch.models.gbp.moments import check_sigma_x
 
     path = Path(path)
@@ -90,7 +90,7 @@ def load_model(path: Union[str, Path], caster: RayCaster, **overrides: Any):
     hyper = {"nu": config.pop("nu", 2.5), "distance": config.pop("distance", "unwrapped")}
     config.update(overrides)
     try:
-        model = GBPModel(caster, hyperparameters=hyper, **config)
+        model = model_class(caster, hyperparameters=hyper, **config)
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path}: invalid saved GBPModel config: {exc}") from None
     own = model.state_dict()

@@ -54,6 +54,7 @@ from gbptorch.gp.batched import NotPositiveDefiniteError
 from gbptorch.models.base import Extent, MeasurementModel
 from gbptorch.models.gbp.density import SOLVERS, GBPDensity
 from gbptorch.models.gbp.hyper import DEFAULTS, HYPERPARAMETERS, GBPHyperparameters
+from gbptorch.models.gbp.io import load_model, save_model
 from gbptorch.models.gbp.moments import (
     MOMENT_SOURCES,
     CastMoments,
@@ -539,16 +540,12 @@ class GBPModel(MeasurementModel):
     # ------------------------------------------------------------------ io
     def save(self, path) -> None:
         """Save as checksummed JSON (:func:`gbptorch.models.gbp.io.save_model`)."""
-        from gbptorch.models.gbp.io import save_model
-
         save_model(self, path)
 
     @classmethod
     def load(cls, path, caster: RayCaster, **overrides: Any) -> "GBPModel":
         """Rebuild a saved model for ``caster`` (:func:`gbptorch.models.gbp.io.load_model`)."""
-        from gbptorch.models.gbp.io import load_model
-
-        return load_model(path, caster, **overrides)
+        return load_model(path, caster, cls, **overrides)
 
 
 def default_hyperparameters() -> dict[str, float]:
