@@ -49,33 +49,42 @@ from typing import Any, Mapping, Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from gbptorch.geometry import wrap_angle
-from gbptorch.gp.batched import NotPositiveDefiniteError
 from gbptorch.models.base import Extent, MeasurementModel
-from gbptorch.models.gbp.density import SOLVERS, GBPDensity
-from gbptorch.models.gbp.hyper import DEFAULTS, HYPERPARAMETERS, GBPHyperparameters
+from gbptorch.models.gbp.casts import log_likelihood_from_casts, region_log_likelihood, score_region
+from gbptorch.models.gbp.density import GBPDensity
+from gbptorch.models.gbp.hyper import HYPERPARAMETERS, GBPHyperparameters
 from gbptorch.models.gbp.io import load_model, save_model
 from gbptorch.models.gbp.moments import (
     MOMENT_SOURCES,
     CastMoments,
     MomentSource,
-    cast_moments,
     check_sigma_x,
     make_moment_source,
 )
-from gbptorch.models.gbp.robust import OutlierMixture, Tempering, mix_hypotheses
+from gbptorch.models.gbp.options import (
+    DEFAULT_SIGMA_X,
+    MAX_RANGE_READINGS,
+    MAX_WORK_BYTES,
+    UNKNOWN_CELLS,
+    check_options,
+    default_hyperparameters,  # noqa: F401  (importable from here)
+    make_hyperparameters,
+)
+from gbptorch.models.gbp.pipeline import (
+    chunk_size,
+    chunked,
+    mix_predictives,
+    scan_rows,
+    score_hypotheses,
+    scored_beams,
+    split_beams,
+)
+from gbptorch.models.gbp.robust import OutlierMixture, Tempering
 from gbptorch.raycast.base import RayCaster
 from gbptorch.scans import LaserScan
-from gbptorch.validation import dtype_of, integer, tensor
+from gbptorch.validation import dtype_of, integer
 
 __all__ = ["GBPModel", "DEFAULT_SIGMA_X", "UNKNOWN_CELLS", "MAX_RANGE_READINGS"]
-
-#: the pose noise behind each local model (m, m, rad)
-DEFAULT_SIGMA_X = (0.05, 0.05, 0.01)
-UNKNOWN_CELLS = ("caster", "free", "occupied", "mixture")
-MAX_RANGE_READINGS = ("score", "drop")
-#: work arrays of one chunk of poses stay below this many bytes
-MAX_WORK_BYTES = 1 << 29
 
 
 class GBPModel(MeasurementModel):
@@ -135,17 +144,7 @@ class GBPModel(MeasurementModel):
         sensor_offset: Optional[Sequence[float]] = None,
     ) -> None:
         super().__init__(sensor_offset)
-        if not isinstance(caster, RayCaster):
-            raise TypeError(f"caster must be a RayCaster, got {type(caster).__name__}")
-        if unknown_cells not in UNKNOWN_CELLS:
-            raise ValueError(f"unknown_cells must be one of {UNKNOWN_CELLS}, got {unknown_cells!r}")
-        if max_range_readings not in MAX_RANGE_READINGS:
-            raise ValueError(f"max_range_readings must be one of {MAX_RANGE_READINGS}, got {max_range_readings!r}")
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-        if moment_options is not None and not isinstance(moment_options, Mapping):
-            raise TypeError(f"moment_options must be a mapping of the moment source's arguments, got "
-                            f"{type(moment_options).__name__}")
+        check_options(caster, unknown_cells, max_range_readings, solver, moment_options)
         self.caster = caster
         self.dtype = dtype_of(dtype)
         self.seed = integer(seed, "seed", low=0, high=2**63 - 1)
@@ -153,13 +152,7 @@ class GBPModel(MeasurementModel):
         self.unknown_cells = unknown_cells
         self.max_range_readings = max_range_readings
         self.register_buffer("sigma_x", check_sigma_x(sigma_x))
-        if isinstance(hyperparameters, GBPHyperparameters):
-            self.hyper = hyperparameters
-        elif hyperparameters is None or isinstance(hyperparameters, Mapping):
-            self.hyper = GBPHyperparameters(caster.range_max, **dict(hyperparameters or {}))
-        else:
-            raise TypeError(f"hyperparameters must be a GBPHyperparameters, a mapping or None, got "
-                            f"{type(hyperparameters).__name__}")
+        self.hyper = make_hyperparameters(hyperparameters, caster.range_max)
         self.outliers = OutlierMixture(outlier_probability, outlier_density)
         self.tempering = Tempering(effective_beams)
         self.density = GBPDensity(self.hyper, solver, self.dtype)
@@ -270,64 +263,28 @@ class GBPModel(MeasurementModel):
     def scored_beams(self, scan: LaserScan) -> Tensor:
         """``(..., B)`` bool: the beams the model scores (:attr:`LaserScan.valid`, minus the
         max-range readings with ``max_range_readings="drop"``)."""
-        valid = scan.valid
-        if self.max_range_readings == "drop":
-            valid = valid & ~scan.is_max
-        return valid
+        return scored_beams(scan, self.max_range_readings == "drop")
 
     def _split(self, scan: LaserScan) -> tuple[Optional[Tensor], Optional[Tensor]]:
         """``(index, mask)``: the beams every pose scores (``None``: all), or a per-pose
         ``mask (P, B)`` when the scans' scored beams differ (``index`` then ``None``)."""
-        valid = self.scored_beams(scan)
-        if valid.dim() == 2 and not bool((valid == valid[:1]).all()):
-            return None, valid
-        v1 = valid if valid.dim() == 1 else valid[0]
-        if bool(v1.all()):
-            return None, None
-        return torch.nonzero(v1).squeeze(1), None
+        return split_beams(self.scored_beams(scan))
 
     def _chunk(self, num_beams: int, casts: int) -> int:
         """Poses per chunk, so that the work arrays stay below :attr:`max_work_bytes`."""
-        per = 64 * max(1, casts) * num_beams + 256 * num_beams
-        if self.density.solver in ("dense", "gpytorch") or self.hyper.distance == "chordal" or self.hyper.nu == 0.5:
-            per += 32 * num_beams * num_beams
-        return max(1, self.max_work_bytes // per)
+        quadratic = (self.density.solver in ("dense", "gpytorch") or self.hyper.distance == "chordal"
+                     or self.hyper.nu == 0.5)
+        return chunk_size(num_beams, casts, quadratic, self.max_work_bytes)
 
-    @staticmethod
-    def _rows(scan: LaserScan, start: int, size: int) -> LaserScan:
-        if scan.ranges.dim() == 1:
-            return scan
-        return LaserScan(scan.ranges[start:start + size], scan.angles, scan.range_min, scan.range_max)
+    _rows = staticmethod(scan_rows)
 
     # ------------------------------------------------------------------ the pipeline
     def _score(self, scan: LaserScan, moments: list[tuple[Tensor, Tensor]], samples: int, index: Optional[Tensor],
                mask: Optional[Tensor], return_responsibilities: bool = False, temper: bool = True):
         """Density (+ outliers) of each hypothesis' moments ``(P, B')`` at the scored beams
         ``index`` (or all beams with a per-pose ``mask``), mixed, tempered -> ``(P,)``."""
-        dev = moments[0][0].device
-        obs = scan.clean_ranges
-        angles = scan.angles.to(dev)
-        valid = mask if mask is not None else torch.ones(angles.shape[0], dtype=torch.bool, device=dev)
-        if index is not None:
-            obs, angles = obs[..., index], angles[index]
-            valid = torch.ones(index.numel(), dtype=torch.bool, device=dev)
-        top = min(float(scan.range_max), self.caster.range_max)
-        eps = self.outliers.probability
-        log_u = self.outliers.log_density(scan.range_max)
-        lls, resps = [], []
-        for mean, var in moments:
-            out = self.density.log_prob(obs, valid, mean, var, angles, samples, top, eps, log_u,
-                                        per_pose_mask=mask is not None, return_responsibilities=return_responsibilities)
-            if return_responsibilities:
-                lls.append(out[0])
-                resps.append(out[1])
-            else:
-                lls.append(out)
-        ll, resp, _ = mix_hypotheses(lls, resps if return_responsibilities else None)
-        if temper:
-            n = (mask.sum(-1) if mask is not None else torch.tensor(angles.shape[0], device=dev))
-            ll = ll * self.tempering.power(n).to(device=dev, dtype=ll.dtype)
-        return (ll, resp) if return_responsibilities else ll
+        return score_hypotheses(self.density, self.outliers, self.tempering, self.caster.range_max, scan, moments,
+                                samples, index, mask, return_responsibilities, temper)
 
     def _moments_at(self, poses: Tensor, angles: Tensor, generator: Optional[torch.Generator]):
         """``(moments of every hypothesis (P, B) at angles, S)``."""
@@ -366,14 +323,7 @@ class GBPModel(MeasurementModel):
         return self._score(scan, moments, self.samples, index, mask, temper=tempered)
 
     def _chunked(self, scan: LaserScan, poses: Tensor, fn, casts: int):
-        chunk = self._chunk(scan.num_beams, casts)
-        p = poses.shape[0]
-        if p <= chunk:
-            return fn(scan, poses)
-        parts = [fn(self._rows(scan, i, chunk), poses[i:i + chunk]) for i in range(0, p, chunk)]
-        if isinstance(parts[0], tuple):
-            return tuple(torch.cat([q[k] for q in parts]) for k in range(len(parts[0])))
-        return torch.cat(parts)
+        return chunked(scan, poses, fn, self._chunk(scan.num_beams, casts))
 
     # ------------------------------------------------------------------ the interface
     def log_likelihood(self, scan: LaserScan, poses: Tensor, generator: Optional[torch.Generator] = None,
@@ -409,64 +359,16 @@ class GBPModel(MeasurementModel):
         local GBP is built from the casts of ``samples`` poses drawn in the region (uniform in
         ``pose +- extent / 2``, or Gaussian with std ``extent``; a scalar extent covers x and y),
         the paper's ``p(z | X)`` (``sigma_x`` is not used), then the same wrappers."""
-        self.check_inputs(scan, poses)
-        if region not in ("uniform", "gaussian"):
-            raise ValueError(f"region must be 'uniform' or 'gaussian', got {region!r}")
-        samples = integer(samples, "samples", low=1)
-        ext = tensor(extent, "extent", dtype=poses.dtype, device=poses.device)
-        if ext.dim() == 0:
-            ext = torch.stack([ext, ext, torch.zeros_like(ext)])
-        if ext.shape[-1] != 3:
-            raise ValueError(f"extent must be a scalar or (3,) / (P, 3), got {tuple(ext.shape)}")
-
-        def one(s: LaserScan, x: Tensor) -> Tensor:
-            e = self.region_source.unit_offsets(samples, region, generator, x.shape[0]).to(x)
-            e_x = ext[:, None, :] if ext.dim() == 2 else ext
-            if ext.dim() == 2 and x.shape[0] != ext.shape[0]:
-                raise ValueError(f"extent (P, 3) must have one row per pose, got {tuple(ext.shape)}")
-            xs = x[:, None, :] + e * e_x
-            xs = torch.cat([xs[..., :2], wrap_angle(xs[..., 2:])], dim=-1)
-            return self._score_region(s, xs)
-
-        if ext.dim() == 2:
-            return one(scan, poses).to(poses.dtype)
-        return self._chunked(scan, poses, one, samples).to(poses.dtype)
+        return region_log_likelihood(self, scan, poses, extent, samples, generator, region)
 
     def _score_region(self, scan: LaserScan, region_poses: Tensor) -> Tensor:
-        p, s, _ = region_poses.shape
-        index, mask = self._split(scan)
-        if index is not None and index.numel() == 0:
-            return torch.zeros(p, dtype=self.dtype, device=region_poses.device)
-        angles = scan.angles if index is None else scan.angles[index]
-        sensor = self.sensor_poses(region_poses.reshape(p * s, 3)).reshape(p, s, 3)
-        moments = [cast_moments(c, sensor, angles, c.range_max) for c in self.hypothesis_casters()]
-        return self._score(scan, moments, s, index, mask)
+        return score_region(self, scan, region_poses)
 
     def log_likelihood_from_casts(self, scan: LaserScan, ranges: Tensor, tempered: bool = True) -> Tensor:
         """``log p(z | local GBP)`` for replicate casts ``ranges (P, S, B)`` at ``scan.angles``
         -> ``(P,)`` (the model dtype): the casts' sample moments (one hypothesis: the casts
         given), the density with the outlier mixture, the tempering (``tempered``)."""
-        ranges = torch.as_tensor(ranges)
-        if ranges.dim() != 3 or ranges.shape[-1] != scan.num_beams:
-            raise ValueError(f"casts must be (P, S, B) at the scan's {scan.num_beams} beams, got {tuple(ranges.shape)}")
-        bad = ~torch.isfinite(ranges)
-        if bool(bad.any()):
-            i = int(bad.reshape(ranges.shape[0], -1).any(-1).nonzero()[0, 0])
-            raise NotPositiveDefiniteError(f"GBPModel: non-finite casts for pose index {i} (a caster returned NaN "
-                                           f"or Inf): the local GBP is undefined")
-
-        def one(s: LaserScan, r: Tensor) -> Tensor:
-            index, mask = self._split(s)
-            if index is not None and index.numel() == 0:
-                return torch.zeros(r.shape[0], dtype=self.dtype, device=r.device)
-            rr = r if index is None else r[..., index]
-            top = min(float(s.range_max), self.caster.range_max)
-            rr = rr.to(torch.float64).clamp(max=top)
-            mean = rr.mean(1)
-            var = rr.var(1, correction=1) if rr.shape[1] > 1 else torch.zeros_like(mean)
-            return self._score(s, [(mean, var)], rr.shape[1], index, mask, temper=tempered)
-
-        return self._chunked(scan, ranges, one, ranges.shape[1])
+        return log_likelihood_from_casts(self, scan, ranges, tempered)
 
     def region_log_likelihood_from_casts(self, scans: LaserScan, casts: Tensor) -> Tensor:
         """``log p(z_t | X_c)`` ``(T, C)`` float64 for scans ``(T, B)`` and the casts
@@ -503,13 +405,7 @@ class GBPModel(MeasurementModel):
         top = self.caster.range_max if range_max is None else min(float(range_max), self.caster.range_max)
         moments, samples = self._moments_at(poses, angles, generator)
         preds = [self.density.predict(m.clamp(max=top), v, angles, test, samples, top, full_cov) for m, v in moments]
-        mus = torch.stack([p[0] for p in preds])
-        mu = mus.mean(0)
-        if full_cov:
-            d = mus - mu
-            cov = torch.stack([p[1] for p in preds]).mean(0) + (d[..., :, None] * d[..., None, :]).mean(0)
-        else:
-            cov = torch.stack([p[1] for p in preds]).mean(0) + (mus - mu).square().mean(0)
+        mu, cov = mix_predictives(preds, full_cov)
         if not tempered:
             return mu, cov
         w = self.tempering.power(torch.tensor(test.shape[0]))
@@ -546,8 +442,3 @@ class GBPModel(MeasurementModel):
     def load(cls, path, caster: RayCaster, **overrides: Any) -> "GBPModel":
         """Rebuild a saved model for ``caster`` (:func:`gbptorch.models.gbp.io.load_model`)."""
         return load_model(path, caster, cls, **overrides)
-
-
-def default_hyperparameters() -> dict[str, float]:
-    """The default values of :class:`~gbptorch.models.gbp.hyper.GBPHyperparameters`."""
-    return dict(DEFAULTS)
