@@ -35,27 +35,17 @@ every prediction here passes the noise GP's variance at the test inputs explicit
 
 Replicated inputs (:meth:`MostLikelyHeteroscedasticGP.fit_replicates`, what the GBP's fit
 uses): ``N`` independent data sets that *share* the hyper-parameters, each with ``S`` replicates
-at the same ``B`` inputs (the GBP's ``N`` local models, ``S`` casts at ``B`` beam angles). The
-replicates are reduced exactly to their means with noise :math:`r_i / S` (Binois, Gramacy,
-Ludkovski 2018): a batch ``(N,)`` GPyTorch ``ExactGP`` of ``B`` points each, plus the term
-(:func:`gbptorch.gp.batched.replicate_log_likelihood_correction`) that makes the objective the
-full ``N S B``-point marginal likelihood. The empirical log-noise is the same closed form,
-averaged over the replicates: :math:`z_i = \log(\mathrm{mean}_s (t_{si} - \mu_i)^2 + \sigma_i^2)`.
-This form optimises the GPyTorch modules it is given *in place* (the model's own modules), while
-:meth:`~MostLikelyHeteroscedasticGP.fit` (one data set, each point its own noise, ``O(n^3)``)
-works on copies and keeps the fitted GPs.
+at the same ``B`` inputs, reduced exactly to their means (:mod:`gbptorch.gp.replicates`).
 
-Fitting is deterministic (L-BFGS, or Adam when asked for, from data-driven initial values); no
-random numbers are drawn. A non-finite objective or gradient raises ``FloatingPointError`` naming
-the GP being fitted: the fit never switches optimiser on its own.
+The exact GPs, the marginal-likelihood fits and the L-BFGS driver are in
+:mod:`gbptorch.gp.optimize`; fitting is deterministic, and a non-finite objective or gradient
+raises ``FloatingPointError`` naming the GP being fitted.
 """
 
 from __future__ import annotations
 
 import copy
 import math
-import warnings
-from contextlib import ExitStack
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,13 +54,18 @@ import torch
 from gpytorch.constraints import GreaterThan
 from gpytorch.kernels import Kernel, ScaleKernel
 from gpytorch.likelihoods import FixedNoiseGaussianLikelihood, GaussianLikelihood
-from gpytorch.means import ConstantMean
-from gpytorch.mlls import ExactMarginalLogLikelihood
-from gpytorch.utils.warnings import GPInputWarning
 from torch import Tensor
 
-from gbptorch.gp.batched import replicate_log_likelihood_correction
 from gbptorch.gp.kernels import AngularMaternKernel, AngularRBFKernel
+from gbptorch.gp.optimize import (
+    ConstantMeanExactGP,
+    _hyper,
+    _settings,
+    exact_log_marginal_likelihood,
+    fit_exact_gp,
+    lbfgs,
+)
+from gbptorch.gp.replicates import ReplicateFitRecord, fit_replicates
 
 __all__ = ["ConstantMeanExactGP", "MostLikelyHeteroscedasticGP", "fit_exact_gp", "exact_log_marginal_likelihood",
            "ReplicateFitRecord", "lbfgs"]
@@ -82,131 +77,6 @@ LOG_BIAS_TARGET = 0.1596940007160067
 LOG_BIAS_LATENT = 1.9635100260214235
 
 
-class ConstantMeanExactGP(gpytorch.models.ExactGP):
-    """Exact GP with a constant mean and the given covariance module.
-
-    Args:
-        train_x: An ``n x d`` tensor of inputs (angles).
-        train_y: An ``n`` tensor of targets.
-        likelihood: A GPyTorch Gaussian likelihood (homoscedastic or fixed-noise).
-        covar_module: The covariance module, e.g. ``ScaleKernel(AngularMaternKernel())``.
-    """
-
-    def __init__(self, train_x: Tensor, train_y: Tensor, likelihood, covar_module: Kernel):
-        super().__init__(train_x, train_y, likelihood)
-        self.mean_module = ConstantMean()
-        self.covar_module = covar_module
-
-    def forward(self, x: Tensor) -> gpytorch.distributions.MultivariateNormal:
-        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
-
-
-def _settings(max_cholesky_size: int) -> ExitStack:
-    stack = ExitStack()
-    stack.enter_context(gpytorch.settings.max_cholesky_size(max_cholesky_size))
-    stack.enter_context(gpytorch.settings.fast_pred_var(False))
-    stack.enter_context(gpytorch.settings.fast_computations(False, False, False))
-    stack.enter_context(warnings.catch_warnings())
-    warnings.simplefilter("ignore", GPInputWarning)  # eval at the training inputs is intended
-    return stack
-
-
-def exact_log_marginal_likelihood(model: ConstantMeanExactGP) -> float:
-    """Total log marginal likelihood ``log p(y | X, theta)`` in nats (not divided by n)."""
-    model.train()
-    with torch.no_grad():
-        mll = ExactMarginalLogLikelihood(model.likelihood, model)
-        out = mll(model(*model.train_inputs), model.train_targets)
-    return out.item() * model.train_targets.shape[-1]
-
-
-def fit_exact_gp(
-    model: ConstantMeanExactGP,
-    *,
-    optimizer: str = "lbfgs",
-    max_steps: int = 200,
-    lr: float = 0.05,
-    max_cholesky_size: int = 10_000,
-    what: str = "the GP",
-) -> float:
-    """Maximise the exact marginal likelihood of ``model`` in place; returns it (total nats).
-
-    Args:
-        model: the GP; its trainable parameters are optimised.
-        optimizer: ``"lbfgs"`` (:func:`lbfgs`: ``torch.optim.LBFGS`` with strong-Wolfe line
-            search) or ``"adam"`` (``torch.optim.Adam``, ``max_steps`` steps at rate ``lr``).
-            Either raises ``FloatingPointError`` when the objective or its gradient becomes
-            non-finite; neither switches to the other.
-        max_steps: L-BFGS iterations or Adam steps.
-        lr: Adam learning rate.
-        max_cholesky_size: use Cholesky (not CG) up to this many points.
-        what: the name of the GP in error messages.
-
-    Raises:
-        FloatingPointError: non-finite objective or gradient (the message names ``what`` and
-            the value). A covariance that is not positive definite raises linear_operator's
-            ``NotPSDError``.
-    """
-    if optimizer not in ("lbfgs", "adam"):
-        raise ValueError(f"optimizer must be 'lbfgs' or 'adam', got {optimizer!r}")
-    with _settings(max_cholesky_size):
-        model.train()
-        mll = ExactMarginalLogLikelihood(model.likelihood, model)
-        params = [p for p in model.parameters() if p.requires_grad]
-        x, y = model.train_inputs, model.train_targets
-
-        def loss_fn() -> Tensor:
-            return -mll(model(*x), y)
-
-        if optimizer == "lbfgs":
-            final = lbfgs(params, loss_fn, max_steps, what=what, tolerance_grad=1e-9, tolerance_change=1e-12,
-                          history_size=20, max_cholesky_size=max_cholesky_size)
-            return -final * y.shape[-1]
-        opt = torch.optim.Adam(params, lr=lr)
-        for step in range(max_steps):
-            opt.zero_grad()
-            loss = loss_fn()
-            _check_finite(loss, params, what, "Adam", step + 1)
-            loss.backward()
-            _check_finite(loss, params, what, "Adam", step + 1, grad=True)
-            opt.step()
-        out = exact_log_marginal_likelihood(model)
-        if not math.isfinite(out):
-            raise FloatingPointError(f"Adam fit of {what}: non-finite log marginal likelihood {out} after "
-                                     f"{max_steps} steps")
-        return out
-
-
-def _constraint_range(module, name: str) -> tuple[float, float]:
-    """``(lower, upper)`` of a module's ``raw_<name>`` constraint (strictly inside), or +-inf."""
-    c = getattr(module, f"raw_{name}_constraint", None)
-    if c is None:
-        return -math.inf, math.inf
-    lo, hi = float(c.lower_bound), float(c.upper_bound)
-    span = hi - lo if math.isfinite(hi - lo) else 1.0
-    return lo + 1e-6 * span, hi - 1e-6 * span
-
-
-def _hyper(module: Kernel) -> dict[str, Any]:
-    """Plain-float lengthscale / outputscale of a (ScaleKernel-wrapped) kernel."""
-
-    def fl(t: Tensor):
-        t = t.detach().reshape(-1).cpu()
-        return t.item() if t.numel() == 1 else t.tolist()
-
-    out: dict[str, Any] = {"outputscale": 1.0}
-    base = module
-    if isinstance(module, ScaleKernel):
-        out["outputscale"] = fl(module.outputscale)
-        base = module.base_kernel
-    out["lengthscale"] = fl(base.lengthscale) if getattr(base, "has_lengthscale", False) else None
-    out["kernel"] = type(base).__name__
-    for attr in ("nu", "distance"):
-        if hasattr(base, attr):
-            out[attr] = getattr(base, attr)
-    return out
-
-
 @dataclass
 class FitRecord:
     """One iteration of the alternating fit."""
@@ -216,94 +86,6 @@ class FitRecord:
     accepted: bool  # improved on the best so far by more than the tolerance (iteration 0: True)
     mean_log_noise: float  # mean of log noise variance at the training inputs
     extra: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class ReplicateFitRecord:
-    """One step of :meth:`MostLikelyHeteroscedasticGP.fit_replicates`."""
-
-    step: str  # "homoscedastic" or "heteroscedastic <k>"
-    objective: float  # full-data log marginal likelihood per point (nats)
-    accepted: bool
-    values: dict[str, float] = field(default_factory=dict)
-
-
-class _SharedBatchGP(gpytorch.models.ExactGP):
-    """Batch ``(N,)`` ExactGP whose mean and kernel have no batch shape (shared hyper-parameters)."""
-
-    def __init__(self, x: Tensor, y: Tensor, likelihood, mean, kernel) -> None:
-        super().__init__(x, y, likelihood)
-        self.mean_module = mean
-        self.covar_module = kernel
-
-    def forward(self, x: Tensor):
-        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
-
-
-def _check_finite(loss: Tensor, params, what: str, method: str, evaluation: int, grad: bool = False) -> None:
-    """Raise ``FloatingPointError`` naming ``what`` when ``loss`` (or, with ``grad``, the
-    gradient of a parameter) is not finite."""
-    value = float(loss.detach())
-    if not grad:
-        if not math.isfinite(value):
-            raise FloatingPointError(f"{method} fit of {what}: non-finite objective {value} at evaluation "
-                                     f"{evaluation}; check the data (NaN, all equal) and the initial values")
-        return
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads or bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()):
-        return
-    for i, p in enumerate(params):
-        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
-            raise FloatingPointError(f"{method} fit of {what}: non-finite gradient of parameter {i} "
-                                     f"(shape {tuple(p.shape)}) at evaluation {evaluation}, objective {value}")
-
-
-def lbfgs(params, loss_fn, max_iter: int, *, what: str = "the objective", tolerance_grad: float = 1e-7,
-          tolerance_change: float = 1e-10, history_size: int = 100, max_cholesky_size: int = 100_000) -> float:
-    """Minimise ``loss_fn()`` over ``params`` with strong-Wolfe L-BFGS; returns the final loss.
-
-    The one L-BFGS driver of the GP fits (:func:`fit_exact_gp`,
-    :meth:`MostLikelyHeteroscedasticGP.fit_replicates`, the GBP's range offset).
-    ``torch.optim.LBFGS(lr=1, max_iter=max_iter, line_search_fn="strong_wolfe")`` with the given
-    tolerances and history, under Cholesky solves up to ``max_cholesky_size`` points.
-
-    Raises:
-        FloatingPointError: the loss (at any evaluation, line search included, or at the end) or
-            a parameter's gradient is not finite; the message names ``what`` and the value. There
-            is no fallback to another optimiser: the caller decides what a broken fit means.
-
-    Example:
-        >>> import torch
-        >>> w = torch.zeros(2, dtype=torch.float64, requires_grad=True)
-        >>> round(lbfgs([w], lambda: ((w - 3.0) ** 2).sum(), 50), 12)
-        0.0
-        >>> lbfgs([w], lambda: torch.log(w - 10.0).sum(), 5, what="a log")  # doctest: +ELLIPSIS
-        Traceback (most recent call last):
-        ...
-        FloatingPointError: L-BFGS fit of a log: non-finite objective nan at evaluation 1; ...
-    """
-    params = list(params)
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe",
-                            tolerance_grad=tolerance_grad, tolerance_change=tolerance_change,
-                            history_size=history_size)
-    evaluations = 0
-
-    def closure():
-        nonlocal evaluations
-        evaluations += 1
-        opt.zero_grad()
-        loss = loss_fn()
-        _check_finite(loss, params, what, "L-BFGS", evaluations)
-        loss.backward()
-        _check_finite(loss, params, what, "L-BFGS", evaluations, grad=True)
-        return loss
-
-    with _settings(max_cholesky_size):
-        opt.step(closure)
-        with torch.no_grad():
-            final = loss_fn()
-        _check_finite(final, params, what, "L-BFGS", evaluations + 1)
-        return float(final)
 
 
 class MostLikelyHeteroscedasticGP:
@@ -329,9 +111,9 @@ class MostLikelyHeteroscedasticGP:
         tol: minimal improvement of the log marginal likelihood, in nats per training point, for
             an iteration to count as better; the loop stops at the first that is not.
         optimizer, max_steps, lr: marginal-likelihood optimiser of :meth:`fit` (see
-            :func:`fit_exact_gp`: ``"lbfgs"`` or ``"adam"``; a non-finite objective raises
-            ``FloatingPointError``). :meth:`fit_replicates` always uses :func:`lbfgs` with
-            ``max_steps`` iterations.
+            :func:`~gbptorch.gp.optimize.fit_exact_gp`: ``"lbfgs"`` or ``"adam"``; a non-finite
+            objective raises ``FloatingPointError``). :meth:`fit_replicates` always uses
+            :func:`~gbptorch.gp.optimize.lbfgs` with ``max_steps`` iterations.
         init: initial values, keys ``range_lengthscale`` (default 0.3 rad),
             ``noise_lengthscale`` (1.0 rad); outputscales, means and noises start from the data.
         noise_floor: added inside the logarithm of the empirical noise.
@@ -549,103 +331,8 @@ class MostLikelyHeteroscedasticGP:
         Returns:
             the records of the steps (also in :attr:`replicate_history`).
         """
-        if noise_targets not in ("mlhgp", "replicate"):
-            raise ValueError(f"noise_targets must be 'mlhgp' or 'replicate', got {noise_targets!r}")
-        if mean != "empirical":
-            raise ValueError(f"mean must be 'empirical', got {mean!r}")
-        x = self._prep_x(x)
-        y = torch.as_tensor(y, device=x.device).to(self.dtype)
-        if y.dim() != 3 or y.shape[-1] != x.shape[0]:
-            raise ValueError(f"y must be (N, S, B) with B = {x.shape[0]} inputs, got {tuple(y.shape)}")
-        n, s, b = y.shape
-        if s < 2:
-            raise ValueError("fit_replicates needs S >= 2 replicates to estimate the noise")
-        if not bool(torch.isfinite(y).all()):
-            raise ValueError("y must be finite (cast ranges: check the caster and max range)")
-        dt = self.dtype
-        xb = x[None].expand(n, b, x.shape[-1])
-        rbar = y.mean(1)
-        m = rbar.mean(-1)
-        yc = rbar - m[:, None]
-        npts = n * s * b
-        floor_t = torch.tensor(float(floor), dtype=dt, device=x.device)
-        kernel, nkernel = self.range_kernel, self.noise_kernel
-        records: list[ReplicateFitRecord] = []
-
-        def values() -> dict[str, float]:
-            out = {"range_" + k: v for k, v in _hyper(kernel).items() if isinstance(v, float)}
-            out.update({"noise_" + k: v for k, v in _hyper(nkernel).items() if isinstance(v, float)})
-            out["noise_mean"] = float(noise_mean.constant.detach())
-            out["noise_noise"] = float(noise_likelihood.noise.detach())
-            return out
-
-        # (1) homoscedastic range GP: one noise c per replicate, reduced noise c / S
-        hom = GaussianLikelihood(noise_constraint=GreaterThan(1e-10)).to(device=x.device, dtype=dt)
-        hom.noise = torch.tensor(float(y.var(dim=1).mean().clamp_min(1e-8)) / s, dtype=dt)
-        gp = _SharedBatchGP(xb, yc, hom, gpytorch.means.ZeroMean(), kernel).to(dt)
-        gp.train()
-
-        def hom_loss():
-            c = hom.noise.reshape(()) * s
-            ll = hom(gp(xb)).log_prob(yc).sum() + replicate_log_likelihood_correction(y, c.expand(n, b)).sum()
-            return -ll / npts
-
-        obj = -lbfgs(list(kernel.parameters()) + list(hom.parameters()), hom_loss, self.max_steps,
-                     what="the homoscedastic range GP (replicates)")
-        noise_v = (hom.noise.detach().reshape(()) * s).expand(n, b)
-        records.append(ReplicateFitRecord("homoscedastic", obj, True, dict(values(), noise=float(noise_v[0, 0]))))
-
-        best: tuple | None = None
-        for it in range(max(1, self.max_iter)):
-            # (2) empirical log-noise targets at the inputs
-            with torch.no_grad(), _settings(self.max_cholesky_size):
-                if noise_targets == "mlhgp":
-                    k = kernel(x).to_dense()
-                    lower = torch.linalg.cholesky(k + torch.diag_embed(noise_v / s))
-                    alpha = torch.cholesky_solve(yc[..., None], lower)[..., 0]
-                    mu = m[:, None] + alpha @ k  # latent posterior mean (K symmetric)
-                    w = torch.linalg.solve_triangular(lower, k.expand(n, b, b), upper=False)
-                    var_f = (k.diagonal() - w.square().sum(-2)).clamp_min(0.0)
-                    z = torch.log((y - mu[:, None, :]).square().mean(1) + var_f + floor_t)
-                else:
-                    z = torch.log(y.var(dim=1) + floor_t)
-            # (3) noise GP on z (warm-started from the modules' current values)
-            if it == 0:
-                with torch.no_grad():
-                    noise_mean.constant = z.mean().clamp(*_constraint_range(noise_mean, "constant"))
-            ngp = _SharedBatchGP(xb, z, noise_likelihood, noise_mean, nkernel).to(dt)
-            ngp.train()
-            lbfgs(list(noise_mean.parameters()) + list(nkernel.parameters()) + list(noise_likelihood.parameters()),
-                  lambda: -noise_likelihood(ngp(xb)).log_prob(z).sum() / (n * b), self.max_steps,
-                  what=f"the noise GP (round {it + 1}, replicates)")
-            with torch.no_grad(), _settings(self.max_cholesky_size):
-                kg = nkernel(x).to_dense()
-                a = kg + noise_likelihood.noise.reshape(()) * torch.eye(b, dtype=dt, device=x.device)
-                c_g = torch.linalg.cholesky(a)
-                mg = noise_mean.constant.reshape(())
-                g = mg + torch.cholesky_solve((z - mg).mT, c_g).mT @ kg
-                v = torch.exp(g)
-            # (4) range GP with the noise fixed
-            het = FixedNoiseGaussianLikelihood(noise=v / s).to(device=x.device, dtype=dt)
-            rgp = _SharedBatchGP(xb, yc, het, gpytorch.means.ZeroMean(), kernel).to(dt)
-            rgp.train()
-            corr = replicate_log_likelihood_correction(y, v).sum()
-            obj = -lbfgs(list(kernel.parameters()), lambda: -(het(rgp(xb)).log_prob(yc).sum() + corr) / npts,
-                         self.max_steps, what=f"the range GP (round {it + 1}, replicates)")
-            improved = best is None or obj > best[0] + self.tol * max(1.0, abs(best[0]))
-            records.append(ReplicateFitRecord(f"heteroscedastic {it + 1}", obj, improved, values()))
-            if best is None or obj > best[0]:
-                best = (obj, copy.deepcopy(kernel.state_dict()), copy.deepcopy(nkernel.state_dict()),
-                        copy.deepcopy(noise_mean.state_dict()), copy.deepcopy(noise_likelihood.state_dict()))
-            noise_v = v
-            if not improved:
-                break
-        kernel.load_state_dict(best[1])
-        nkernel.load_state_dict(best[2])
-        noise_mean.load_state_dict(best[3])
-        noise_likelihood.load_state_dict(best[4])
-        self.replicate_history = records
-        return records
+        return fit_replicates(self, x, y, noise_mean, noise_likelihood, noise_targets=noise_targets, floor=floor,
+                              mean=mean)
 
     # ----------------------------------------------------------------------------------------
     def _check_fitted(self) -> None:
