@@ -27,26 +27,23 @@ at the first ``w_avg`` as in amcl). At each resampling every particle is replace
 probability ``max(0, 1 - w_fast / w_slow)`` by a pose uniform over free space. Use
 ``alpha_slow << alpha_fast`` (e.g. ``(0.001, 0.1)``).
 
-KLD sampling (Fox, "Adapting the sample size in particle filters through KLD-sampling", IJRR
-2003): resampling draws candidates one by one (here: all ``max_particles`` at once, in random
-order) and stops at the first ``n`` with ``n >= n_chi(k(n))``, where ``k(n)`` is the number of
-histogram bins (``bin_size`` in x, y, theta) occupied by the first ``n`` candidates and
-``n_chi(k) = (k-1)/(2 eps) (1 - 2/(9(k-1)) + sqrt(2/(9(k-1))) z)^3``, clamped to
-``[min_particles, max_particles]``. This is Fox's sequential algorithm, vectorised with a prefix
-count of first occurrences.
+KLD sampling (Fox, IJRR 2003): the number of particles kept at each resampling adapts to the
+spread of the cloud (:mod:`gbptorch.filters.kld_sampling`). The checks of poses and of the
+model's log-likelihoods are in :mod:`gbptorch.filters.checks`.
 """
 
 from __future__ import annotations
 
 import math
-import operator
-import warnings
-from dataclasses import dataclass, fields
 from typing import Optional, Sequence
 
 import torch
 from torch import Tensor
 
+from gbptorch.filters.checks import (
+    NonFiniteLikelihoodWarning, _check_poses, check_log_likelihoods, warn_invalid_log_likelihoods,
+)
+from gbptorch.filters.kld_sampling import _KLD, kld_bound, kld_sample_size
 from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, psd_factor, run_steps
 from gbptorch.filters.resampling import (
     effective_sample_size, log_normalize, normalize_log_weights, resample, tempering_exponent,
@@ -57,121 +54,6 @@ from gbptorch.motion import OdometryMotionModel, check_odometry
 from gbptorch.validation import device_of, dtype_of, integer, number, positive_numbers
 
 __all__ = ["ParticleFilter", "UpdateInfo", "kld_bound", "NonFiniteLikelihoodWarning"]
-
-
-class NonFiniteLikelihoodWarning(RuntimeWarning):
-    """A measurement model returned NaN or ``+inf`` log-likelihoods; the filters treat them as
-    invalid (weight 0). ``warnings.simplefilter("error", NonFiniteLikelihoodWarning)`` makes it
-    an error."""
-
-
-def check_log_likelihoods(value, n: int, what: str) -> Tensor:
-    """A measurement model's output: a real tensor of shape ``(n,)`` (one log-likelihood per
-    pose), else ``TypeError`` / ``ValueError`` naming ``what`` and the shape."""
-    if not isinstance(value, Tensor):
-        raise TypeError(f"{what} must return a tensor of shape ({n},), got {type(value).__name__}")
-    if value.dtype == torch.bool or value.is_complex():
-        raise TypeError(f"{what} must return real log-likelihoods, got dtype {value.dtype}")
-    if value.shape != (n,):
-        raise ValueError(f"{what} returned shape {tuple(value.shape)}, expected ({n},)")
-    return value
-
-
-def warn_invalid_log_likelihoods(ll: Tensor, what: str = "poses") -> None:
-    """Warn (:class:`NonFiniteLikelihoodWarning`) when ``ll`` holds NaN or ``+inf`` entries,
-    naming their counts; they get weight 0 in both filters."""
-    n_pos = int(torch.isposinf(ll).sum())
-    n_nan = int(torch.isnan(ll).sum())
-    if n_pos or n_nan:
-        parts = [f"{n_pos} +inf"] if n_pos else []
-        parts += [f"{n_nan} NaN"] if n_nan else []
-        warnings.warn(f"the measurement model returned {' and '.join(parts)} log-likelihoods for {ll.numel()} "
-                      f"{what}; they are invalid and get weight 0", NonFiniteLikelihoodWarning, stacklevel=3)
-
-
-def _check_poses(value, name: str, dtype: torch.dtype, device) -> Tensor:
-    """``value`` as finite poses ``(P >= 1, 3)`` of ``dtype`` on ``device``, else ``ValueError``."""
-    try:
-        t = torch.as_tensor(value)
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{name} must be poses (P, 3), got {type(value).__name__}: {e}") from None
-    if t.dim() != 2 or t.shape[-1] != 3 or t.shape[0] < 1:
-        raise ValueError(f"{name} must be (P >= 1, 3), got {tuple(t.shape)}")
-    if t.dtype == torch.bool or t.is_complex():
-        raise ValueError(f"{name} must be real poses, got dtype {t.dtype}")
-    t = t.to(device=device, dtype=dtype)
-    bad = ~torch.isfinite(t)
-    if bool(bad.any()):
-        raise ValueError(f"{name} must be finite: {int(bad.any(-1).sum())} of {t.shape[0]} poses hold NaN or inf")
-    return t
-
-
-def kld_bound(k: Tensor, epsilon: float, z: float) -> Tensor:
-    """Fox's KLD bound ``n_chi(k)`` (float tensor) on the particles needed for ``k`` occupied
-    bins: with probability ``1 - delta`` (``z`` its upper normal quantile) the KL divergence
-    between the sample-based and the true (binned) posterior stays below ``epsilon``.
-    ``k <= 1`` gives 1."""
-    k = k.to(torch.float64)
-    km1 = (k - 1).clamp(min=1.0)
-    a = 2.0 / (9.0 * km1)
-    n = km1 / (2.0 * epsilon) * (1.0 - a + torch.sqrt(a) * z) ** 3
-    return torch.where(k > 1, n, torch.ones_like(n))
-
-
-@dataclass
-class _KLD:
-    epsilon: float = 0.05
-    z: float = 2.33  # upper 0.99 quantile
-    bin_size: Sequence[float] = (0.5, 0.5, math.radians(10.0))
-    min_particles: int = 100
-    max_particles: int = 10000
-
-    @classmethod
-    def from_config(cls, kld: dict, num_particles: int) -> "_KLD":
-        """Validated settings (``ValueError`` naming the parameter); ``max_particles`` defaults
-        to ``num_particles``."""
-        try:
-            cfg = dict(kld)
-        except (TypeError, ValueError):
-            raise ValueError(f"kld must be a dict of {sorted(f.name for f in fields(cls))}, got {kld!r}") from None
-        unknown = sorted(set(cfg) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown kld settings {unknown}; choose from {sorted(f.name for f in fields(cls))}")
-
-        def real(key, default):
-            v = cfg.get(key, default)
-            try:
-                return float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"kld {key} must be a number, got {v!r}") from None
-
-        epsilon = real("epsilon", cls.epsilon)
-        if not (math.isfinite(epsilon) and epsilon > 0):
-            raise ValueError(f"kld epsilon (the KL divergence bound) must be finite and > 0, got {epsilon}")
-        z = real("z", cls.z)
-        if not (math.isfinite(z) and z > 0):
-            raise ValueError(f"kld z (the upper 1 - delta normal quantile, e.g. 2.33) must be finite and > 0, got {z}")
-        bin_size = positive_numbers(cfg.get("bin_size", cls.bin_size), "kld bin_size", 3, " (x m, y m, theta rad)")
-        counts = {}
-        for key, default in (("min_particles", cls.min_particles), ("max_particles", num_particles)):
-            v = cfg.get(key, default)
-            try:
-                counts[key] = operator.index(v)
-            except TypeError:
-                if not (isinstance(v, float) and v.is_integer()):
-                    raise ValueError(f"kld {key} must be an integer, got {v!r}") from None
-                counts[key] = int(v)
-            if isinstance(v, bool):
-                raise ValueError(f"kld {key} must be an integer, got {v!r}")
-        lo, hi = counts["min_particles"], counts["max_particles"]
-        if hi < 1:
-            raise ValueError(f"kld max_particles must be >= 1, got {hi}")
-        if not 1 <= lo <= hi:
-            src_lo = "" if "min_particles" in cfg else " (the default)"
-            src_hi = "" if "max_particles" in cfg else " (default: num_particles)"
-            raise ValueError(f"kld needs 1 <= min_particles <= max_particles, got min_particles={lo}{src_lo}, "
-                             f"max_particles={hi}{src_hi}")
-        return cls(epsilon, z, bin_size, lo, hi)
 
 
 class ParticleFilter:
@@ -542,31 +424,12 @@ class ParticleFilter:
         return injected
 
     def _kld_indices(self) -> Tensor:
-        cfg = self.kld
-        n_max = int(cfg.max_particles)
+        n_max = int(self.kld.max_particles)
         idx = resample(self.log_weights, self.resampling, n_max, self.generator)
         dev = self.generator.device if self.generator is not None else self.device
         perm = torch.randperm(n_max, generator=self.generator, device=dev).to(idx.device)
         idx = idx[perm]
-        pts = self.particles[idx.to(self.device)]
-        bs = torch.as_tensor(cfg.bin_size, dtype=torch.float64, device=self.device)
-        b = torch.floor(pts.to(torch.float64) / bs).long()
-        b = b - b.min(dim=0).values  # non-negative
-        span = b.max(dim=0).values + 1
-        key = (b[:, 0] * span[1] + b[:, 1]) * span[2] + b[:, 2]
-        order = torch.sort(key, stable=True).indices  # equal keys keep draw order
-        sk = key[order]
-        first_sorted = torch.ones_like(sk, dtype=torch.bool)
-        first_sorted[1:] = sk[1:] != sk[:-1]
-        first = torch.zeros(n_max, dtype=torch.bool, device=key.device)
-        first[order[first_sorted]] = True
-        k = torch.cumsum(first.long(), dim=0)  # bins occupied by the first n candidates
-        n = torch.arange(1, n_max + 1, device=key.device)
-        bound = kld_bound(k, cfg.epsilon, cfg.z)
-        ok = (n >= bound) & (n >= cfg.min_particles)
-        hits = torch.nonzero(ok)
-        n_star = int(hits[0]) + 1 if hits.numel() else n_max
-        return idx[:n_star]
+        return idx[:kld_sample_size(self.particles[idx.to(self.device)], self.kld)]
 
     # ------------------------------------------------------------------ estimates
     def estimate(self) -> tuple[Tensor, Tensor]:
