@@ -14,7 +14,7 @@ reference pose), in place:
 * the outlier rate ``eps`` by EM (:func:`fit_outlier_probability`: E step the posterior outlier
   probability of every reading under the scored model, M step their mean);
 * the range offset ``b`` (readings minus casts: half a cell on maps built from scans) by maximum
-  likelihood of the scans under the model itself (:func:`fit_range_offset`), alternated with the EM;
+  likelihood of the scans under the model itself (:func:`fit_range_offset`), alternated with the EM.
 
 The learned values are written to ``model.learned`` (with the data they came from); a value that
 does not converge or ends at a bound raises :class:`GBPFitError` naming the setting and the data.

@@ -208,7 +208,7 @@ class GBPModel(MeasurementModel):
             src.prepare()
 
     def calibrate(self, scans: LaserScan, poses: Tensor, source: str = "the scans") -> dict:
-        """Learn the outlier rate, the range offset and the tempering from ``scans (N, B)`` at
+        """Learn the outlier rate and the range offset from ``scans (N, B)`` at
         ``poses (N, 3)`` (:func:`gbptorch.models.gbp.fit.calibrate`), in place."""
         from gbptorch.models.gbp.fit import calibrate
 

@@ -13,9 +13,9 @@ unknown cells, tempering.
   independent beams). The GBP's predictive covariance is nearly diagonal, while the residuals of
   real scans are correlated along the scan (map errors, unmapped objects, the pose blur's shared
   structure): untempered, a particle filter collapses onto evidence that a few correlated beams
-  carry. ``N_eff`` is learned from scans at known (or estimated) poses by
-  :func:`~gbptorch.models.gbp.fit.fit_tempering`; tempered, the value is no longer a normalised
-  density of the scan.
+  carry. ``N_eff`` counts beams, not a share of them, so one value serves any beam count
+  (``GBPModel(effective_beams=8)``, chosen on real logs: docs/real_data.md); tempered, the value
+  is no longer a normalised density of the scan.
 
 :class:`OutlierMixture` and :class:`Tempering` are ``torch.nn.Module`` s whose values are buffers:
 they are saved in the model's ``state_dict`` with the hyper-parameters.
