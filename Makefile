@@ -6,7 +6,7 @@ VENV   ?= .venv
 TORCH  ?= torch==2.13.0
 PY      = $(VENV)/bin/python
 
-.PHONY: run test test-all bench clean-venv
+.PHONY: run test test-e2e test-slow test-all bench clean-venv
 
 $(VENV)/.installed: pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -17,11 +17,21 @@ $(VENV)/.installed: pyproject.toml Makefile
 run: $(VENV)/.installed
 	$(PY) train_eval.py $(ARGS)
 
+# Test tiers (markers in pyproject.toml): `test` is the default tier (addopts: not slow and not e2e,
+# plus the doctests); `test-e2e` the end-to-end runs (train_eval.py / report subprocesses, launcher
+# sweeps, notebooks, full experiment studies); `test-slow` the real-log runs on the shared data
+# sets (they skip where the data are absent); `test-all` every test.
 test: $(VENV)/.installed
 	$(PY) -m pytest -q $(ARGS)
 
+test-e2e: $(VENV)/.installed
+	$(PY) -m pytest -q -m e2e $(ARGS)
+
+test-slow: $(VENV)/.installed
+	$(PY) -m pytest -q -m slow $(ARGS)
+
 test-all: $(VENV)/.installed
-	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)
+	$(PY) -m pytest -q -m "slow or e2e or not (slow or e2e)" $(ARGS)
 
 bench: $(VENV)/.installed
 	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done

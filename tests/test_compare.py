@@ -1,10 +1,13 @@
-"""``experiment=compare`` (the default job of ``train_eval.py``) at a tiny size, through the compose path."""
+"""``experiment=compare`` (the default job of ``train_eval.py``) at a tiny size, through the compose path:
+all four models (e2e tier), and uniform / likelihood field (conftest's shared ``tiny_compare`` run)."""
 
 from __future__ import annotations
 
 import csv
 import json
+import shutil
 
+import pytest
 from hydra import compose
 
 MODELS = ["uniform", "beam", "likelihood_field", "gbp"]
@@ -19,6 +22,40 @@ def test_default_experiment_is_compare(hydra_conf):
     assert compose(config_name="config", overrides=["experiment=simulate"]).experiment.name == "simulate"
 
 
+def _check_outputs(out, res, models, runs, steps):
+    for name in ("results.json", "compare.csv", "compare.png", "tracking/results.json", "kld/results.json"):
+        assert (out / name).is_file(), name
+    assert (out / "compare.png").stat().st_size > 10_000
+    rows = {r["model"]: r for r in csv.DictReader((out / "compare.csv").open())}
+    assert list(rows) == models
+    for r in rows.values():
+        assert r["runs"] == str(runs) and r["steps"] == str(steps) and r["num_beams"] == "31"
+        for key in ("median_error_m", "mean_error_m", "divergences", "ms_per_step", "kld"):
+            assert r[key] != "" and float(r[key]) >= 0.0, (r["model"], key)
+    stored = json.loads((out / "results.json").read_text())
+    assert set(stored["units"]) == set(models) and stored == json.loads(json.dumps(res))
+    assert all(m in stored["table"] for m in models)
+    return rows
+
+
+def test_compare_two_models_table_and_resume(hydra_conf, tiny_compare, tmp_path):
+    """The shared tiny compare run (uniform, likelihood field; 2 runs x 30 steps): its files and
+    table, the likelihood field tracking better than the uniform baseline, and a rerun in (a copy
+    of) the folder reusing every unit."""
+    from train_eval import run_experiment
+
+    rows = _check_outputs(tiny_compare["dir"], tiny_compare["results"], ["uniform", "likelihood_field"], 2, 30)
+    lf, uniform = rows["likelihood_field"], rows["uniform"]
+    assert float(lf["mean_error_m"]) < float(uniform["mean_error_m"]), (lf["mean_error_m"], uniform["mean_error_m"])
+    assert float(lf["median_error_m"]) < float(uniform["median_error_m"])
+    out = tmp_path / "run"
+    shutil.copytree(tiny_compare["dir"], out)
+    before = json.loads((out / "tracking" / "results.json").read_text())["units"]
+    run_experiment(compose(config_name="config", overrides=tiny_compare["overrides"]), out)
+    assert json.loads((out / "tracking" / "results.json").read_text())["units"] == before
+
+
+@pytest.mark.e2e
 def test_compare_tiny_end_to_end(hydra_conf, tmp_path):
     from train_eval import run_experiment
 
@@ -33,18 +70,7 @@ def test_compare_tiny_end_to_end(hydra_conf, tmp_path):
     ])
     out = tmp_path / "run"
     res = run_experiment(cfg, out)
-    for name in ("results.json", "compare.csv", "compare.png", "tracking/results.json", "kld/results.json"):
-        assert (out / name).is_file(), name
-    assert (out / "compare.png").stat().st_size > 10_000
-    rows = {r["model"]: r for r in csv.DictReader((out / "compare.csv").open())}
-    assert list(rows) == MODELS
-    for r in rows.values():
-        assert r["runs"] == "2" and r["steps"] == "30" and r["num_beams"] == "31"
-        for key in ("median_error_m", "mean_error_m", "divergences", "ms_per_step", "kld"):
-            assert r[key] != "" and float(r[key]) >= 0.0, (r["model"], key)
-    stored = json.loads((out / "results.json").read_text())
-    assert set(stored["units"]) == set(MODELS) and stored == json.loads(json.dumps(res))
-    assert all(m in stored["table"] for m in MODELS)
+    rows = _check_outputs(out, res, MODELS, 2, 30)
     # a real property: a model that looks at the scans tracks better than the uniform baseline
     uniform = float(rows["uniform"]["mean_error_m"])
     for name in ("beam", "likelihood_field"):

@@ -119,3 +119,37 @@ def test_hydra_type_checks_model_and_filter_overrides(hydra_conf, override, key)
     with pytest.raises(ConfigCompositionException) as info:
         compose("config", overrides=override.split())
     assert key in str(info.value) + str(info.value.__cause__ or "")
+
+
+ROOM = ["map._target_=gbptorch.maps.synthetic.rectangular_room", "~map.seed"]
+
+
+@pytest.mark.parametrize("overrides", [
+    [],
+    [*ROOM, "experiment=tracking", "+filter.motion.bogus=1", "seed=abc", "experiment.waypoints=[[1.0,1.0],[4.0,1.0]]"],
+    [*ROOM, "experiment=timing", "++experiment.likelihood=null", "experiment.num_particles=[10,20]"],
+    ["experiment=predictive", "experiment.pose=[2.0,1.5,0.4]", "experiment.models=beam", "sensor=laser_31"],
+    ["experiment=replay", "model=likelihood_field", "experiment.map_settings={no_such: 1}", "model.sigma_hit=0.3"],
+    ["experiment=kld", "experiment.models=null", "model=uniform", "experiment.num_beams=null", "+map.wall_thickness=-1"],
+    ["hydra/launcher=joblib", "experiment=simulate", "experiment.num_poses=-3", "sensor.fov=nan"],
+], ids=["defaults", "tracking-add-key", "timing-force-add", "predictive", "replay-mapping", "kld-model-group",
+        "launcher-group"])
+def test_compose_quick_equals_compose(hydra_conf, compose_quick, overrides):
+    """conftest's compose_quick (group overrides composed once, value overrides applied by Hydra's
+    own step) gives the config compose gives, for plain, added (+), forced (++) and deleted (~)
+    keys, list / mapping values and model / launcher groups; a bad override fails the same way."""
+    from hydra import compose
+    from omegaconf import OmegaConf
+
+    for _ in range(2):  # the second time from the cached base
+        quick = compose_quick(*overrides)
+        full = compose(config_name="config", overrides=overrides)
+        assert OmegaConf.to_yaml(quick) == OmegaConf.to_yaml(full)  # (== would fail on NaN values)
+        assert OmegaConf.is_struct(quick) == OmegaConf.is_struct(full)
+        assert OmegaConf.get_type(quick.experiment) is OmegaConf.get_type(full.experiment)
+    bad = [*overrides, "experiment.no_such_key=1"]
+    with pytest.raises(ConfigCompositionException) as quick_error:
+        compose_quick(*bad)
+    with pytest.raises(ConfigCompositionException) as full_error:
+        compose(config_name="config", overrides=bad)
+    assert str(quick_error.value) == str(full_error.value)

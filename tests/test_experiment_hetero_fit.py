@@ -148,8 +148,8 @@ def test_failed_fit_is_recorded_not_fatal(tmp_path, monkeypatch):
     (["experiment.plot_pose=2"], r"experiment.plot_pose must be < experiment.num_poses \(2\)"),
     (["experiment.sigma_x=[0.0,0.0,0.0]", "experiment.noise_std=0.0"], "would be identical"),
 ])
-def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, tmp_path, overrides, message):
-    cfg = compose(config_name="config", overrides=ROOM + TINY + overrides)
+def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, compose_quick, tmp_path, overrides, message):
+    cfg = compose_quick(*ROOM, *TINY, *overrides)
     with pytest.raises(ValueError, match=message):
         _run_experiment(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()

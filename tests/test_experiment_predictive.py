@@ -126,9 +126,8 @@ def test_random_pose_is_free_and_seeded():
     (["experiment.band=0"], "experiment.band must be > 0"),
     (["experiment.models=beam"], "the predictive study needs GBP models; 'beam'"),
 ])
-def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, tmp_path, overrides, message):
-    cfg = compose(config_name="config", overrides=ROOM + ["experiment=predictive", "experiment.pose=[2.0,1.5,0.4]"]
-                  + overrides)
+def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, compose_quick, tmp_path, overrides, message):
+    cfg = compose_quick(*ROOM, "experiment=predictive", "experiment.pose=[2.0,1.5,0.4]", *overrides)
     with pytest.raises(ValueError, match=message):
         _run_experiment(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()

@@ -138,8 +138,9 @@ def test_timing_through_compose_both_parts_and_resume(hydra_conf, tmp_path, monk
     (["+experiment.likelihood.beam=[3]"], r"experiment.likelihood: unknown settings \['beam'\]"),
     (["+experiment.likelihood.model.outlier_probability=0.1"], r"must not set \['outlier_probability'\]"),
 ])
-def test_bad_likelihood_settings_are_value_errors_naming_the_key(hydra_conf, tmp_path, overrides, message):
-    cfg = compose(config_name="config", overrides=ROOM + ["experiment=timing"] + overrides)
+def test_bad_likelihood_settings_are_value_errors_naming_the_key(hydra_conf, compose_quick, tmp_path, overrides,
+                                                                 message):
+    cfg = compose_quick(*ROOM, "experiment=timing", *overrides)
     with pytest.raises(ValueError, match=message):
         _run_experiment(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()

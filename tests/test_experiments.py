@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -254,27 +252,24 @@ def test_timing_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path):
 
 
 # ------------------------------------------------------------------------------ entry point
-def test_train_eval_kld_job(tmp_path):
+def test_train_eval_kld_job(train_eval_cli, tmp_path):
     """`train_eval.py experiment=kld` on a small part of the office, models from the library."""
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}", "experiment=kld",
-           "experiment.models=[uniform,likelihood_field]", "experiment.num_beams=[7]",
-           "experiment.bounds=[1.0,4.0,1.0,4.0]", "experiment.cell_size=1.0", "experiment.heading_bins=2",
-           "experiment.samples=4", "experiment.num_true_cells=2", "experiment.test_scans=1"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = train_eval_cli(f"hydra.run.dir={run_dir}", "experiment=kld",
+                          "experiment.models=[uniform,likelihood_field]", "experiment.num_beams=[7]",
+                          "experiment.bounds=[1.0,4.0,1.0,4.0]", "experiment.cell_size=1.0", "experiment.heading_bins=2",
+                          "experiment.samples=4", "experiment.num_true_cells=2", "experiment.test_scans=1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads((run_dir / "results.json").read_text())
     assert set(res["units"]) == {"uniform/7", "likelihood_field/7"}
 
 
-@pytest.mark.slow
-def test_train_eval_model_group_when_models_null(tmp_path):
+def test_train_eval_model_group_when_models_null(train_eval_cli, tmp_path):
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}", "experiment=kld",
-           "experiment.models=null", "model=uniform", "experiment.num_beams=null", "sensor=laser_31",
-           "experiment.bounds=[1.0,3.0,1.0,3.0]", "experiment.cell_size=1.0", "experiment.heading_bins=2",
-           "experiment.samples=2", "experiment.num_true_cells=1", "experiment.test_scans=1"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = train_eval_cli(f"hydra.run.dir={run_dir}", "experiment=kld",
+                          "experiment.models=null", "model=uniform", "experiment.num_beams=null", "sensor=laser_31",
+                          "experiment.bounds=[1.0,3.0,1.0,3.0]", "experiment.cell_size=1.0", "experiment.heading_bins=2",
+                          "experiment.samples=2", "experiment.num_true_cells=1", "experiment.test_scans=1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert set(json.loads((run_dir / "results.json").read_text())["units"]) == {"uniform/31"}
 

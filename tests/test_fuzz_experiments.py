@@ -1,12 +1,14 @@
-"""Fuzz regressions of the experiments and ``train_eval.py`` (issue 9): resume after a setting
-changes, failing multirun jobs, bad experiment settings and an unavailable device."""
+"""Fuzz regressions of the experiments and ``train_eval.py``: resume after a setting changes,
+failing multirun jobs, bad experiment settings and an unavailable device.
+
+The command-line cases run ``train_eval.py`` in this process (conftest's ``train_eval_here``);
+their ``e2e`` twins run it as a separate process."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
-import subprocess
-import sys
+import shutil
 from pathlib import Path
 
 import pytest
@@ -68,7 +70,7 @@ GLOBAL_TINY = ["experiment=global_localization", "experiment.models=[beam,likeli
 
 
 def test_resume_recomputes_units_after_a_model_setting_changes(hydra_conf, computed, tmp_path):
-    """The issue's case through train_eval's compose path: global localization rerun in the same
+    """The reported case through train_eval's compose path: global localization rerun in the same
     folder with ``model_library.beam.sigma_hit=5.0`` recomputes the beam units (and only them),
     and gives what a fresh run with that setting gives; an unchanged rerun reuses every unit."""
     def job(run_dir, *extra):
@@ -121,8 +123,30 @@ def _tiny_run(name: str, setup: dict, out: Path, **change):
 
 
 EXPERIMENTS = ["tracking", "global_localization", "timing", "kld"]
+EXPERIMENT_MODULES = {"tracking": tracking, "global_localization": global_localization, "timing": timing, "kld": kld}
 
 
+def _changes(name: str) -> list[dict]:
+    """The reruns of the resume-signature test: none, the beam model, the sensor, the seed, the
+    filter (not kld) and an experiment setting."""
+    changes = [dict(), dict(beam=dict(sigma_hit=1.5)), dict(noise=dict(sigma_hit=0.2)), dict(seed=3)]
+    if name != "kld":
+        changes.append(dict(motion=dict(alpha1=0.3)))
+    changes.append(dict(clearance=0.05) if name == "kld" else dict(motion_noise=[0.01] * 4) if name != "timing"
+                   else dict(warmup=1))
+    return changes
+
+
+def _check_recomputed(change: dict, recomputed: list, units: list) -> None:
+    if not change:
+        assert recomputed == [], "an unchanged rerun must reuse every unit"
+    elif "beam" in change:
+        assert sorted(recomputed) == [k for k in units if k.startswith("beam/")], change
+    else:
+        assert sorted(recomputed) == units, change
+
+
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_every_setting_is_in_the_resume_signature(name, setup, computed, tmp_path):
     """Each experiment rerun in its folder reuses its units when nothing changed and recomputes
@@ -132,32 +156,44 @@ def test_every_setting_is_in_the_resume_signature(name, setup, computed, tmp_pat
     _tiny_run(name, setup, out)
     units = sorted(computed)
     assert units and all(k.startswith(("beam/", "likelihood_field/")) for k in units)
-    changes = [dict(), dict(beam=dict(sigma_hit=1.5)), dict(noise=dict(sigma_hit=0.2)), dict(seed=3)]
-    if name != "kld":
-        changes.append(dict(motion=dict(alpha1=0.3)))
-    changes.append(dict(clearance=0.05) if name == "kld" else dict(motion_noise=[0.01] * 4) if name != "timing"
-                   else dict(warmup=1))
-    for change in changes:
+    for change in _changes(name):
         computed.clear()
         _tiny_run(name, setup, out, **{k: (dict(v) if isinstance(v, dict) else v) for k, v in change.items()})
-        if not change:
-            assert computed == [], "an unchanged rerun must reuse every unit"
-        elif "beam" in change:
-            assert sorted(computed) == [k for k in units if k.startswith("beam/")], change
-        else:
-            assert sorted(computed) == units, change
+        _check_recomputed(change, computed, units)
         _tiny_run(name, setup, out)  # back to the first settings (recomputed)
 
 
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_every_setting_is_in_the_resume_signature_without_recomputing(name, setup, computed, resume_probe,
+                                                                      tmp_path, monkeypatch):
+    """The same reruns, each into a copy of the finished folder, where conftest's ResumeProbe
+    records the units ``ResultsStore.has`` says are missing (those the rerun would compute) and
+    stands the stored ones in for them instead of computing them: the same units as above."""
+    monkeypatch.setattr(EXPERIMENT_MODULES[name], "_plot", lambda *a, **k: None)  # speed only
+    done = tmp_path / "done"
+    _tiny_run(name, setup, done)
+    units = sorted(computed)
+    assert units and all(k.startswith(("beam/", "likelihood_field/")) for k in units)
+    resume_probe.arm(stand_in=json.loads((done / "results.json").read_text()))
+    for i, change in enumerate(_changes(name)):
+        out = tmp_path / f"rerun{i}"
+        out.mkdir()
+        shutil.copy(done / "results.json", out / "results.json")
+        computed.clear()
+        resume_probe.computed.clear()
+        _tiny_run(name, setup, out, **{k: (dict(v) if isinstance(v, dict) else v) for k, v in change.items()})
+        assert computed == []  # nothing was computed: the stored units stood in
+        _check_recomputed(change, resume_probe.computed, units)
+
+
 # ------------------------------------------------------------------------------ multirun
-def _multirun(sweep_dir: Path, values: str):
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), "-m", f"hydra.sweep.dir={sweep_dir}", *ROOM,
-           "experiment=simulate", "sensor=laser_31", f"experiment.num_poses={values}"]
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+def _multirun(cli, sweep_dir: Path, values: str):
+    return cli("-m", f"hydra.sweep.dir={sweep_dir}", *ROOM, "experiment=simulate", "sensor=laser_31",
+               f"experiment.num_poses={values}")
 
 
-def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(tmp_path):
-    proc = _multirun(tmp_path / "bad", "-3,1")
+def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(train_eval_cli, tmp_path):
+    proc = _multirun(train_eval_cli, tmp_path / "bad", "-3,1")
     assert proc.returncode != 0, proc.stderr[-3000:]
     assert "1 of 2 jobs failed" in proc.stderr
     failed = [ln for ln in proc.stderr.splitlines() if ln.startswith("  #")]
@@ -167,7 +203,7 @@ def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(tmp_path):
     assert (jobs[0] / "error.txt").exists()
     assert (jobs[1] / "results.json").exists() and not (jobs[1] / "error.txt").exists()  # the sweep went on
     # a sweep without failures still exits 0 and reports none
-    proc = _multirun(tmp_path / "good", "1,2")
+    proc = _multirun(train_eval_cli, tmp_path / "good", "1,2")
     assert proc.returncode == 0 and "failed" not in proc.stderr, proc.stderr[-3000:]
 
 
@@ -189,8 +225,9 @@ def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(tmp_path):
     (["experiment=timing", "experiment.repeats=0"], "experiment.repeats must be >= 1, got 0"),
     (["experiment=timing", "experiment.num_particles=[]"], "experiment.num_particles must not be empty"),
 ])
-def test_bad_experiment_setting_is_a_value_error_naming_the_key(hydra_conf, tmp_path, overrides, message):
-    cfg = compose(config_name="config", overrides=ROOM + overrides)
+def test_bad_experiment_setting_is_a_value_error_naming_the_key(hydra_conf, compose_quick, tmp_path, overrides,
+                                                                message):
+    cfg = compose_quick(*ROOM, *overrides)
     with pytest.raises(ValueError, match=message.replace("[", r"\[")):
         train_eval.run_experiment(cfg, tmp_path)
     assert not (tmp_path / "results.json").exists()
@@ -210,7 +247,6 @@ def test_cuda_without_cuda_is_a_clear_error(hydra_conf, tmp_path, monkeypatch):
         simulate.run(grid=room, sensor=sensor, output_dir=tmp_path / "direct", device="gpu0")
 
 
-def test_bad_dtype_is_named(tmp_path):
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={tmp_path / 'run'}", *ROOM, "dtype=float16"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+def test_bad_dtype_is_named(train_eval_cli, tmp_path):
+    proc = train_eval_cli(f"hydra.run.dir={tmp_path / 'run'}", *ROOM, "dtype=float16")
     assert proc.returncode != 0 and "dtype must be one of ['float32', 'float64'], got 'float16'" in proc.stderr

@@ -1,8 +1,10 @@
 """Hydra launchers for sweeps (the ``sweeps`` extra): joblib (parallel local jobs), submitit's
 local executor, and the SLURM preset ``conf/hydra/launcher/slurm.yaml``.
 
-The joblib and submitit-local sweeps run ``train_eval.py -m`` end to end at a tiny size; each
-job must log ``torch threads: 1`` chosen because a parallel launcher runs it. SLURM itself is not
+The joblib and submitit-local sweeps run ``train_eval.py -m`` end to end at a tiny size (e2e tier);
+each job must log ``torch threads: 1`` chosen because a parallel launcher runs it. The default
+tier checks the same choice inside a job of each launcher's composed config, and the failed-job
+list the sweep callback reads from the jobs' ``error.txt``. SLURM itself is not
 available here: the preset is checked through the sbatch script submitit writes for it (with a
 stand-in ``srun`` on PATH, which is all submitit looks for) and through the thread count
 ``threads=auto`` picks inside a job, where SLURM exports ``SLURM_CPUS_PER_TASK=cpus_per_task``."""
@@ -59,6 +61,7 @@ def _check_jobs(sweep: Path, reason: str) -> None:
     assert s["n"] == 2 and s["jobs"] == 2 and s["seeds"] == "0 1"
 
 
+@pytest.mark.e2e
 def test_joblib_sweep_runs_each_job_with_one_torch_thread(tmp_path):
     sweep = _sweep(tmp_path, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2")
     hydra_cfg = (sweep / "0" / ".hydra" / "hydra.yaml").read_text()
@@ -66,6 +69,7 @@ def test_joblib_sweep_runs_each_job_with_one_torch_thread(tmp_path):
     _check_jobs(sweep, "JoblibLauncher, n_jobs=2")
 
 
+@pytest.mark.e2e
 def test_joblib_sweep_with_a_failing_job_exits_1_and_names_it(tmp_path):
     """The jobs run in joblib's worker processes: the failure is found by its error.txt."""
     sweep = tmp_path / "sweep"
@@ -79,10 +83,64 @@ def test_joblib_sweep_with_a_failing_job_exits_1_and_names_it(tmp_path):
     assert (sweep / "1" / "error.txt").exists() and not (sweep / "0" / "error.txt").exists()
 
 
+@pytest.mark.e2e
 def test_submitit_local_sweep_runs_each_job_with_one_torch_thread(tmp_path):
     sweep = _sweep(tmp_path, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10")
     assert (sweep / ".submitit").is_dir()  # the jobs ran through submitit's executor
     _check_jobs(sweep, "LocalLauncher")
+
+
+@pytest.mark.parametrize("launcher, reason", [
+    (["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"], "JoblibLauncher, n_jobs=2"),
+    (["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10"], "LocalLauncher"),
+], ids=["joblib", "submitit_local"])
+def test_a_job_of_a_parallel_launcher_gets_one_torch_thread(hydra_conf, tmp_path, monkeypatch, launcher, reason):
+    """Inside a job of each launcher's sweep (HydraConfig as the launcher sets it up), threads=auto
+    is 1 per job, for the reason the sweeps' jobs log."""
+    cfg = compose(config_name="config", return_hydra_config=True, overrides=[
+        *launcher, "hydra.mode=MULTIRUN", f"hydra.sweep.dir={tmp_path / 'sweep'}", *TINY, "seed=0"])
+    HydraConfig.instance().set_config(cfg)
+    for name in ("OMP_NUM_THREADS", "SLURM_CPUS_PER_TASK", th.PARALLEL_JOBS_ENV):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setattr(th, "_affinity", lambda: set(range(4)))
+    monkeypatch.setattr(th, "_physical_cores", lambda cpus: len(set(cpus)))
+    monkeypatch.setattr(th, "_cgroup_quota", lambda: None)
+    choice = th.explain_threads(cfg.threads)
+    assert choice == th.ThreadChoice(1, f"auto: 1 per job in a parallel sweep ({reason})")
+    assert str(choice) == f"torch threads: 1 (auto: 1 per job in a parallel sweep ({reason}))"
+    assert th.explain_threads(2).threads == 2  # an explicit count still wins
+
+
+def test_failed_jobs_of_a_sweep_are_read_from_their_error_txt(tmp_path):
+    """What train_eval.py reports for a parallel launcher's sweep (its jobs ran in other
+    processes): the job folders with an error.txt written during the sweep, by their last line."""
+    import time
+
+    from omegaconf import OmegaConf
+
+    from gbptorch.experiments.sweeps import FailedJobs, failed_jobs
+
+    sweep = tmp_path / "sweep"
+    for job in ("0", "1", "2"):
+        (sweep / job / ".hydra").mkdir(parents=True)
+    (sweep / "stray").mkdir()  # no .hydra: not a job
+    (sweep / "stray" / "error.txt").write_text("Traceback\nValueError: not a job\n")
+    old = sweep / "2" / "error.txt"
+    old.write_text("Traceback\nRuntimeError: an earlier sweep\n")
+    os.utime(old, (time.time() - 3600, time.time() - 3600))
+    callback = FailedJobs()
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep)}}})
+    callback.on_multirun_start(config)
+    assert (FailedJobs.found, FailedJobs.num_jobs) == ([], 0)
+    (sweep / "1" / "error.txt").write_text(
+        "Traceback (most recent call last):\n  ...\nValueError: experiment.num_particles must be >= 1, got 0\n\n")
+    callback.on_multirun_end(config)
+    assert FailedJobs.num_jobs == 3
+    assert FailedJobs.found == [
+        f"1: ValueError: experiment.num_particles must be >= 1, got 0 [{sweep / '1' / 'error.txt'}]"]
+    found, jobs = failed_jobs(sweep)  # since the epoch: the earlier sweep's error too
+    assert jobs == 3 and [line.split(":")[0] for line in found] == ["1", "2"]
+    assert failed_jobs(tmp_path / "missing") == ([], 0)
 
 
 # ------------------------------------------------------------------------------ SLURM preset

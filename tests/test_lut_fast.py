@@ -320,6 +320,7 @@ def test_nan_input_behaves_as_reference(monkeypatch):
         lut.cast_rays(x, y, th)
 
 
+@pytest.mark.e2e
 @needs_numba
 def test_numba_pool_launch_keeps_torch_threads():
     """Launching Numba's thread pool (the first kernel call) leaves torch's thread count as it was
@@ -341,3 +342,31 @@ def test_numba_pool_launch_keeps_torch_threads():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "1"
+
+
+@needs_numba
+def test_numba_runs_on_the_workqueue_layer_and_keeps_torch_threads():
+    """In this process (the pool may already run): Numba's threading layer is ``workqueue`` unless
+    NUMBA_THREADING_LAYER chooses one (its OpenMP layer shares the runtime with torch), and kernel
+    calls at 1 and 2 torch threads leave torch's count as it was (the fresh-process launch itself:
+    the e2e test above)."""
+    import numba
+
+    from gbptorch import _jit
+
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        assert numba.config.THREADING_LAYER == "workqueue"
+    occ = torch.zeros(20, 30, dtype=torch.bool)
+    occ[:, 0] = occ[:, -1] = True
+    lut = LookupTableCaster(OccupancyGrid.from_occupancy(occ, 0.1), 4.0, theta_bins=12)
+    before = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            assert _jit.sync_threads() == min(n, numba.config.NUMBA_NUM_THREADS)
+            lut.cast(torch.tensor([[1.0, 1.0, 0.0]]), torch.linspace(-1, 1, 5))
+            lut.cast_rays(torch.tensor([1.0]), torch.tensor([1.0]), torch.tensor([0.5]))
+            assert torch.get_num_threads() == n
+    finally:
+        torch.set_num_threads(before)
+        _jit.sync_threads()

@@ -1,5 +1,7 @@
-"""Every notebook under notebooks/ executes top to bottom without error (its cells assert), and
-every notebook is stored stripped (no outputs, no execution counts).
+"""Every notebook under notebooks/ executes top to bottom without error (its cells assert; e2e
+tier, about a minute for the two synthetic ones), and every notebook is stored stripped (no
+outputs, no execution counts). The default tier checks that every code cell compiles and that
+every name a notebook imports from gbptorch exists.
 
 ``real_log.ipynb`` tracks the Intel log (about 1.5 minutes on 2 cores, more when its ray-cast
 and moment tables are not yet cached in ``outputs/cache``): it is marked slow and skips when the
@@ -8,6 +10,9 @@ shared data sets are absent (the notebook itself then prints a message and does 
 
 from __future__ import annotations
 
+import ast
+import importlib
+import importlib.util
 import os
 from pathlib import Path
 
@@ -52,7 +57,8 @@ def _outputs_text(nb) -> str:
     return "".join(parts)
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=SPECIAL.get(p.name, []), id=p.name) for p in NOTEBOOKS])
+@pytest.mark.parametrize("path", [pytest.param(p, marks=SPECIAL.get(p.name, [pytest.mark.e2e]), id=p.name)
+                                  for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path):
     nb = _execute(path, tmp_path)
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
@@ -74,3 +80,32 @@ def test_notebooks_exist_and_are_stripped():
                 continue
             assert not c.get("outputs"), f"{path.name}: cell {i} has outputs (strip them before committing)"
             assert c.get("execution_count") is None, f"{path.name}: cell {i} has an execution count"
+
+
+def _code(cell) -> str:
+    """A code cell's Python source: IPython magics and shell lines (``%``, ``!``) blanked."""
+    return "\n".join("" if line.lstrip().startswith(("%", "!")) else line for line in cell.source.splitlines())
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_cells_compile_and_their_gbptorch_imports_exist(path):
+    nb = nbformat.read(path, as_version=4)
+    imported = 0
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type != "code":
+            continue
+        tree = ast.parse(_code(cell), filename=f"{path.name}[cell {i}]")  # a SyntaxError names the cell
+        compile(tree, f"{path.name}[cell {i}]", "exec")
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "gbptorch":
+                module = importlib.import_module(node.module)
+                for alias in node.names:
+                    assert alias.name == "*" or hasattr(module, alias.name) or importlib.util.find_spec(
+                        f"{node.module}.{alias.name}") is not None, f"{path.name} cell {i}: {node.module}.{alias.name}"
+                    imported += 1
+            elif isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.name.split(".")[0] == "gbptorch":
+                        importlib.import_module(alias.name)
+                        imported += 1
+    assert imported, f"{path.name} imports nothing from gbptorch"

@@ -211,21 +211,29 @@ def office_run61():
                         motion_noise=(0.0025, 0.0025, 0.0025, 0.0025), generator=_gen(0), max_steps=60)
 
 
+@pytest.fixture(scope="module")
+def office_lut(office_run61):
+    """The LUT caster of the office (about 2 s to build), shared by the beam model and the GBP."""
+    return make_caster("lut", office_run61.grid, 10.0)
+
+
 def test_tracking_likelihood_field_office(office_run61):
     errs, pf = _track(office_run61, LikelihoodFieldModel(office_run61.grid, sigma_hit=0.1), 1000, seed=0)
     assert errs.mean() < 0.15 and pf.num_reinitializations == 0
 
 
-def test_tracking_beam_model_office(office_run61):
-    model = BeamModel(make_caster("lut", office_run61.grid, 10.0), sigma_hit=0.1)
+def test_tracking_beam_model_office(office_run61, office_lut):
+    model = BeamModel(office_lut, sigma_hit=0.1)
     errs, pf = _track(office_run61, model, 500, seed=0)
     assert errs.mean() < 0.15 and pf.num_reinitializations == 0
 
 
-def test_tracking_gbp_model_office(office_run61):
+def test_tracking_gbp_model_office(office_run61, office_lut):
     """The GBP plugs into the filter like any other model (scans with outlier processes, so its
-    outlier-robust likelihood is on)."""
-    model = GBPModel(make_caster("lut", office_run61.grid, 10.0), samples=8, outlier_probability=0.05)
+    outlier-robust likelihood is on). Its moment table has 90 heading bins (4 degrees, interpolated)
+    instead of the default 360: a quarter of the build time (most of this test's), the same tracking
+    (mean error 0.014 m vs 0.012 m measured)."""
+    model = GBPModel(office_lut, samples=8, outlier_probability=0.05, moment_options=dict(theta_bins=90))
     errs, pf = _track(office_run61, model, 300, seed=0)
     assert errs.mean() < 0.15 and pf.num_reinitializations == 0
 

@@ -192,8 +192,8 @@ def test_replay_global_and_explicit_init(hydra_conf, files, tmp_path, sim_run):
     (["experiment.odometry=rebuilt"], ValueError, "has no ODOM records"),
     (["experiment.map=build", "experiment.map_settings={no_such: 1}"], ValueError, "experiment.map_settings"),
 ])
-def test_bad_inputs_are_clear_errors(hydra_conf, files, tmp_path, extra, exc, match):
-    cfg = compose(config_name="config", overrides=_overrides(files) + extra)
+def test_bad_inputs_are_clear_errors(hydra_conf, compose_quick, files, tmp_path, extra, exc, match):
+    cfg = compose_quick(*_overrides(files), *extra)
     with pytest.raises(exc, match=match.replace("[", r"\[").replace(".", r"\.")):
         train_eval.run_experiment(cfg, tmp_path)
 

@@ -7,6 +7,7 @@ per-observation values, from the results.json units the rows name) with ``mean_c
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -46,8 +47,7 @@ RUNS = {
             *(f"experiment.{o}" for o in KLD_TINY), "experiment.test_scans=3"],
     "timing": ["experiment=timing", "experiment.models=[likelihood_field]", "experiment.num_particles=[10,20]",
                "experiment.repeats=2", "experiment.warmup=0", "++experiment.likelihood=null"],
-    "compare": ["experiment.models=[uniform,likelihood_field]", "experiment.num_runs=2", "experiment.max_steps=5",
-                "experiment.num_particles=40", *(f"experiment.kld.{o}" for o in KLD_TINY)],
+    # compare: a copy of conftest's shared tiny_compare run (uniform and likelihood field, KLD_TINY)
 }
 
 
@@ -110,27 +110,34 @@ def _write_replay_inputs(d: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    """A folder holding: a tracking multirun (seed=0,1 x num_runs=2,0: jobs 1 and 3 fail), one
-    tiny run of every other experiment, a copy of a job with a corrupt results.json and an
-    interrupted job (``.hydra`` only); and the report of it all."""
+def study(tmp_path_factory, train_eval_here, tiny_compare):
+    """A folder holding: a tracking multirun (seed=0,1 x num_runs=2,0: jobs 1 and 3 fail; the
+    ``train_eval.py -m`` command line run in this process), one tiny run of every other
+    experiment, a copy of a job with a corrupt results.json and an interrupted job (``.hydra``
+    only); and the report of it all."""
+    from gbptorch.experiments import global_localization, kld, replay, timing
     from train_eval import run_experiment
 
     root = tmp_path_factory.mktemp("report_study")
     sweep = root / "sweep"
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), "-m", f"hydra.sweep.dir={sweep}",
-           "hydra.sweep.subdir=${hydra.job.num}", *TRACK, "seed=0,1", "experiment.num_runs=2,0"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=_env())
-    assert proc.returncode == 1, proc.stderr[-3000:]  # jobs 1 and 3 failed (num_runs=0)
-    assert "2 of 4 jobs failed" in proc.stderr
     inputs = _write_replay_inputs(root)
-    with _Hydra():
-        for name, overrides in RUNS.items():
-            run_experiment(compose(config_name="config", overrides=overrides), root / "runs" / name)
-        replay = ["experiment=replay", f"experiment.log={inputs['log']}", f"experiment.map={inputs['map']}",
-                  "experiment.models=[likelihood_field,beam]", "experiment.range_max=8.0",
-                  "experiment.num_particles=100", "experiment.num_beams=31", "experiment.caster=exact"]
-        run_experiment(compose(config_name="config", overrides=replay), root / "runs" / "replay")
+    with pytest.MonkeyPatch.context() as mp:
+        # speed only: the report reads results.json, not the experiments' own figures (their tests check those)
+        for mod, name in ((tracking_mod, "_plot"), (global_localization, "_plot"), (kld, "_plot"), (timing, "_plot"),
+                          (replay, "_plot_steps"), (replay, "_plot_trajectory")):
+            mp.setattr(mod, name, lambda *a, **k: None)
+        proc = train_eval_here("-m", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${hydra.job.num}", *TRACK,
+                               "seed=0,1", "experiment.num_runs=2,0", env=dict(OMP_NUM_THREADS="1"))
+        assert proc.returncode == 1, proc.stderr[-3000:]  # jobs 1 and 3 failed (num_runs=0)
+        assert "2 of 4 jobs failed" in proc.stderr
+        with _Hydra():
+            for name, overrides in RUNS.items():
+                run_experiment(compose(config_name="config", overrides=overrides), root / "runs" / name)
+            replay_run = ["experiment=replay", f"experiment.log={inputs['log']}", f"experiment.map={inputs['map']}",
+                          "experiment.models=[likelihood_field,beam]", "experiment.range_max=8.0",
+                          "experiment.num_particles=100", "experiment.num_beams=31", "experiment.caster=exact"]
+            run_experiment(compose(config_name="config", overrides=replay_run), root / "runs" / "replay")
+    shutil.copytree(tiny_compare["dir"], root / "runs" / "compare")
     shutil.copytree(sweep / "0", root / "broken")
     (root / "broken" / "results.json").write_text('{"signature": {"seed": 0}, "units": {')
     (root / "interrupted" / "0" / ".hydra").mkdir(parents=True)
@@ -291,20 +298,35 @@ def test_one_figure_per_experiment_kind(study):
         assert rep.files[f"{kind}.png"] == png and png.stat().st_size > 10_000, kind
 
 
-def test_command_line(study, tmp_path, capsys):
+def _check_command_line_output(stdout: str, out: Path) -> None:
+    assert "8 rows (tracking: 8 rows from 2 job(s))" in stdout
+    assert "| tracking | beam | 31 | 40 | mean_error |" in stdout
+    assert "1: job failed: ValueError: experiment.num_runs must be >= 1" in stdout
+    assert len(_csv(out / "report.csv")) == 8 and (out / "tracking.png").is_file()
+
+
+@pytest.mark.e2e
+def test_command_line(study, tmp_path):
+    """``python -m gbptorch.report`` as a separate process."""
     root, _ = study
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "gbptorch.report", str(root / "sweep"), "--out", str(out)]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300, env=_env())
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "8 rows (tracking: 8 rows from 2 job(s))" in proc.stdout
-    assert "| tracking | beam | 31 | 40 | mean_error |" in proc.stdout
-    assert "1: job failed: ValueError: experiment.num_runs must be >= 1" in proc.stdout
-    assert len(_csv(out / "report.csv")) == 8 and (out / "tracking.png").is_file()
+    _check_command_line_output(proc.stdout, out)
+
+
+def test_command_line_main(study, tmp_path, capsys):
+    """The command line's ``main`` (what ``python -m gbptorch.report`` runs): its output, exit
+    status 1 when nothing is found and 2 for a missing folder."""
+    root, _ = study
+    out = tmp_path / "out"
+    assert report_main([str(root / "sweep"), "--out", str(out)]) == 0
+    _check_command_line_output(capsys.readouterr().out, out)
     empty = tmp_path / "empty"
     empty.mkdir()
     assert report_main([str(empty)]) == 1 and "nothing to report" in capsys.readouterr().err
-    assert report_main([str(tmp_path / "missing")]) == 2
+    assert report_main([str(tmp_path / "missing")]) == 2 and "not a folder" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------ stale units, duplicates, unknown
@@ -433,11 +455,16 @@ def _perturbed(key, value):
     return None
 
 
+@pytest.mark.parametrize("compute", [
+    pytest.param(True, marks=pytest.mark.e2e, id="computed"),  # each rerun really computes what it does not reuse
+    pytest.param(False, id="probed"),  # each rerun stops where it would compute (conftest's ResumeProbe)
+])
 def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_conf, tmp_path, track_calls,
-                                                                         monkeypatch):
+                                                                         monkeypatch, request, compute):
     """Perturb every leaf of the resolved configuration a tracking run reads, rerun into a copy of
     the finished folder: the units must be recomputed (or the value rejected), never reused;
-    the settings in _REUSE must be reused."""
+    the settings in _REUSE must be reused. ``probed``: the same decision, ``ResultsStore.has``
+    against the finished folder, without computing the units it says are missing."""
     import functools
 
     from gbptorch.maps import synthetic
@@ -458,6 +485,19 @@ def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_co
             "experiment.step", "experiment.num_particles", "model_library.beam.sigma_hit",
             "model_library.likelihood_field.max_dist"} <= set(cases)
     cases.update({k: str(v) for k, v in _REUSE.items()})
+    probe = None if compute else request.getfixturevalue("resume_probe").arm()
+    if compute:
+        def configure(key, value):
+            return compose(config_name="config", overrides=[*base, f"{key}={value}"])
+    else:  # the composed base with the one value set as Hydra parses the override (composing is ~0.1 s)
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        parser, composed = OverridesParser.create(), compose(config_name="config", overrides=base)
+
+        def configure(key, value):
+            cfg = copy.deepcopy(composed)
+            OmegaConf.update(cfg, key, parser.parse_override(f"{key}={value}").value(), merge=False)
+            return cfg
     reused, errors = [], {}
     for i, (key, value) in enumerate(cases.items()):
         run = tmp_path / f"case{i}"
@@ -468,8 +508,11 @@ def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_co
         if key == "dtype":  # train_eval's main() sets it before run_experiment
             torch.set_default_dtype(getattr(torch, value))
         try:
-            run_experiment(compose(config_name="config", overrides=[*base, f"{key}={value}"]), run)
+            run_experiment(configure(key, value), run)
         except Exception as exc:  # a value the experiment rejects reuses nothing either
+            if probe is not None and isinstance(exc, probe.WouldCompute):
+                track_calls.append(str(exc))  # it would have computed this unit
+                continue
             errors[key] = f"{type(exc).__name__}: {exc}"
             continue
         finally:

@@ -361,7 +361,9 @@ def test_without_rosbags_import_error(monkeypatch):
         read_rosbag("whatever.bag")
 
 
+@pytest.mark.e2e
 def test_gbptorch_data_imports_without_rosbags():
+    """In a fresh interpreter whose imports of rosbags fail."""
     code = ("import sys\n"
             "class Block:\n"
             "    def find_spec(self, name, path=None, target=None):\n"
@@ -379,6 +381,29 @@ def test_gbptorch_data_imports_without_rosbags():
                          env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_gbptorch_data_imports_without_rosbags_in_this_process(monkeypatch):
+    """The same in this process: rosbags hidden (its ``sys.modules`` entries ``None``, so importing
+    it fails) and gbptorch.data imported afresh; everything is put back afterwards."""
+    import importlib
+
+    import gbptorch
+
+    before = gbptorch.data
+    monkeypatch.setattr(gbptorch, "data", before)  # the fresh import rebinds the attribute
+    for name in [n for n in sys.modules if n == "gbptorch.data" or n.startswith("gbptorch.data.")]:
+        monkeypatch.delitem(sys.modules, name)
+    hidden = [n for n in sys.modules if n == "rosbags" or n.startswith("rosbags.")]
+    assert "rosbags" in hidden
+    for name in hidden:
+        monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ImportError):
+        importlib.import_module("rosbags.highlevel")
+    data = importlib.import_module("gbptorch.data")
+    assert data is not before and sys.modules["gbptorch.data.rosbag"] is not rb  # imported afresh
+    with pytest.raises(ImportError, match=r"pip install gbptorch\[ros\]"):
+        data.read_rosbag("x.bag")
 
 
 def test_slerp_and_yaw_helpers():

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -91,16 +92,25 @@ def test_exactness_rule():
     assert not state_space_exact(a180, 2.5, "chordal") and not state_space_exact(a180, 0.5, "arc")
 
 
+@functools.lru_cache(maxsize=None)
+def _case(nu, b, fov):
+    """The data of one (nu, beams, field of view) case and its dense reference (about 1 s at 1,440
+    beams), computed once for both backends."""
+    gen = torch.Generator().manual_seed(b)
+    a, rbar, v, z, valid, m = _data(b, 3, gen, fov=fov, shuffle=(b == 181), jitter=(b == 361))
+    return (a, rbar, v, z, valid, m), _dense(_kernel(nu, a), rbar, v, z, valid, m)
+
+
 @pytest.mark.parametrize("nu", [1.5, 2.5])
 @pytest.mark.parametrize("b,fov", [(31, math.pi), (181, math.pi), (361, 1.5 * math.pi), (1440, 1.5 * math.pi)])
 @pytest.mark.parametrize("backend", ["torch", pytest.param("numba", marks=needs_numba)])
 def test_state_space_equals_dense(nu, b, fov, backend):
-    gen = torch.Generator().manual_seed(b)
-    a, rbar, v, z, valid, m = _data(b, 3, gen, fov=fov, shuffle=(b == 181), jitter=(b == 361))
+    (a, rbar, v, z, valid, m), ref = _case(nu, b, fov)
     chain = MaternChain(a, nu, LS, OS)
-    ref = _dense(_kernel(nu, a), rbar, v, z, valid, m)
     ll = gbp_log_likelihood(chain, rbar, v, z, valid, m, S, backend=backend)
     assert _rel(ll, ref) <= 1e-9
+    if b > 361:  # the broadcasting checks below do not depend on the beam count (31 to 361 beams cover them)
+        return
     # a shared scan (z, valid (B,)) == the same scan per pose
     shared = gbp_log_likelihood(chain, rbar, v, z[0], valid[0], m, S, backend=backend)
     per_pose = gbp_log_likelihood(chain, rbar, v, z[:1].expand_as(z), valid[:1].expand_as(valid), m, S,

@@ -1,13 +1,11 @@
 """gbptorch.threads: explicit and invalid thread counts, the ``auto`` policy (environment, affinity
-mask, Slurm, cgroup quota, parallel Hydra sweeps) and train_eval.py's ``threads`` key (issue 9)."""
+mask, Slurm, cgroup quota, parallel Hydra sweeps) and train_eval.py's ``threads`` key."""
 
 from __future__ import annotations
 
 import logging
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -240,15 +238,12 @@ def test_config_has_threads_auto(hydra_conf):
 TINY = ["experiment=simulate", "experiment.num_poses=2", "sensor=laser_31"]
 
 
-def test_train_eval_sets_and_logs_threads_per_job(tmp_path):
+def test_train_eval_sets_and_logs_threads_per_job(train_eval_cli, tmp_path):
     """A sweep over threads=1,auto,0: each job logs its choice; the invalid one fails naming threads."""
     sweep = tmp_path / "sweep"
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    env.pop(th.PARALLEL_JOBS_ENV, None)
-    env.pop("SLURM_CPUS_PER_TASK", None)
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), "-m", f"hydra.sweep.dir={sweep}",
-           "hydra.sweep.subdir=${hydra.job.num}", *TINY, "threads=1,auto,0"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    env = {"OMP_NUM_THREADS": "1", th.PARALLEL_JOBS_ENV: None, "SLURM_CPUS_PER_TASK": None}
+    proc = train_eval_cli("-m", f"hydra.sweep.dir={sweep}", "hydra.sweep.subdir=${hydra.job.num}", *TINY,
+                          "threads=1,auto,0", env=env)
     assert proc.returncode == 1, proc.stderr[-3000:]  # job #2 failed
     assert "1 of 3 jobs failed" in proc.stderr and "threads must be" in proc.stderr
     log0 = (sweep / "0" / "train_eval.log").read_text()
@@ -261,13 +256,10 @@ def test_train_eval_sets_and_logs_threads_per_job(tmp_path):
     assert "ValueError: threads must be" in (sweep / "2" / "error.txt").read_text()
 
 
-def test_train_eval_auto_in_a_parallel_sweep(tmp_path):
+def test_train_eval_auto_in_a_parallel_sweep(train_eval_cli, tmp_path):
     """threads=auto (the default) with GBPTORCH_PARALLEL_JOBS set: 1 thread, said so in the log."""
     run_dir = tmp_path / "run"
-    env = dict(os.environ, **{th.PARALLEL_JOBS_ENV: "2"})
-    env.pop("OMP_NUM_THREADS", None)
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}", *TINY]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=env)
+    proc = train_eval_cli(f"hydra.run.dir={run_dir}", *TINY, env={th.PARALLEL_JOBS_ENV: "2", "OMP_NUM_THREADS": None})
     assert proc.returncode == 0, proc.stderr[-3000:]
     log = (run_dir / "train_eval.log").read_text()
     assert f"torch threads: 1 (auto: 1 per job in a parallel sweep ({th.PARALLEL_JOBS_ENV}=2))" in log

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -44,13 +42,11 @@ def test_key_typo_is_rejected(hydra_conf):
         compose(config_name="config", overrides=["experiment.num_posess=3"])
 
 
-def test_default_job_writes_results_and_plot(tmp_path):
+def test_default_job_writes_results_and_plot(train_eval_cli, tmp_path):
     """`python train_eval.py experiment=simulate` (shrunk with overrides) runs end to end (the default
     experiment, compare, is tested in tests/test_compare.py)."""
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "train_eval.py"), f"hydra.run.dir={run_dir}", "experiment=simulate",
-           "experiment.num_poses=2", "sensor=laser_31"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = train_eval_cli(f"hydra.run.dir={run_dir}", "experiment=simulate", "experiment.num_poses=2", "sensor=laser_31")
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((run_dir / "results.json").read_text())
     assert results["num_beams"] == 31
