@@ -1,4 +1,4 @@
-"""Fuzz and regression tests of the filters (issue 9): weights normalised exactly at huge
+"""Fuzz and regression tests of the filters: weights normalised exactly at huge
 log-likelihoods, histogram motion updates for any motion, NaN / +inf log-likelihoods treated alike
 by both filters, and bad inputs rejected where they enter (odometry, initial means and
 covariances, particles, KLD settings) with a ValueError naming the argument.

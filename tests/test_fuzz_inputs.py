@@ -1,4 +1,4 @@
-"""Bad and unusual inputs at the public entry points (issue 9): each test pins a defect found by
+"""Bad and unusual inputs at the public entry points: each test pins a defect found by
 fuzzing the library as a new user would.
 
 - casters with poses that require gradients (the exact and marching traversals crashed);

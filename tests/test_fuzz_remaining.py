@@ -1,7 +1,8 @@
-"""Regressions of the 25 defects the fuzz campaign listed as remaining (docs/fuzz.md, "Remaining
+"""Regressions of the defects the fuzz campaign listed as remaining (docs/fuzz.md, "Fixed
 defects"; ``tests/tools/fuzz_campaign.py --case ID`` reproduces each). Every bad input is a
 ``ValueError`` / ``TypeError`` naming the argument (or config key / file), or gives the correct
-result. The numbers in the test names are the defect numbers of that list."""
+result. The sections below follow the rows of that table, in order; each test is named after the
+behaviour it checks."""
 
 from __future__ import annotations
 
@@ -14,7 +15,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose
 
 from gbptorch import validation
 from gbptorch.data import read_carmen, to_laser_scan
@@ -76,7 +76,7 @@ def test_validation_helpers():
     assert validation.tensor(0.5, "t").shape == ()
 
 
-# ------------------------------------------------------------------ 1, 1b: strings / None for numbers
+# ------------------------------------------------------------------ strings / None for numbers
 @pytest.mark.parametrize("make, name", [
     (lambda c, g: BeamModel(c, sigma_hit="abc"), "sigma_hit"),
     (lambda c, g: BeamModel(c, w_rand=None), "w_rand"),
@@ -97,26 +97,26 @@ def test_validation_helpers():
     (lambda c, g: OdometryMotionModel(alpha1="abc"), "alpha1"),
     (lambda c, g: ParticleFilter(LikelihoodFieldModel(g), OdometryMotionModel(), "abc"), "num_particles"),
     (lambda c, g: ParticleFilter(LikelihoodFieldModel(g), OdometryMotionModel(), None), "num_particles"),
-    # 1b: arrays
+    # arrays
     (lambda c, g: BeamModel(c, sensor_offset="abc"), "sensor_offset"),
     (lambda c, g: UniformModel(sensor_offset="abc"), "sensor_offset"),
     (lambda c, g: LandmarkModel("abc"), "landmarks"),
     (lambda c, g: GBPModel(c, sigma_x="abc"), "sigma_x"),
     (lambda c, g: GBPModel(c).set_hyperparameters(sigma_x="abc"), "sigma_x"),
 ])
-def test_1_text_for_a_number_names_the_argument(caster, grid, make, name):
+def test_text_or_none_for_a_number_names_the_argument(caster, grid, make, name):
     with pytest.raises((TypeError, ValueError), match=name):
         make(caster, grid)
 
 
-def test_1_to_laser_scan_range_max_text(tmp_path):
+def test_to_laser_scan_range_max_text_names_the_argument(tmp_path):
     p = tmp_path / "a.log"
     p.write_text("FLASER 3 1.0 2.0 3.0 0.0 0.0 0.0 0.0 0.0 0.0 1.0 host 1.0\n")
     with pytest.raises((TypeError, ValueError), match="range_max"):
         to_laser_scan(read_carmen(p), range_max="abc")
 
 
-# ------------------------------------------------------------------ 2, 3: integer settings
+# ------------------------------------------------------------------ integer settings
 @pytest.mark.parametrize("value", [nan, 1.5, "abc", True])
 @pytest.mark.parametrize("make, name", [
     (lambda c, g, v: BeamModel(c, chunk_beams=v), "chunk_beams"),
@@ -130,22 +130,22 @@ def test_1_to_laser_scan_range_max_text(tmp_path):
      "heading_bins"),
     (lambda c, g, v: beam_angles(v), "num_beams"),
 ])
-def test_2_3_integer_settings_reject_non_integers(caster, grid, make, name, value):
+def test_integer_settings_reject_nan_fractions_text_and_bools(caster, grid, make, name, value):
     with pytest.raises((TypeError, ValueError), match=name):
         make(caster, grid, value)
 
 
-def test_2_integer_settings_accept_integral_floats(caster):
+def test_integer_settings_accept_integral_floats(caster):
     assert GBPModel(caster, samples=8.0).samples == 8
 
 
 @pytest.mark.parametrize("kw", [dict(cell_size=nan), dict(bounds=(0.0, nan, 0.0, 2.0))])
-def test_2_histogram_nan_settings(grid, kw):
+def test_histogram_filter_rejects_a_nan_cell_size_or_bound(grid, kw):
     with pytest.raises(ValueError, match=next(iter(kw))):
         HistogramFilter(LikelihoodFieldModel(grid), OdometryMotionModel(), grid, **kw)
 
 
-# ------------------------------------------------------------------ 4: LaserScan value types
+# ------------------------------------------------------------------ LaserScan value types
 @pytest.mark.parametrize("ranges, angles, name", [
     (torch.ones(5, dtype=torch.bool), beam_angles(5), "ranges"),
     (torch.ones(5, dtype=torch.complex64), beam_angles(5), "ranges"),
@@ -153,68 +153,68 @@ def test_2_histogram_nan_settings(grid, kw):
     (["a", "b"], beam_angles(2), "ranges"),
     ({"a": 1}, beam_angles(2), "ranges"),
 ])
-def test_4_laser_scan_rejects_bool_complex_and_text(ranges, angles, name):
+def test_laser_scan_rejects_bool_complex_and_text(ranges, angles, name):
     with pytest.raises(TypeError, match=name):
         LaserScan(ranges, angles)
 
 
-# ------------------------------------------------------------------ 5: region extent / samples
+# ------------------------------------------------------------------ region extent / samples
 @pytest.mark.parametrize("model", ["uniform", "beam", "likelihood_field", "gbp"])
 @pytest.mark.parametrize("kw, name", [(dict(extent=nan), "extent"), (dict(extent=inf), "extent"),
                                       (dict(extent=0.1, samples=2.5), "samples")])
-def test_5_region_extent_and_samples(caster, grid, model, kw, name):
+def test_region_likelihood_rejects_a_non_finite_extent_and_fractional_samples(caster, grid, model, kw, name):
     m = {"uniform": lambda: UniformModel(), "beam": lambda: BeamModel(caster),
          "likelihood_field": lambda: LikelihoodFieldModel(grid), "gbp": lambda: GBPModel(caster, samples=4)}[model]()
     with pytest.raises(ValueError, match=name):
         m.region_log_likelihood(scan(), P, **kw)
 
 
-# ------------------------------------------------------------------ 6, 7: casters and far poses
+# ------------------------------------------------------------------ casters and far poses
 @pytest.mark.parametrize("kind", ["exact", "marching", "lut"])
 @pytest.mark.parametrize("poses, angles, name", [
     (torch.tensor([[nan, 1.0, 0.0]]), beam_angles(5), "poses"),
     (torch.tensor([[inf, 1.0, 0.0]]), beam_angles(5), "poses"),
     (P, torch.tensor([0.0, nan]), "angles"),
 ])
-def test_6_casters_reject_non_finite_poses_and_angles(grid, kind, poses, angles, name):
+def test_casters_reject_non_finite_poses_and_angles(grid, kind, poses, angles, name):
     with pytest.raises(ValueError, match=f"{name} must be finite"):
         make_caster(kind, grid, 5.0).cast(poses, angles)
 
 
 @pytest.mark.parametrize("kind", ["exact", "marching", "lut"])
-def test_7_poses_near_float32_max_cast_to_range_max(grid, kind):
+def test_poses_near_float32_max_cast_to_range_max(grid, kind):
     far = torch.tensor([[3e38, -3e38, 0.0], [1e30, 1e30, 0.3]])
     z = make_caster(kind, grid, 5.0).cast(far, beam_angles(5))
     assert torch.equal(z, torch.full((2, 5), 5.0))
 
 
-def test_7_models_score_poses_near_float32_max(caster):
+def test_models_score_poses_near_float32_max(caster):
     far = torch.tensor([[3e38, -3e38, 0.0]])
     for m in (BeamModel(caster), GBPModel(caster, samples=4)):
         assert bool(torch.isfinite(m.log_likelihood(scan(), far)).all())
 
 
-# ------------------------------------------------------------------ 8: NaN sensor_offset
+# ------------------------------------------------------------------ NaN sensor_offset
 @pytest.mark.parametrize("make", [lambda c, g: BeamModel(c, sensor_offset=[nan, 0, 0]),
                                   lambda c, g: LikelihoodFieldModel(g, sensor_offset=[nan, 0, 0]),
                                   lambda c, g: GBPModel(c, sensor_offset=[nan, 0, 0]),
                                   lambda c, g: LandmarkModel(LANDMARKS, sensor_offset=[nan, 0, 0])])
-def test_8_nan_sensor_offset(caster, grid, make):
+def test_nan_sensor_offset_is_rejected(caster, grid, make):
     with pytest.raises(ValueError, match="sensor_offset"):
         make(caster, grid)
 
 
-# ------------------------------------------------------------------ 9: likelihood field, tiny sigma
-def test_9_likelihood_field_tiny_sigma_is_rejected_in_float32_and_finite_in_float64(grid):
+# ------------------------------------------------------------------ likelihood field, tiny sigma
+def test_likelihood_field_tiny_sigma_is_rejected_in_float32_and_finite_in_float64(grid):
     m = LikelihoodFieldModel(grid, sigma_hit=1e-30)
     with pytest.raises(ValueError, match="sigma_hit"):
         m.log_likelihood(scan(), P)
     assert bool(torch.isfinite(m.log_likelihood(scan(), P.double())).all())
 
 
-# ------------------------------------------------------------------ 10, 11: beam model densities
+# ------------------------------------------------------------------ beam model densities
 @pytest.mark.parametrize("max_bin", [5.0, 7.0, 1e30])
-def test_10_max_bin_must_be_below_range_max(caster, max_bin):
+def test_beam_max_bin_must_be_below_range_max(caster, max_bin):
     with pytest.raises(ValueError, match="max_bin"):
         BeamModel(caster, max_bin=max_bin, range_max=5.0)
     m = BeamModel(caster, max_bin=max_bin)  # no range_max: checked against the scan's
@@ -222,7 +222,7 @@ def test_10_max_bin_must_be_below_range_max(caster, max_bin):
         m.log_likelihood(scan(), P)
 
 
-def test_11_tiny_range_max_density_integrates_to_one():
+def test_beam_density_with_a_tiny_range_max_integrates_to_one():
     rmax = 1e-30
     z = torch.linspace(0.0, rmax, 20001, dtype=torch.float64)[:-1] + rmax / 40000
     zs = torch.zeros_like(z)
@@ -233,38 +233,38 @@ def test_11_tiny_range_max_density_integrates_to_one():
     assert mass == pytest.approx(1.0, rel=1e-3)
 
 
-# ------------------------------------------------------------------ 12: infinite caster range
+# ------------------------------------------------------------------ infinite caster range
 @pytest.mark.parametrize("kind", ["exact", "marching", "lut"])
-def test_12_caster_range_max_must_be_finite(grid, kind):
+def test_caster_range_max_must_be_finite(grid, kind):
     with pytest.raises(ValueError, match="range_max"):
         make_caster(kind, grid, math.inf)
 
 
-# ------------------------------------------------------------------ 13: landmark correspondences
-def test_13_float_correspondences_are_not_truncated():
+# ------------------------------------------------------------------ landmark correspondences
+def test_landmark_float_correspondences_are_not_truncated():
     with pytest.raises(TypeError, match="correspondences"):
         LandmarkObservation(torch.ones(2), torch.zeros(2), torch.tensor([0.0, 1.5]))
     obs = LandmarkObservation(torch.ones(2), torch.zeros(2), torch.tensor([0.0, 1.0]))  # whole numbers
     assert obs.correspondences.tolist() == [0, 1]
 
 
-# ------------------------------------------------------------------ 14: wrong-typed objects
+# ------------------------------------------------------------------ wrong-typed objects
 @pytest.mark.parametrize("make, name", [(lambda c, g: GBPModel(c, moments=3), "moments"),
                                         (lambda c, g: GBPModel(c, priors="abc"), "priors"),
                                         (lambda c, g: make_caster("exact", torch.zeros(3, 3), 5.0), "grid")])
-def test_14_wrong_typed_objects(caster, grid, make, name):
+def test_wrong_typed_objects_are_type_errors_naming_the_argument(caster, grid, make, name):
     with pytest.raises(TypeError, match=name):
         make(caster, grid)
 
 
-# ------------------------------------------------------------------ 15: motion model min_var
+# ------------------------------------------------------------------ motion model min_var
 @pytest.mark.parametrize("v", [nan, inf, -1.0])
-def test_15_min_var_must_be_finite(v):
+def test_motion_min_var_must_be_finite_and_non_negative(v):
     with pytest.raises(ValueError, match="min_var"):
         OdometryMotionModel(min_var=v)
 
 
-# ------------------------------------------------------------------ 16: histogram bounds, chunk size
+# ------------------------------------------------------------------ histogram bounds, chunk size
 @pytest.mark.parametrize("kw, match", [
     (dict(bounds=(4.0, 1.0, 0.0, 4.0)), "xmin < xmax"),
     (dict(bounds=(1.0, 4.0, 3.0, 1.0)), "ymin < ymax"),
@@ -272,12 +272,12 @@ def test_15_min_var_must_be_finite(v):
     (dict(bounds=(0.0, 4.0)), "bounds must be four numbers"),
     (dict(chunk_size=0), "chunk_size"),
 ])
-def test_16_histogram_bounds(room, kw, match):
+def test_histogram_bounds_and_chunk_size_are_checked(room, kw, match):
     with pytest.raises(ValueError, match=match):
         HistogramFilter(LikelihoodFieldModel(room), OdometryMotionModel(), room, **kw)
 
 
-# ------------------------------------------------------------------ 17: model output shapes
+# ------------------------------------------------------------------ model output shapes
 class _Stub(UniformModel):
     def __init__(self, out):
         super().__init__()
@@ -293,7 +293,7 @@ class _Stub(UniformModel):
 @pytest.mark.parametrize("out", [lambda n: torch.zeros(n - 1), lambda n: torch.zeros(n, 1), lambda n: torch.zeros(()),
                                  lambda n: [0.0] * n])
 @pytest.mark.parametrize("which", ["pf", "hf"])
-def test_17_filters_check_the_model_output(room, out, which):
+def test_filters_check_the_model_output(room, out, which):
     m = _Stub(out)
     if which == "pf":
         f = ParticleFilter(m, OdometryMotionModel(), 20, grid=room, generator=torch.Generator().manual_seed(0))
@@ -304,22 +304,22 @@ def test_17_filters_check_the_model_output(room, out, which):
         f.update(scan())
 
 
-# ------------------------------------------------------------------ 18: particle filter settings
+# ------------------------------------------------------------------ particle filter settings
 @pytest.mark.parametrize("kw, name", [(dict(augmented=(0.1,)), "augmented"), (dict(device="gpu0"), "device"),
                                       (dict(dtype=torch.int64), "dtype"), (dict(dtype=torch.float16), "dtype")])
-def test_18_particle_filter_settings(grid, kw, name):
+def test_particle_filter_settings_are_checked(grid, kw, name):
     with pytest.raises(ValueError, match=name):
         ParticleFilter(LikelihoodFieldModel(grid), OdometryMotionModel(), 10, grid=grid, **kw)
 
 
-# ------------------------------------------------------------------ 19: resample n
-def test_19_resample_n():
+# ------------------------------------------------------------------ resample n
+def test_resample_n_must_be_a_non_negative_integer():
     with pytest.raises(ValueError, match="n must be an integer"):
         resample(torch.zeros(4), "systematic", -3)
     assert resample(torch.zeros(4), "systematic", 0).numel() == 0
 
 
-# ------------------------------------------------------------------ 20, 21: fraction_within, run
+# ------------------------------------------------------------------ fraction_within, run
 @pytest.fixture()
 def filters(room):
     lf = LikelihoodFieldModel(room)
@@ -332,13 +332,13 @@ def filters(room):
 
 
 @pytest.mark.parametrize("which", ["pf", "hf", "ekf"])
-def test_20_fraction_within_nan_radius(filters, which):
+def test_fraction_within_rejects_a_nan_radius(filters, which):
     with pytest.raises(ValueError, match="radius"):
         filters[which].fraction_within(torch.zeros(3), nan)
 
 
 @pytest.mark.parametrize("which", ["pf", "hf"])
-def test_21_run_checks_lengths_and_indices(filters, which):
+def test_filter_run_checks_lengths_and_indices(filters, which):
     s = scan()
     with pytest.raises(ValueError, match="got 2 scans and 3 odometry poses"):
         filters[which].run(torch.zeros(3, 3), [s, s])
@@ -346,13 +346,13 @@ def test_21_run_checks_lengths_and_indices(filters, which):
         filters[which].run(torch.zeros(3, 3), [s, s, s], index=[0, 5])
 
 
-# ------------------------------------------------------------------ 22: GBPModel.load
+# ------------------------------------------------------------------ GBPModel.load
 @pytest.mark.parametrize("edit, names", [
     (lambda b: b["state"].pop("hyper.range_offset"), ["state", "hyper.range_offset"]),
     (lambda b: b.__setitem__("config", "abc"), ["config"]),
     (lambda b: b.__setitem__("state", [1, 2]), ["state"]),
 ])
-def test_22_gbp_load_names_file_and_field(caster, tmp_path, edit, names):
+def test_gbp_load_of_an_edited_file_names_file_and_field(caster, tmp_path, edit, names):
     import hashlib
 
     path = tmp_path / "g.json"
@@ -368,18 +368,18 @@ def test_22_gbp_load_names_file_and_field(caster, tmp_path, edit, names):
     assert "edited.json" in str(info.value) and all(n in str(info.value) for n in names)
 
 
-# ------------------------------------------------------------------ 23: CARMEN NaN poses
+# ------------------------------------------------------------------ CARMEN NaN poses
 @pytest.mark.parametrize("line", ["FLASER 3 1.0 2.0 3.0 nan 2.0 0.5 1.1 2.1 0.6 1.0 host 1.0",
                                   "ODOM nan 0.0 0.0 0.0 0.0 0.0 1.0 host 1.0"])
-def test_23_carmen_nan_pose_is_an_error_naming_file_and_line(tmp_path, line):
+def test_carmen_nan_pose_is_an_error_naming_file_and_line(tmp_path, line):
     p = tmp_path / "posenan.log"
     p.write_text("# a comment\n" + line + "\n")
     with pytest.raises(ValueError, match=r"posenan\.log:2: .*non-finite"):
         read_carmen(p)
 
 
-# ------------------------------------------------------------------ 24: rosbag without scans
-def test_24_rosbag_topic_without_messages(tmp_path):
+# ------------------------------------------------------------------ rosbag without scans
+def test_rosbag_topic_without_messages_names_bag_and_topic(tmp_path):
     pytest.importorskip("rosbags")
     spec = importlib.util.spec_from_file_location("fuzz_campaign", ROOT / "tests" / "tools" / "fuzz_campaign.py")
     fc = importlib.util.module_from_spec(spec)
@@ -395,8 +395,9 @@ def test_24_rosbag_topic_without_messages(tmp_path):
         read_rosbag(bag)
 
 
-# ------------------------------------------------------------------ 25 (and 1, 3): train_eval.py
-def _load_train_eval():
+# ------------------------------------------------------------------ train_eval.py settings (strings, non-integers and unknown keys there too)
+@pytest.fixture(scope="module")
+def train_eval():
     spec = importlib.util.spec_from_file_location("train_eval_under_test", ROOT / "train_eval.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -423,9 +424,8 @@ WAYPOINTS = "experiment.waypoints=[[1.0,1.0],[4.0,1.0]]"
     (["experiment=tracking", "experiment.waypoints=abc"], "experiment.waypoints"),
     (["experiment=tracking", "filter.clearance=nan", WAYPOINTS], "filter.clearance"),
 ])
-def test_25_train_eval_settings(hydra_conf, tmp_path, overrides, message):
-    train_eval = _load_train_eval()
-    cfg = compose(config_name="config", overrides=ROOM + overrides)
+def test_bad_train_eval_settings_name_the_key(train_eval, hydra_conf, compose_quick, tmp_path, overrides, message):
+    cfg = compose_quick(*ROOM, *overrides)
     with pytest.raises(Exception) as info:
         train_eval.run_experiment(cfg, tmp_path)
     exc = info.value

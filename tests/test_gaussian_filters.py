@@ -1,4 +1,4 @@
-"""The Filter protocol (issue 9, item 5) and its Gaussian members: the extended and the unscented
+"""The Filter protocol and its Gaussian members: the extended and the unscented
 Kalman filter for landmark localization (odometry motion model, range-bearing landmark model),
 batched over independent runs.
 
