@@ -302,7 +302,7 @@ def test_outlier_term_off_is_the_paper_model_and_caps_a_corrupted_beam():
     corrupted = LaserScan(bad, scan.angles, 0.02, 5.0)
     paper_drop = float(model.log_likelihood(scan, poses[:1]) - model.log_likelihood(corrupted, poses[:1]))
     robust_drop = float(robust.log_likelihood(scan, poses[:1]) - robust.log_likelihood(corrupted, poses[:1]))
-    assert paper_drop > 100 and robust_drop < 12  # log u - log N at the reading: the outlier's price
+    assert paper_drop > 50 and robust_drop < 12 and paper_drop > 5 * robust_drop  # the outlier's price: log u - log N
 
 
 # ---------------------------------------------------------------------------- save / load

@@ -322,7 +322,8 @@ def _fit_gbp_cached(grid, sensor: Sensor, fit: dict, model_kwargs: dict, gen, ca
                           "range_max": sensor.range_max, "caster": type(sensor.caster).__name__,
                           "unknown_is_occupied": bool(getattr(sensor.caster, "unknown_is_occupied", False)),
                           "sigma_x": [float(v) for v in model.sigma_x], "fit": fit, "seed": fit_seed,
-                          "distance": model.hyper.distance, "nu": model.hyper.nu, "fit_version": 4}, sort_keys=True)
+                          "distance": model.hyper.distance, "nu": model.hyper.nu,
+                          "variance_floor": float(model.hyper.variance_floor), "fit_version": 5}, sort_keys=True)
     key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
     path = Path(cache_dir) / "gbp" / f"{key}.json" if cache_dir else None
     if path is not None and path.exists():

@@ -117,8 +117,9 @@ class KLDConfig:
 
 
 def _compare_kld() -> Dict[str, Any]:
-    return dict(bounds=[0.0, 10.0, 0.0, 8.0], cell_size=0.5, heading_bins=8, samples=16, num_true_cells=20,
-                test_scans=5)
+    # a quick look, not the study: 16 poses per cell and no extra rows (the study: experiment=kld)
+    return dict(bounds=[0.0, 10.0, 0.0, 8.0], cell_size=0.5, heading_bins=8, samples=16, region_samples=16,
+                num_true_cells=20, test_scans=5, oracle=False, untempered=False)
 
 
 @dataclass

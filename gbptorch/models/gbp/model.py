@@ -96,7 +96,9 @@ class GBPModel(MeasurementModel):
             e.g. fitted by :func:`~gbptorch.models.gbp.fit.fit_gbp`), or a mapping of its
             arguments (``nu``, ``distance``, ``priors`` and values by name), or ``None`` for the
             defaults (:data:`~gbptorch.models.gbp.hyper.DEFAULTS`: round values fitted on the
-            synthetic office with 31 beams; fit them for your map and sensor).
+            synthetic office with 31 beams; fit them for your map and sensor). Built from
+            ``None`` or a mapping, the variance floor is the map's resolution squared (at least
+            1e-4 m^2) unless given (:func:`~gbptorch.models.gbp.options.make_hyperparameters`).
         sigma_x: ``(sigma_x, sigma_y, sigma_theta)`` of the pose noise behind each local model
             (m, m, rad): the model's smoothness; zeros give the fully peaked model.
         samples: ``S``, the replicate count of the local model (module docstring).
@@ -152,7 +154,7 @@ class GBPModel(MeasurementModel):
         self.unknown_cells = unknown_cells
         self.max_range_readings = max_range_readings
         self.register_buffer("sigma_x", check_sigma_x(sigma_x))
-        self.hyper = make_hyperparameters(hyperparameters, caster.range_max)
+        self.hyper = make_hyperparameters(hyperparameters, caster.range_max, caster.grid.resolution)
         self.outliers = OutlierMixture(outlier_probability, outlier_density)
         self.tempering = Tempering(effective_beams)
         self.density = GBPDensity(self.hyper, solver, self.dtype)

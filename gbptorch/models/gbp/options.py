@@ -45,13 +45,19 @@ def check_options(caster: RayCaster, unknown_cells: str, max_range_readings: str
 
 
 def make_hyperparameters(hyperparameters: Union[GBPHyperparameters, Mapping[str, Any], None],
-                         range_max: float) -> GBPHyperparameters:
+                         range_max: float, resolution: float = 0.0) -> GBPHyperparameters:
     """A :class:`~gbptorch.models.gbp.hyper.GBPHyperparameters` as it is, or built for
-    ``range_max`` from a mapping of its arguments (``None``: the defaults)."""
+    ``range_max`` from a mapping of its arguments (``None``: the defaults). Unless the mapping
+    sets it, the variance floor is ``max(1e-4, resolution^2)`` m^2 for a map of ``resolution`` m:
+    a cast cannot place a wall better than the cell it stops in, and a floor below that makes the
+    model sharper than the map (a basin of a few centimetres that a particle cloud lagging behind
+    the odometry misses: docs/real_data.md)."""
     if isinstance(hyperparameters, GBPHyperparameters):
         return hyperparameters
     if hyperparameters is None or isinstance(hyperparameters, Mapping):
-        return GBPHyperparameters(range_max, **dict(hyperparameters or {}))
+        values = dict(hyperparameters or {})
+        values.setdefault("variance_floor", max(DEFAULTS["variance_floor"], float(resolution) ** 2))
+        return GBPHyperparameters(range_max, **values)
     raise TypeError(f"hyperparameters must be a GBPHyperparameters, a mapping or None, got "
                     f"{type(hyperparameters).__name__}")
 
