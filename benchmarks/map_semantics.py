@@ -19,7 +19,12 @@ Two questions, answered with the data the project has:
    particles, 3 seeds).
 
     .venv/bin/python benchmarks/map_semantics.py --threads 1       # maps and three logs
+    .venv/bin/python benchmarks/map_semantics.py --maps-only       # the map files and the logs' map checks
     .venv/bin/python benchmarks/map_semantics.py --logs            # the map files only
+
+3. **Map settings** (``build_map``'s defaults against the book's ``l_free = log(0.4/0.6)`` with
+   max-range readings carving free space): the odd scans' hits re-cast from their corrected
+   poses on the map of the even scans.
 
 Writes ``benchmarks/results/map_semantics.json``.
 """
@@ -66,6 +71,31 @@ def map_rows(root: Path) -> list[dict]:
     return rows
 
 
+def map_settings_rows(log: str) -> list[dict]:
+    """How well maps built from a log's even scans predict its odd scans: the odd scans' hits
+    re-cast (marching caster) from their corrected poses, for ``build_map``'s defaults and for the
+    book's settings (``l_free = log(0.4/0.6)``, max-range readings carve free space): the share of
+    hits whose cast lies more than 0.5 m *beyond* the reading (the map has no wall where the world
+    has one), the share within 0.1 m, and the median of reading - cast."""
+    from gbptorch.experiments.real_log import log_setup
+    from gbptorch.mapping import L_FREE_BOOK, build_map
+
+    setup = log_setup(log, max_steps=1200 if log == "fr079" else None)
+    sc, gt, odd, even = setup.scans, setup.truth, setup.track_index, setup.map_index
+    hit = sc.is_hit[odd]
+    rows = []
+    for label, kw in (("defaults", {}), ("book: l_free log(0.4/0.6), carve max range",
+                                         dict(l_free=L_FREE_BOOK, carve_max_range=True))):
+        grid = setup.grid if not kw else build_map(sc[even], gt[even], **kw).grid
+        cast = make_caster("marching", grid, float(sc.range_max)).cast(gt[odd].float(), sc.angles)
+        d = (sc.ranges[odd] - cast)[hit]
+        rows.append(dict(log=log, map=label, what="map check", hits=int(d.numel()),
+                         cast_beyond_reading_over_0_5m=float((d < -0.5).float().mean()),
+                         within_0_1m=float((d.abs() < 0.1).float().mean()), median_reading_minus_cast_m=float(d.median())))
+        print(f"  {log} map check, {label}: {rows[-1]}", flush=True)
+    return rows
+
+
 def log_rows(log: str, beams: int, seeds: list[int], cache_dir: str, stride: int = 5) -> list[dict]:
     """Unknown cells passing or stopping rays on a real log's map (the even scans'): every
     ``stride``-th odd scan scored at its corrected pose by the beam model and by the GBP with
@@ -101,7 +131,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--beams", type=int, default=61)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--logs", nargs="*", default=["intel", "aces", "fr079"], help="real logs (none: maps only)")
+    p.add_argument("--logs", nargs="*", default=["intel", "aces", "fr079"], help="real logs (none: map files only)")
+    p.add_argument("--maps-only", action="store_true", help="the logs' map checks, without scoring and tracking")
     p.add_argument("--cache-dir", default="outputs/cache")
     args = p.parse_args()
     threads = set_threads(args.threads)
@@ -112,13 +143,18 @@ def main() -> None:
     rows = map_rows(Path(root))
     print(f"## reference queries (threads {threads})\n")
     print(markdown_table(rows))
-    logs = [r for log in args.logs for r in log_rows(log, args.beams, args.seeds, args.cache_dir)]
+    checks = [r for log in args.logs for r in map_settings_rows(log)]
+    if checks:
+        print("\n## maps from the even scans: the odd scans' hits re-cast from their corrected poses\n")
+        print(markdown_table(checks))
+    logs = [] if args.maps_only else [r for log in args.logs for r in log_rows(log, args.beams, args.seeds,
+                                                                               args.cache_dir)]
     if logs:
         print(f"\n## real logs, {args.beams} beams\n")
         print(markdown_table([r for r in logs if r["what"] != "tracking"]))
         print()
         print(markdown_table([r for r in logs if r["what"] == "tracking"]))
-    write_results("map_semantics", rows + logs, extra=dict(threads=threads, beams=args.beams))
+    write_results("map_semantics", rows + checks + logs, extra=dict(threads=threads, beams=args.beams))
 
 
 if __name__ == "__main__":

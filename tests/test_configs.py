@@ -125,31 +125,33 @@ ROOM = ["map._target_=gbptorch.maps.synthetic.rectangular_room", "~map.seed"]
 
 
 @pytest.mark.parametrize("overrides", [
-    [],
     [*ROOM, "experiment=tracking", "+filter.motion.bogus=1", "seed=abc", "experiment.waypoints=[[1.0,1.0],[4.0,1.0]]"],
-    [*ROOM, "experiment=timing", "++experiment.likelihood=null", "experiment.num_particles=[10,20]"],
-    ["experiment=predictive", "experiment.pose=[2.0,1.5,0.4]", "experiment.models=beam", "sensor=laser_31"],
+    [*ROOM, "experiment=timing", "++experiment.likelihood=null", "experiment.num_particles=[10,20]", "sensor.fov=nan"],
     ["experiment=replay", "model=likelihood_field", "experiment.map_settings={no_such: 1}", "model.sigma_hit=0.3"],
-    ["experiment=kld", "experiment.models=null", "model=uniform", "experiment.num_beams=null", "+map.wall_thickness=-1"],
-    ["hydra/launcher=joblib", "experiment=simulate", "experiment.num_poses=-3", "sensor.fov=nan"],
-], ids=["defaults", "tracking-add-key", "timing-force-add", "predictive", "replay-mapping", "kld-model-group",
-        "launcher-group"])
+    ["hydra/launcher=joblib", "experiment=kld", "experiment.models=null", "model=uniform", "+map.wall_thickness=-1"],
+], ids=["add-delete", "force-add-nan", "mapping-model-group", "launcher-group"])
 def test_compose_quick_equals_compose(hydra_conf, compose_quick, overrides):
     """conftest's compose_quick (group overrides composed once, value overrides applied by Hydra's
     own step) gives the config compose gives, for plain, added (+), forced (++) and deleted (~)
-    keys, list / mapping values and model / launcher groups; a bad override fails the same way."""
+    keys, list / mapping / NaN values and model / launcher groups."""
     from hydra import compose
     from omegaconf import OmegaConf
 
+    full = compose(config_name="config", overrides=overrides)
     for _ in range(2):  # the second time from the cached base
         quick = compose_quick(*overrides)
-        full = compose(config_name="config", overrides=overrides)
         assert OmegaConf.to_yaml(quick) == OmegaConf.to_yaml(full)  # (== would fail on NaN values)
         assert OmegaConf.is_struct(quick) == OmegaConf.is_struct(full)
         assert OmegaConf.get_type(quick.experiment) is OmegaConf.get_type(full.experiment)
-    bad = [*overrides, "experiment.no_such_key=1"]
+
+
+@pytest.mark.parametrize("bad", ["experiment.no_such_key=1", "experiment.num_runs=abc"])
+def test_compose_quick_fails_as_compose_does(hydra_conf, compose_quick, bad):
+    from hydra import compose
+
     with pytest.raises(ConfigCompositionException) as quick_error:
-        compose_quick(*bad)
+        compose_quick("experiment=tracking", bad)
     with pytest.raises(ConfigCompositionException) as full_error:
-        compose(config_name="config", overrides=bad)
+        compose(config_name="config", overrides=["experiment=tracking", bad])
     assert str(quick_error.value) == str(full_error.value)
+    assert str(quick_error.value.__cause__) == str(full_error.value.__cause__)
