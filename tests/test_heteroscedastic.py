@@ -294,11 +294,15 @@ def test_fits_name_the_gp_that_broke_down():
 
 @pytest.mark.slow
 def test_latent_residual_variance_underestimates_noise():
-    """The "latent" variant (sigma_i^2 = var f only) is biased low by ~2 nats in log noise and
-    overfits: measured NLPD 6.4 vs 0.26 nats/point on constant-noise data (seed 1, n = 300)."""
+    """The "latent" variant (sigma_i^2 = var f only) is biased low in log noise and overfits:
+    NLPD 1.00 vs 0.23 nats/point for the homoscedastic GP on constant-noise data (seed 1,
+    n = 300). Fitted with Adam: with the noise driven towards zero, L-BFGS's line search steps
+    to hyper-parameters whose covariance is not finite, which the fit reports as an error."""
     g = torch.Generator().manual_seed(1)
     x, y, _ = make_data(300, g, hetero=False)
     xt, yt, _ = make_data(1000, g, hetero=False)
-    gp = MostLikelyHeteroscedasticGP(residual_variance="latent").fit(x, y)
+    with pytest.raises(FloatingPointError, match="range GP .* non-finite covariance"):
+        MostLikelyHeteroscedasticGP(residual_variance="latent").fit(x, y)
+    gp = MostLikelyHeteroscedasticGP(residual_variance="latent", optimizer="adam").fit(x, y)
     m, vf, vn = gp.predict(xt)
     assert nlpd(m, vf + vn, yt) > homo_nlpd(gp, xt, yt) + 0.5

@@ -26,6 +26,7 @@ from gpytorch.means import ConstantMean
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.utils.warnings import GPInputWarning
 from torch import Tensor
+from linear_operator.utils.errors import NanError
 
 __all__ = ["ConstantMeanExactGP", "exact_log_marginal_likelihood", "fit_exact_gp", "lbfgs"]
 
@@ -174,7 +175,8 @@ def lbfgs(params, loss_fn, max_iter: int, *, what: str = "the objective", tolera
 
     Raises:
         FloatingPointError: the loss (at any evaluation, line search included, or at the end) or
-            a parameter's gradient is not finite; the message names ``what`` and the value. There
+            a parameter's gradient is not finite, or the covariance at a line-search point is NaN;
+            the message names ``what`` and the value. There
             is no fallback to another optimiser: the caller decides what a broken fit means.
 
     Example:
@@ -197,7 +199,11 @@ def lbfgs(params, loss_fn, max_iter: int, *, what: str = "the objective", tolera
         nonlocal evaluations
         evaluations += 1
         opt.zero_grad()
-        loss = loss_fn()
+        try:
+            loss = loss_fn()
+        except NanError as err:
+            raise FloatingPointError(f"L-BFGS fit of {what}: non-finite covariance at evaluation {evaluations} "
+                                     f"(the line search stepped to non-finite hyper-parameters): {err}") from err
         _check_finite(loss, params, what, "L-BFGS", evaluations)
         loss.backward()
         _check_finite(loss, params, what, "L-BFGS", evaluations, grad=True)
