@@ -244,7 +244,9 @@ def test_replay_intel_log_with_the_defaults(hydra_conf, shared_file, tmp_path, m
     assert float(torch.tensor([float(r["ess"]) for r in rows]).mean()) > 10  # no collapse to a few particles
     assert (tmp_path / "replay_trajectory.png").stat().st_size > 10_000
     learned = results["units"][model]["learned"]
-    assert learned["motion"]["records"] > 1000
+    # fitted on the 455 even records (the map's scans), which the filter is not scored on
+    assert learned["motion"]["fitted_on"] == "records between the tracked ones"
+    assert learned["motion"]["records"] == 455
     if model == "gbp":
         assert 0 < learned["calibration"]["outlier_probability"] < 0.5
 
