@@ -1,7 +1,8 @@
 """GBP speed with the defaults, beside the likelihood field and the beam model, in one run.
 
 * **PF step** — ``ParticleFilter.predict`` + ``update`` (likelihood, normalisation, systematic
-  resampling every step) with each model at its class defaults (``GBPModel(caster)``: moment
+  resampling every step; the best of three rounds that interleave the models, each round the
+  median of six steps) with each model at its class defaults (``GBPModel(caster)``: moment
   table, unknown cells occupied, outlier mixture, tempering; ``LikelihoodFieldModel(grid)``;
   ``BeamModel`` with the lookup-table caster) at 10,000 particles x 181 beams (180 degrees) and
   1,000 x 1,440 beams (a 0.25 degree, 360 degree scanner), on ``office()`` (10 m max range). The
@@ -41,6 +42,7 @@ from gbptorch.scans import LaserScan, beam_angles  # noqa: E402
 
 MAX_RANGE = 10.0
 TRUE_POSE = torch.tensor([[3.0, 7.0, 0.3]])  # office corridor, looking along it
+ROUNDS = 3  # PF-step timings: the best of three interleaved rounds (each the median of 6 steps)
 
 
 def best_time(fn, repeat: int = 5, budget: float = 10.0) -> float:
@@ -114,8 +116,12 @@ def main(argv=None) -> int:
         angles = angles_for(b, fov)
         scan = make_scan(lut, angles)
         row = dict(P=p, B=b, fov_deg=round(math.degrees(fov)))
-        for name, model in models.items():
-            row[f"{name} (s)"] = pf_step_time(model, grid, scan, p)
+        times = {name: [] for name in models}
+        for _ in range(ROUNDS):  # interleaved rounds: a busy moment of the machine hits every model alike
+            for name, model in models.items():
+                times[name].append(pf_step_time(model, grid, scan, p))
+        for name in models:
+            row[f"{name} (s)"] = min(times[name])
         row["GBP / likelihood field"] = row["GBP (s)"] / row["likelihood field (s)"]
         row["GBP Hz"] = 1.0 / row["GBP (s)"]
         step_rows.append(row)
@@ -151,9 +157,12 @@ def main(argv=None) -> int:
     slope_rows = []
     if not args.quick:
         bs = [61, 181, 361, 721, 1440]
-        for b in bs:
-            angles = angles_for(b, 2 * math.pi)
-            slope_rows.append(dict(B=b, seconds=pf_step_time(gbp, grid, make_scan(lut, angles), 1000, steps=4)))
+        scans = {b: make_scan(lut, angles_for(b, 2 * math.pi)) for b in bs}
+        best = {b: math.inf for b in bs}
+        for _ in range(ROUNDS):  # interleaved rounds, as above
+            for b in bs:
+                best[b] = min(best[b], pf_step_time(gbp, grid, scans[b], 1000, steps=4))
+        slope_rows = [dict(B=b, seconds=best[b]) for b in bs]
         s = slope([r["B"] for r in slope_rows], [r["seconds"] for r in slope_rows])
         print(markdown_table(slope_rows), f"\nlog-log slope of the GBP PF step in B (P = 1,000): {s:.2f}", flush=True)
     else:

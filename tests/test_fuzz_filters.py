@@ -17,6 +17,7 @@ import torch
 
 from gbptorch.filters import HistogramFilter, ParticleFilter
 from gbptorch.filters.resampling import effective_sample_size, normalize_log_weights
+from gbptorch.filters.checks import DegenerateUpdateWarning
 from gbptorch.maps.synthetic import rectangular_room
 from gbptorch.models import MeasurementModel
 from gbptorch.motion import OdometryMotionModel
@@ -116,6 +117,8 @@ def test_particle_weights_fuzz_mixed_huge_spreads():
         pf, prior = _pf_with_ll(values, seed=trial)
         with warnings.catch_warnings():
             warnings.simplefilter("error")
+            # in float32, 1e30 + N(0, 1) rounds to one value: a flat update, rightly flagged
+            warnings.simplefilter("ignore", DegenerateUpdateWarning)
             info = pf.update(None, resample_if_needed=False)
         assert not info.reinitialized
         _assert_normalised(pf.weights, info.ess, n, _reference_weights(prior, values))

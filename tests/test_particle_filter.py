@@ -62,6 +62,50 @@ MOTION = OdometryMotionModel(0.01, 0.01, 0.01, 0.01)
 
 
 # ------------------------------------------------------------------------------ robustness
+@pytest.mark.parametrize("case", ["off_map", "no_beam_scored", "flat_weights"])
+def test_an_uninformative_update_warns_once_and_is_counted(room, case):
+    """Particles all off the map (a start at (1e6, 1e6)), a scan whose readings are all NaN
+    (REP 117: erroneous), and one where every beam reads max range on a caster that clamps there: each
+    update runs on the motion alone, warns once per run, and is counted by kind."""
+    import warnings
+
+    from gbptorch.filters.checks import DegenerateUpdateWarning
+    from gbptorch.models import LikelihoodFieldModel
+    from gbptorch.scans import LaserScan
+
+    angles = beam_angles(31)
+    caster = make_caster("exact", room, 0.01 if case == "flat_weights" else 5.0)
+    model = BeamModel(caster) if case == "flat_weights" else LikelihoodFieldModel(room)
+    ranges = torch.full((31,), math.nan if case == "no_beam_scored" else 1.0)
+    scan = LaserScan(ranges, angles, range_max=0.01 if case == "flat_weights" else 5.0)
+    pf = ParticleFilter(model, MOTION, 100, generator=_gen(), grid=room)
+    start = [1e6, 1e6, 0.0] if case == "off_map" else [3.0, 2.0, 0.0]
+    pf.initialize_gaussian(start, [0.01, 0.01, 0.01])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        infos = [pf.update(scan) for _ in range(3)]
+    degenerate = [w for w in caught if issubclass(w.category, DegenerateUpdateWarning)]
+    expected = {"off_map": {"off_map", "flat_weights"}, "no_beam_scored": {"no_beam_scored", "flat_weights"},
+                "flat_weights": {"flat_weights"}}[case]
+    assert {k for k, v in pf.degenerate.counts.items() if v} == expected
+    assert all(pf.degenerate.counts[k] == 3 for k in expected)
+    assert len(degenerate) == len(expected)  # once per kind and run
+    assert set(infos[-1].details["degenerate"]) == expected
+    text = " ".join(str(w.message) for w in degenerate)
+    assert {"off_map": "off the map", "no_beam_scored": "no beam", "flat_weights": "weights are equal"}[case] in text
+
+
+def test_an_informative_update_is_not_flagged(room):
+    caster = make_caster("exact", room, 5.0)
+    angles = beam_angles(31)
+    pose = torch.tensor([[3.0, 2.0, 0.3]])
+    scan = ScanSimulator(caster, sigma_hit=0.02).simulate(pose, angles, generator=_gen())[0]
+    pf = ParticleFilter(BeamModel(caster), MOTION, 100, generator=_gen(), grid=room)
+    pf.initialize_gaussian(pose[0], [0.04, 0.04, 0.01])
+    info = pf.update(scan)
+    assert "degenerate" not in info.details and not any(pf.degenerate.counts.values())
+
+
 @pytest.mark.parametrize("value", [-math.inf, float("nan"), math.inf])
 def test_never_nan_reinitialises_globally(room, value):
     pf = ParticleFilter(_ConstModel(value), MOTION, 200, generator=_gen(), grid=room)

@@ -126,7 +126,7 @@ def test_replay_tracks_synthetic_log(hydra_conf, files, tmp_path, sim_run, recor
     assert [int(r["resampled"]) for r in rows] == [int(i.resampled) for i in recorded]
     assert [float(r["log_marginal"]) for r in rows] == pytest.approx([i.log_marginal for i in recorded])
     s = results["summary"]["likelihood_field"]
-    assert s["steps"] == STEPS and s["reinitializations"] == 0
+    assert s["steps"] == STEPS and s["reinitializations"] == 0 and s["degenerate_updates"] == {}
     assert s["mean_error"] == pytest.approx(float(err.mean()), rel=1e-6)
     assert results["odometry"] == "log" and results["ground_truth"] is True
     on_disk = json.loads((tmp_path / "results.json").read_text())

@@ -212,6 +212,27 @@ def test_robust_score(backend):
     assert float(resp[clean & valid].median()) < 0.01
 
 
+@needs_numba
+def test_numba_robust_score_over_blocks_without_responsibilities():
+    """150 poses span several of the kernel's particle blocks (the last one partial): the Numba
+    score equals the torch reference with and without responsibilities, and a shared outlier
+    density equals the same value given per pose."""
+    gen = torch.Generator().manual_seed(5)
+    a, rbar, v, z, valid, m = _data(37, 150, gen, fov=math.pi, shuffle=True)
+    z[7, 3] += 2.0
+    valid[7, 3] = True
+    chain = MaternChain(a, 2.5, LS, OS)
+    ref, ref_resp = gbp_robust_log_likelihood(chain, rbar, v, z, valid, m, S, 0.05, -math.log(10.0), backend="torch",
+                                              return_responsibilities=True)
+    fast = gbp_robust_log_likelihood(chain, rbar, v, z, valid, m, S, 0.05, -math.log(10.0), backend="numba")
+    per_pose = gbp_robust_log_likelihood(chain, rbar, v, z, valid, m, S, 0.05,
+                                         torch.full((150,), -math.log(10.0), dtype=rbar.dtype), backend="numba")
+    ll, resp = gbp_robust_log_likelihood(chain, rbar, v, z, valid, m, S, 0.05, -math.log(10.0), backend="numba",
+                                         return_responsibilities=True)
+    assert _rel(fast, ref) <= 1e-9 and _rel(per_pose, ref) <= 1e-9 and _rel(ll, ref) <= 1e-9
+    assert float((resp - ref_resp).abs().max()) <= 1e-9 and float(resp[7, 3]) > 0.9
+
+
 def test_robust_score_is_normalised_and_close_to_the_exact_mixture():
     """Two beams: the density integrates to one over z (quadrature on a grid that covers the
     outlier density's support); five beams: the gap to the enumerated 2^5-term mixture."""

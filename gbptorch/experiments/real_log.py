@@ -167,7 +167,8 @@ def track(setup: LogSetup, model, beams: int, seed: int, particles: int = 500,
     pos = torch.linalg.vector_norm(est[:, :2] - g[:, :2], dim=-1)
     head = wrap_angle(est[:, 2] - g[:, 2]).abs()
     return dict(pos=pos, head=head, ess=torch.tensor([i.ess for i in infos], dtype=torch.float64),
-                ms_per_step=1000.0 * secs / len(idx), reinit=pf.num_reinitializations, learned=learned)
+                ms_per_step=1000.0 * secs / len(idx), reinit=pf.num_reinitializations, learned=learned,
+                degenerate=dict(pf.degenerate.counts))
 
 
 def global_localization(setup: LogSetup, model, beams: int, particles: int, trials: int = 50, steps: int = 8,

@@ -419,7 +419,12 @@ def _unit(name: str, data: ReplayLog, steps: Sequence[int], est: torch.Tensor, i
                        position_error=float(pos[k]), heading_error=float(head[k]))
         rows.append(row)
     ess = [r["ess"] for r in rows if r["ess"] is not None]
+    degenerate: dict[str, int] = {}
+    for info in infos:  # updates that carried no information (the filters warn once per run)
+        for kind in info.details.get("degenerate", ()):
+            degenerate[kind] = degenerate.get(kind, 0) + 1
     summary = dict(steps=len(rows), reinitializations=sum(r["reinitialized"] for r in rows),
+                   degenerate_updates=degenerate,
                    resamplings=sum(r["resampled"] for r in rows),
                    mean_ess=sum(ess) / len(ess) if ess else None, min_ess=min(ess) if ess else None,
                    mean_error=None, median_error=None, p95_error=None, final_error=None, max_error=None,

@@ -24,13 +24,80 @@ import warnings
 import torch
 from torch import Tensor
 
-__all__ = ["NonFiniteLikelihoodWarning", "check_log_likelihoods", "warn_invalid_log_likelihoods"]
+__all__ = ["NonFiniteLikelihoodWarning", "DegenerateUpdateWarning", "DegenerateUpdates", "check_log_likelihoods",
+           "warn_invalid_log_likelihoods"]
 
 
 class NonFiniteLikelihoodWarning(RuntimeWarning):
     """A measurement model returned NaN or ``+inf`` log-likelihoods; the filters treat them as
     invalid (weight 0). ``warnings.simplefilter("error", NonFiniteLikelihoodWarning)`` makes it
     an error."""
+
+
+class DegenerateUpdateWarning(RuntimeWarning):
+    """A filter update that carried no information about the pose: every particle off the map,
+    no beam of the scan scored, or all weights equal because nothing was scored. The filter runs
+    on (odometry) regardless; its errors are then not a measure of the model."""
+
+
+class DegenerateUpdates:
+    """Counts a filter's degenerate updates by kind and warns (:class:`DegenerateUpdateWarning`)
+    the first time each kind occurs in a run.
+
+    Kinds: ``off_map`` (every pose outside the grid), ``no_beam_scored`` (no reading of the scan
+    is valid: all NaN, ``-inf`` or below ``range_min``), ``flat_weights`` (at least two finite
+    log-likelihoods, all equal, from a model that is not the uniform baseline: nothing in the
+    scan told the poses apart). :attr:`counts` is written to the experiments' ``results.json``.
+
+    Example:
+        >>> import warnings, torch
+        >>> d = DegenerateUpdates("ParticleFilter")
+        >>> with warnings.catch_warnings(record=True) as w:
+        ...     warnings.simplefilter("always")
+        ...     d.check(torch.zeros(4), informative_model=True)
+        ...     d.check(torch.zeros(4), informative_model=True)
+        ['flat_weights']
+        ['flat_weights']
+        >>> d.counts["flat_weights"], len(w)
+        (2, 1)
+    """
+
+    KINDS = ("off_map", "no_beam_scored", "flat_weights")
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+        self.counts = dict.fromkeys(self.KINDS, 0)
+
+    def check(self, ll: Tensor, *, informative_model: bool, scan=None, inside: Tensor | None = None) -> list[str]:
+        """The kinds that apply to one update (``ll (n,)`` the log-likelihoods, ``scan`` a
+        :class:`~gbptorch.scans.LaserScan` or ``None``, ``inside (n,)`` bool: poses on the map),
+        counted and, the first time, warned about."""
+        kinds = []
+        if inside is not None and inside.numel() and not bool(inside.any()):
+            kinds.append("off_map")
+        valid = getattr(scan, "valid", None)
+        if isinstance(valid, Tensor) and valid.numel() and not bool(valid.any()):
+            kinds.append("no_beam_scored")
+        finite = ll[torch.isfinite(ll)]
+        if informative_model and finite.numel() >= 2:
+            spread = float(finite.max() - finite.min())
+            if spread <= 1e-12 * max(1.0, float(finite.abs().max())):
+                kinds.append("flat_weights")
+        for kind in kinds:
+            self.counts[kind] += 1
+            if self.counts[kind] == 1:
+                warnings.warn(f"{self.what} update: {_DEGENERATE_TEXT[kind]}; the filter follows the motion model "
+                              f"alone (warned once per run; counted in degenerate_updates)", DegenerateUpdateWarning,
+                              stacklevel=3)
+        return kinds
+
+
+_DEGENERATE_TEXT = {
+    "off_map": "every particle is off the map",
+    "no_beam_scored": "no beam of the scan was scored (every reading NaN, -inf or below range_min)",
+    "flat_weights": "all weights are equal: nothing in the scan told the poses apart (no beam scored, "
+                    "every reading a max-range reading, or every pose off the map)",
+}
 
 
 def check_log_likelihoods(value, n: int, what: str) -> Tensor:

@@ -45,12 +45,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gbptorch.filters.particle import check_log_likelihoods, warn_invalid_log_likelihoods
+from gbptorch.filters.checks import DegenerateUpdates, check_log_likelihoods, warn_invalid_log_likelihoods
 from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, run_steps
 from gbptorch.filters.resampling import log_normalize
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.base import MeasurementModel
+from gbptorch.models.uniform import UniformModel
 from gbptorch.motion import OdometryMotionModel, check_odometry, decompose_odometry
 from gbptorch.scans import LaserScan
 from gbptorch.validation import dtype_of, integer, number, positive_numbers
@@ -162,6 +163,7 @@ class HistogramFilter:
         self.last_update: dict = {}
         self.last_log_likelihood: Optional[Tensor] = None
         self.num_updates = 0
+        self.degenerate = DegenerateUpdates("HistogramFilter")
         self.initialize_uniform()
 
     # ------------------------------------------------------------------ state
@@ -307,9 +309,12 @@ class HistogramFilter:
                  for i in range(0, poses.shape[0], self.chunk_size)]
         ll_active = torch.cat(parts).to(torch.float64) if parts else flat.new_empty(0, dtype=torch.float64)
         warn_invalid_log_likelihoods(ll_active, "cells")
+        kinds = self.degenerate.check(ll_active, informative_model=not isinstance(self.model, UniformModel), scan=scan)
         finite = torch.isfinite(ll_active)
         info = UpdateInfo(step=self.num_updates, evaluated_cells=int(idx.numel()),
                           nonfinite=int((torch.isnan(ll_active) | torch.isposinf(ll_active)).sum()))
+        if kinds:
+            info.details["degenerate"] = kinds
         if not bool(finite.any()):
             self.last_update = {"evaluated_cells": int(idx.numel()), "reinitialized": True}
             self.initialize_uniform()

@@ -14,6 +14,9 @@ Convention:
     finite weight the filter re-initialises (uniformly over the free space of ``grid`` when it
     has one, else it keeps the particles with uniform weights) and reports it in
     :attr:`ParticleFilter.last_update` and :attr:`ParticleFilter.num_reinitializations`.
+An update that carries no information (every particle off the map, no beam of the scan scored,
+all weights equal) warns once per run (:class:`~gbptorch.filters.checks.DegenerateUpdateWarning`)
+and is counted in :attr:`ParticleFilter.degenerate` (``.counts``) and ``UpdateInfo.details``.
 
 Inputs are checked where they enter, with a ``ValueError`` naming the argument: odometry
 (finite, coordinates within :data:`gbptorch.motion.MAX_ODOMETRY`), ``initialize_gaussian``'s
@@ -41,7 +44,8 @@ import torch
 from torch import Tensor
 
 from gbptorch.filters.checks import (
-    NonFiniteLikelihoodWarning, _check_poses, check_log_likelihoods, warn_invalid_log_likelihoods,
+    DegenerateUpdates, DegenerateUpdateWarning, NonFiniteLikelihoodWarning, _check_poses, check_log_likelihoods,
+    warn_invalid_log_likelihoods,
 )
 from gbptorch.filters.kld_sampling import _KLD, kld_bound, kld_sample_size
 from gbptorch.filters.protocol import UpdateInfo, check_mean_cov, psd_factor, run_steps
@@ -50,10 +54,11 @@ from gbptorch.filters.resampling import (
 )
 from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
+from gbptorch.models.uniform import UniformModel
 from gbptorch.motion import OdometryMotionModel, check_odometry
 from gbptorch.validation import device_of, dtype_of, integer, number, positive_numbers
 
-__all__ = ["ParticleFilter", "UpdateInfo", "kld_bound", "NonFiniteLikelihoodWarning"]
+__all__ = ["ParticleFilter", "UpdateInfo", "kld_bound", "NonFiniteLikelihoodWarning", "DegenerateUpdateWarning"]
 
 
 class ParticleFilter:
@@ -176,6 +181,7 @@ class ParticleFilter:
         self.log_w_fast: Optional[float] = None
         self.num_reinitializations = 0
         self.num_updates = 0
+        self.degenerate = DegenerateUpdates("ParticleFilter")
         self.last_update = UpdateInfo()
         self._particles = torch.zeros(num_particles, 3, dtype=dtype, device=self.device)
         self.log_weights = torch.full((num_particles,), -math.log(num_particles), dtype=dtype, device=self.device)
@@ -313,6 +319,13 @@ class ParticleFilter:
         if info.nonfinite:
             warn_invalid_log_likelihoods(ll, "particles")
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
+        inside = None
+        if self.grid is not None:
+            inside = self.grid.in_bounds(*self.grid.world_to_cell(self.particles[:, :2]))
+        kinds = self.degenerate.check(ll, informative_model=not isinstance(self.model, UniformModel), scan=scan,
+                                      inside=inside)
+        if kinds:
+            info.details["degenerate"] = kinds
         prior = self.log_weights.to(torch.float64)
         lw, total = log_normalize(prior + ll)  # float64, max-subtracted
         if self.min_ess > 0 and bool(torch.isfinite(total)):

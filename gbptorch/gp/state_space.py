@@ -387,14 +387,17 @@ def gbp_robust_log_likelihood(chain: MaternChain, rbar: Tensor, v: Tensor, z: Te
     rbar, v, mean, z = rbar.to(dt), v.to(dt), mean.to(dt), z.to(dt)
     n = rbar.shape[0]
     log_u = torch.as_tensor(log_outlier_density, dtype=dt, device=rbar.device)
-    log_u = (log_u.reshape(-1, 1) if log_u.dim() <= 1 else chain.sort(log_u)).expand(n, rbar.shape[-1]).contiguous()
+    scalar_u = log_u.numel() == 1
+    log_u = (log_u.reshape(-1, 1) if log_u.dim() <= 1 else chain.sort(log_u)).expand(n, rbar.shape[-1])
     if _numba_backend(backend, rbar, v, z, mean, log_u, *chain.tensors()):
         from gbptorch.gp.state_space_kernels import robust_log_likelihood
 
         sync_threads()
-        ll, resp = robust_log_likelihood(chain, chain.sort(rbar), chain.sort(v), chain.sort(z), chain.sort(valid),
-                                         mean, int(samples), eps, log_u)
-        return (ll, chain.unsort(resp)) if return_responsibilities else ll
+        out = robust_log_likelihood(chain, chain.sort(rbar), chain.sort(v), chain.sort(z), chain.sort(valid),
+                                    mean, int(samples), eps, log_u[:1] if scalar_u else log_u,
+                                    responsibilities=return_responsibilities)
+        return (out[0], chain.unsort(out[1])) if return_responsibilities else out[0]
+    log_u = log_u.contiguous()
     ll, resp = _robust_torch(chain, chain.sort(rbar), chain.sort(v), chain.sort(_expand_rows(z, n)),
                              chain.sort(_expand_rows(valid, n)), mean, float(samples), eps, log_u)
     return (ll, chain.unsort(resp)) if return_responsibilities else ll

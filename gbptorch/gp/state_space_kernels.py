@@ -27,7 +27,7 @@ from gbptorch._jit import FASTMATH, njit, prange
 
 __all__ = ["uw_log_likelihood", "robust_log_likelihood"]
 
-_BLOCK = 128
+_BLOCK = 64
 _LOG_EVERY = 8
 _LOG_2PI = math.log(2.0 * math.pi)
 _JIT = dict(cache=True, fastmath=FASTMATH, error_model="numpy")
@@ -372,6 +372,8 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
     n, b = rbar.shape
     shared = z.shape[0] == 1
     vshared = valid.shape[0] == 1
+    ushared = log_u.shape[0] == 1
+    want = resp.shape[0] == n  # write the responsibilities (else resp is (0, B))
     log_in = math.log1p(-eps)
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
@@ -389,8 +391,9 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
             mu = mean[jj]
             zr = 0 if shared else jj
             vr = 0 if vshared else jj
+            ur = 0 if ushared else jj
             for i in range(b):
-                log_out[i, j] = math.log(eps) + log_u[jj, i] if eps > 0.0 else -math.inf
+                log_out[i, j] = math.log(eps) + log_u[ur, i] if eps > 0.0 else -math.inf
                 r[i, j] = v[jj, i] / s
                 vv[i, j] = v[jj, i]
                 if valid[vr, i]:
@@ -409,8 +412,10 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, log_out, total, rb)
         for j in range(m):
             out[lo + j] = total[j]
-            for i in range(b):
-                resp[lo + j, i] = rb[i, j]
+        if want:
+            for j in range(m):
+                for i in range(b):
+                    resp[lo + j, i] = rb[i, j]
 
 
 def _np(x: Tensor) -> np.ndarray:
@@ -437,13 +442,15 @@ def uw_log_likelihood(chain, rbar: Tensor, v: Tensor, z: Tensor, valid: Tensor, 
 
 
 def robust_log_likelihood(chain, rbar: Tensor, v: Tensor, z: Tensor, valid: Tensor, mean: Tensor, samples: int,
-                          eps: float, log_u: Tensor) -> tuple[Tensor, Tensor]:
-    """Numba form of :func:`gbptorch.gp.state_space.gbp_robust_log_likelihood` (sorted inputs)
-    -> ``(ll (N,), outlier responsibilities (N, B))``."""
+                          eps: float, log_u: Tensor, responsibilities: bool = True) -> tuple[Tensor, Tensor | None]:
+    """Numba form of :func:`gbptorch.gp.state_space.gbp_robust_log_likelihood` (sorted inputs;
+    ``log_u (N, B)`` or ``(1, B)`` shared by all rows) -> ``(ll (N,), outlier responsibilities
+    (N, B))``, or ``(ll, None)`` with ``responsibilities=False`` (the filters' update: nothing
+    ``(N, B)`` is written)."""
     n, b = rbar.shape
     out = np.empty(n)
-    resp = np.zeros((n, b))
+    resp = np.zeros((n, b)) if responsibilities else np.zeros((0, b))
     if n:
         _robust_kernel(_np(rbar), _np(v), _rows(z), _rows(valid.to(torch.bool)), _np(mean), float(samples),
                        float(eps), _np(log_u), *_chain(chain), out, resp)
-    return torch.from_numpy(out), torch.from_numpy(resp)
+    return torch.from_numpy(out), (torch.from_numpy(resp) if responsibilities else None)

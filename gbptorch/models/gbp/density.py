@@ -151,9 +151,12 @@ class GBPDensity:
         if solver == "state_space":
             chain = self.hyper.chain(angles.to(dev), dt)
             backend = "torch" if self.hyper.training else "auto"
-            if eps > 0 or return_responsibilities:
+            if return_responsibilities:
                 ll, resp = gbp_robust_log_likelihood(chain, rbar, v, obs, valid, m, samples, eps, log_outlier_density,
                                                      backend=backend, return_responsibilities=True)
+            elif eps > 0:
+                ll = gbp_robust_log_likelihood(chain, rbar, v, obs, valid, m, samples, eps, log_outlier_density,
+                                               backend=backend)
             else:
                 ll = gbp_log_likelihood(chain, rbar, v, obs, valid, m, samples, backend=backend)
         else:
