@@ -2,7 +2,7 @@
 
 Why it matters. gbptorch's filter steps are many small tensor operations, for which intra-op
 threads add synchronisation, and on an oversubscribed machine every step waits for descheduled
-workers. Measured step times per process (issue 9):
+workers. Measured step times per process:
 
     ===========================  ================  =======
     threads                      likelihood field  GBP
