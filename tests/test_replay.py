@@ -185,6 +185,7 @@ def test_replay_global_and_explicit_init(hydra_conf, files, tmp_path, sim_run):
     (["experiment.motion=fit", "experiment.ground_truth=none", "experiment.init=[1.0,1.0,0.0]"], ValueError,
      "experiment.motion=fit needs ground truth"),
     (["experiment.ground_truth=/ground_truth"], ValueError, "for a ROS bag, a pose topic"),
+    (["+experiment.rosbag.x=1"], ValueError, "applies to ROS bags only"),
     (["experiment.calibration_steps=-1"], ValueError, "experiment.calibration_steps must be >= 0"),
     (["experiment.init=somewhere"], ValueError, "experiment.init must be"),
     (["experiment.init_std=[0.1,0.1]"], ValueError, "experiment.init_std must have 3 entries"),

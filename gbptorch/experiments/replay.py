@@ -156,6 +156,9 @@ def load_log(path, log_format: str = "auto", odometry: str = "auto", ground_trut
         if ground_truth not in _GROUND_TRUTH:
             raise ValueError(f"experiment.ground_truth must be one of {list(_GROUND_TRUTH)} or, for a ROS bag, a "
                              f"pose topic; {p} is a CARMEN log, got {ground_truth!r}")
+        if rosbag:
+            raise ValueError(f"experiment.rosbag {dict(rosbag)} applies to ROS bags only; {p} is a CARMEN log "
+                             f"(remove the setting, or set experiment.log_format=rosbag for a bag)")
         data = read_carmen(p)
         recs = data.flaser if data.flaser is not None else data.robotlaser
     if recs is None or len(recs) == 0:

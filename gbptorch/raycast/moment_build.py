@@ -80,7 +80,7 @@ def plan_rows(obst: np.ndarray, region: np.ndarray, hy: int, hx: int) -> tuple[n
 
 def build_table(cast_rays: Callable[[Tensor, Tensor, Tensor], Tensor], obst: np.ndarray, stored: np.ndarray,
                 n_rows: int, cell_size: float, sigma_x: tuple[float, float, float], theta_bins: int,
-                halo: tuple[int, int, int, int, int, int], scale: float, build_chunk: int = 1 << 21,
+                halo: tuple[int, int, int, int, int, int], scale: float, build_chunk: int = 1 << 19,
                 progress: Optional[Callable[[int], None]] = None) -> Tensor:
     """The ``(rows, T, 2)`` int16 table (mean, std in units of ``scale``) of the module docstring.
 

@@ -96,7 +96,8 @@ class MomentTable:
         truncate: the Gaussian kernels are cut at this many standard deviations.
         max_bytes: the largest table built (bytes; default 1 GiB).
         progress: show a progress bar while building.
-        build_chunk: rays per builder call while building.
+        build_chunk: rays per caster call while building (2^19: on a 1 cm map of 20 m x 10 m the
+            build peaks at about 210 MB of extra memory, 2^21 at 410 MB, in the same time).
 
     Attributes: ``build_seconds`` (of the build, also when loaded from the cache), ``from_cache``,
     ``nbytes`` (table + index), ``num_rows``, ``region`` (resolved), ``cell_size``,
@@ -123,7 +124,7 @@ class MomentTable:
                  cache_dir: Optional[str | os.PathLike] = None, cell_size: Optional[float] = None,
                  supersample: int = 1, theta_supersample: int = 1, interpolate: bool = True,
                  offset_correction: bool = False, truncate: float = 4.0, max_bytes: int = 1 << 30,
-                 progress: bool = False, build_chunk: int = 1 << 21) -> None:
+                 progress: bool = False, build_chunk: int = 1 << 19) -> None:
         try:
             top = float(range_max)
         except (TypeError, ValueError) as exc:
