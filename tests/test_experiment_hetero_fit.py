@@ -137,14 +137,14 @@ def test_failed_fit_is_recorded_not_fatal(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("overrides, message", [
-    (["experiment.num_poses=0"], "experiment.num_poses must be >= 1, got 0"),
-    (["experiment.samples=1"], "experiment.samples must be >= 2, got 1"),
-    (["experiment.test_scans=0"], "experiment.test_scans must be >= 1, got 0"),
-    (["experiment.noise_std=-0.1"], "experiment.noise_std must be >= 0"),
+    (["experiment.num_poses=0"], "experiment.num_poses must be an integer >= 1, got 0"),
+    (["experiment.samples=1"], "experiment.samples must be an integer >= 2, got 1"),
+    (["experiment.test_scans=0"], "experiment.test_scans must be an integer >= 1, got 0"),
+    (["experiment.noise_std=-0.1"], "experiment.noise_std must be a finite number >= 0"),
     (["experiment.sigma_x=[0.0,0.1]"], "experiment.sigma_x must have 3 entries"),
     (["experiment.distance=euclid"], "experiment.distance must be one of"),
     (["experiment.nu=2.0"], "experiment.nu must be 0.5, 1.5 or 2.5"),
-    (["experiment.max_iter=0"], "experiment.max_iter must be >= 1, got 0"),
+    (["experiment.max_iter=0"], "experiment.max_iter must be an integer >= 1, got 0"),
     (["experiment.plot_pose=2"], r"experiment.plot_pose must be < experiment.num_poses \(2\)"),
     (["experiment.sigma_x=[0.0,0.0,0.0]", "experiment.noise_std=0.0"], "would be identical"),
 ])

@@ -119,11 +119,11 @@ def test_random_pose_is_free_and_seeded():
     (["experiment.pose=[9.0,9.0,0.0]"], r"experiment.pose=\[9.0, 9.0, 0.0\] is not in free space"),
     (["experiment.pose=[0.02,1.0,0.0]"], "is not in free space"),
     (["experiment.pose=[1.0,1.0]"], "experiment.pose must have 3 entries"),
-    (["experiment.sigma_x=[0.0,-0.1,0.1]"], "experiment.sigma_x must be >= 0"),
-    (["experiment.num_test_angles=1"], "experiment.num_test_angles must be >= 2, got 1"),
-    (["experiment.test_scans=0"], "experiment.test_scans must be >= 1, got 0"),
-    (["experiment.samples=1"], "experiment.samples must be >= 2, got 1"),
-    (["experiment.band=0"], "experiment.band must be > 0"),
+    (["experiment.sigma_x=[0.0,-0.1,0.1]"], "experiment.sigma_x must be a finite number >= 0"),
+    (["experiment.num_test_angles=1"], "experiment.num_test_angles must be an integer >= 2, got 1"),
+    (["experiment.test_scans=0"], "experiment.test_scans must be an integer >= 1, got 0"),
+    (["experiment.samples=1"], "experiment.samples must be an integer >= 2, got 1"),
+    (["experiment.band=0"], "experiment.band must be a finite number > 0"),
     (["experiment.models=beam"], "the predictive study needs GBP models; 'beam'"),
 ])
 def test_bad_settings_are_value_errors_naming_the_key(hydra_conf, compose_quick, tmp_path, overrides, message):

@@ -198,7 +198,7 @@ def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(train_eval_cli, 
     assert "1 of 2 jobs failed" in proc.stderr
     failed = [ln for ln in proc.stderr.splitlines() if ln.startswith("  #")]
     assert len(failed) == 1 and "#0" in failed[0] and "experiment.num_poses=-3" in failed[0]
-    assert "experiment.num_poses must be >= 1, got -3" in failed[0]
+    assert "experiment.num_poses must be an integer >= 1, got -3" in failed[0]
     jobs = sorted((tmp_path / "bad").glob("*_*"))
     assert (jobs[0] / "error.txt").exists()
     assert (jobs[1] / "results.json").exists() and not (jobs[1] / "error.txt").exists()  # the sweep went on
@@ -209,20 +209,20 @@ def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(train_eval_cli, 
 
 # ------------------------------------------------------------------------------ bad settings
 @pytest.mark.parametrize("overrides, message", [
-    (["experiment=simulate", "experiment.num_poses=-3"], "experiment.num_poses must be >= 1, got -3"),
-    (["experiment=simulate", "experiment.num_poses=0"], "experiment.num_poses must be >= 1, got 0"),
-    (["experiment=simulate", "experiment.clearance=-1"], "experiment.clearance must be >= 0, got -1"),
-    (["experiment=tracking", "experiment.max_steps=0"], "experiment.max_steps must be >= 1, got 0"),
-    (["experiment=tracking", "experiment.num_runs=0"], "experiment.num_runs must be >= 1, got 0"),
-    (["experiment=tracking", "experiment.num_beams=[0]"], "experiment.num_beams must be >= 1, got 0"),
-    (["experiment=global_localization", "experiment.num_trials=0"], "experiment.num_trials must be >= 1, got 0"),
+    (["experiment=simulate", "experiment.num_poses=-3"], "experiment.num_poses must be an integer >= 1, got -3"),
+    (["experiment=simulate", "experiment.num_poses=0"], "experiment.num_poses must be an integer >= 1, got 0"),
+    (["experiment=simulate", "experiment.clearance=-1"], "experiment.clearance must be a finite number >= 0, got -1"),
+    (["experiment=tracking", "experiment.max_steps=0"], "experiment.max_steps must be an integer >= 1, got 0"),
+    (["experiment=tracking", "experiment.num_runs=0"], "experiment.num_runs must be an integer >= 1, got 0"),
+    (["experiment=tracking", "experiment.num_beams=[0]"], "experiment.num_beams must be an integer >= 1, got 0"),
+    (["experiment=global_localization", "experiment.num_trials=0"], "experiment.num_trials must be an integer >= 1, got 0"),
     (["experiment=global_localization", "experiment.num_particles=[100,-5]"],
-     "experiment.num_particles must be >= 1, got -5"),
-    (["experiment=global_localization", "experiment.integrations=0"], "experiment.integrations must be >= 1, got 0"),
-    (["experiment=kld", "experiment.cell_size=0"], "experiment.cell_size must be > 0, got 0"),
-    (["experiment=kld", "experiment.epsilon=nan"], "experiment.epsilon must be finite"),
-    (["experiment=kld", "experiment.test_scans=0"], "experiment.test_scans must be >= 1, got 0"),
-    (["experiment=timing", "experiment.repeats=0"], "experiment.repeats must be >= 1, got 0"),
+     "experiment.num_particles must be an integer >= 1, got -5"),
+    (["experiment=global_localization", "experiment.integrations=0"], "experiment.integrations must be an integer >= 1, got 0"),
+    (["experiment=kld", "experiment.cell_size=0"], "experiment.cell_size must be a finite number > 0, got 0"),
+    (["experiment=kld", "experiment.epsilon=nan"], "experiment.epsilon must be a finite number, got nan"),
+    (["experiment=kld", "experiment.test_scans=0"], "experiment.test_scans must be an integer >= 1, got 0"),
+    (["experiment=timing", "experiment.repeats=0"], "experiment.repeats must be an integer >= 1, got 0"),
     (["experiment=timing", "experiment.num_particles=[]"], "experiment.num_particles must not be empty"),
 ])
 def test_bad_experiment_setting_is_a_value_error_naming_the_key(hydra_conf, compose_quick, tmp_path, overrides,

@@ -163,7 +163,7 @@ def test_invalid_protocol_settings_name_the_key(room, setting, tmp_path, key, va
 
 
 @pytest.mark.parametrize("key, value, match", [
-    ("region_samples", 0, "experiment.region_samples must be >= 1"),
+    ("region_samples", 0, "experiment.region_samples must be an integer >= 1"),
     ("region_samples", [8, "x"], "experiment.region_samples"),
     ("epsilon_sensitivity", [1e-6, 0.0], "experiment.epsilon_sensitivity"),
     ("oracle", "yes", "experiment.oracle must be true or false"),

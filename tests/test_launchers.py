@@ -79,7 +79,7 @@ def test_joblib_sweep_with_a_failing_job_exits_1_and_names_it(tmp_path):
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600, env=_env())
     assert proc.returncode == 1, (proc.stdout[-2000:], proc.stderr[-3000:])
     assert "1 of 2 jobs failed" in proc.stderr
-    assert "1: ValueError: experiment.num_particles must be >= 1, got 0" in proc.stderr
+    assert "1: ValueError: experiment.num_particles must be an integer >= 1, got 0" in proc.stderr
     assert (sweep / "1" / "error.txt").exists() and not (sweep / "0" / "error.txt").exists()
 
 
@@ -133,11 +133,11 @@ def test_failed_jobs_of_a_sweep_are_read_from_their_error_txt(tmp_path):
     callback.on_multirun_start(config)
     assert (FailedJobs.found, FailedJobs.num_jobs) == ([], 0)
     (sweep / "1" / "error.txt").write_text(
-        "Traceback (most recent call last):\n  ...\nValueError: experiment.num_particles must be >= 1, got 0\n\n")
+        "Traceback (most recent call last):\n  ...\nValueError: experiment.num_particles must be an integer >= 1, got 0\n\n")
     callback.on_multirun_end(config)
     assert FailedJobs.num_jobs == 3
     assert FailedJobs.found == [
-        f"1: ValueError: experiment.num_particles must be >= 1, got 0 [{sweep / '1' / 'error.txt'}]"]
+        f"1: ValueError: experiment.num_particles must be an integer >= 1, got 0 [{sweep / '1' / 'error.txt'}]"]
     found, jobs = failed_jobs(sweep)  # since the epoch: the earlier sweep's error too
     assert jobs == 3 and [line.split(":")[0] for line in found] == ["1", "2"]
     assert failed_jobs(tmp_path / "missing") == ([], 0)

@@ -281,7 +281,7 @@ def test_skipped_folders_are_listed_with_their_reasons(study):
     root, rep = study
     reasons = {s.path: s.reason for s in rep.skipped}
     for job in ("sweep/1", "sweep/3"):
-        assert reasons[job].startswith("job failed: ValueError: experiment.num_runs must be >= 1"), reasons[job]
+        assert reasons[job].startswith("job failed: ValueError: experiment.num_runs must be an integer >= 1"), reasons[job]
     assert reasons["broken/results.json"].startswith("corrupt results.json (JSONDecodeError"), reasons
     assert reasons["interrupted/0"].startswith("no results.json"), reasons
     assert not any(r["path"].startswith(("broken/", "interrupted/")) for r in rep.rows)
@@ -301,7 +301,7 @@ def test_one_figure_per_experiment_kind(study):
 def _check_command_line_output(stdout: str, out: Path) -> None:
     assert "8 rows (tracking: 8 rows from 2 job(s))" in stdout
     assert "| tracking | beam | 31 | 40 | mean_error |" in stdout
-    assert "1: job failed: ValueError: experiment.num_runs must be >= 1" in stdout
+    assert "1: job failed: ValueError: experiment.num_runs must be an integer >= 1" in stdout
     assert len(_csv(out / "report.csv")) == 8 and (out / "tracking.png").is_file()
 
 

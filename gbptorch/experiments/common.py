@@ -89,30 +89,16 @@ def check_device(device: Any) -> torch.device:
     return dev
 
 
-def _as_int(key: str, value: Any, what: str) -> int:
-    if isinstance(value, bool):
-        raise ValueError(f"{key} must be {what}, got {value!r}")
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
-        return int(value)
-    if isinstance(value, str):
-        try:
-            return int(value.strip())
-        except ValueError:
-            pass
-    raise ValueError(f"{key} must be {what}, got {value!r}")
-
-
 def check_int(key: str, value: Any, minimum: int = 1, optional: bool = False) -> Optional[int]:
-    """``value`` as an ``int >= minimum`` (``None`` passes when ``optional``); else a
-    ``ValueError`` naming ``key``, e.g. ``experiment.num_poses must be >= 1, got -3``."""
+    """``value`` as an ``int >= minimum`` (``None`` passes when ``optional``):
+    :func:`gbptorch.validation.integer`, with a wrong type reported as the ``ValueError`` of a bad
+    setting too, e.g. ``experiment.num_poses must be an integer >= 1, got -3``."""
     if value is None and optional:
         return None
-    v = _as_int(key, value, f"an integer >= {minimum}" + (" or null" if optional else ""))
-    if v < minimum:
-        raise ValueError(f"{key} must be >= {minimum}, got {value!r}")
-    return v
+    try:
+        return integer(value, key, low=minimum)
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def check_ints(key: str, values: Any, minimum: int = 1) -> list[int]:
@@ -128,22 +114,14 @@ def check_ints(key: str, values: Any, minimum: int = 1) -> list[int]:
 def check_float(key: str, value: Any, low: Optional[float] = None, high: Optional[float] = None,
                 low_open: bool = False, high_open: bool = False, optional: bool = False) -> Optional[float]:
     """``value`` as a finite float in the interval given by ``low`` / ``high`` (open ends with
-    ``low_open`` / ``high_open``); else a ``ValueError`` naming ``key``."""
+    ``low_open`` / ``high_open``): :func:`gbptorch.validation.number`, with a wrong type reported
+    as a ``ValueError`` naming ``key`` too."""
     if value is None and optional:
         return None
     try:
-        if isinstance(value, bool):
-            raise TypeError
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{key} must be a number, got {value!r}") from None
-    if not math.isfinite(v):
-        raise ValueError(f"{key} must be finite, got {value!r}")
-    if low is not None and (v <= low if low_open else v < low):
-        raise ValueError(f"{key} must be {'>' if low_open else '>='} {low:g}, got {value!r}")
-    if high is not None and (v >= high if high_open else v > high):
-        raise ValueError(f"{key} must be {'<' if high_open else '<='} {high:g}, got {value!r}")
-    return v
+        return number(value, key, low=low, high=high, low_open=low_open, high_open=high_open)
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def check_floats(key: str, values: Any, length: Optional[int] = None, **bounds: Any) -> list[float]:
