@@ -20,6 +20,47 @@ from gbptorch.maps.grid import CellState
 from gbptorch.raycast import ExactCaster
 
 
+def test_each_seed_starts_from_the_same_model():
+    """``track`` restores what the model learned during a run, so a seed's result does not depend
+    on the seeds that ran before it (a simulated log; the model learns a range offset)."""
+    from gbptorch.experiments.real_log import LogSetup, track
+    from gbptorch.maps.synthetic import rectangular_room
+    from gbptorch.models import LikelihoodFieldModel
+    from gbptorch.motion import OdometryMotionModel
+    from gbptorch.scans import beam_angles
+    from gbptorch.sim import ScanSimulator, simulate_run
+
+    grid = rectangular_room(6.0, 4.0, resolution=0.05)
+    caster = ExactCaster(grid, 5.0)
+    run = simulate_run(grid, [[1.0, 1.0], [5.0, 1.0], [5.0, 3.0]], ScanSimulator(caster, sigma_hit=0.02),
+                       beam_angles(31), generator=torch.Generator().manual_seed(0))
+    n = len(run)
+    setup = LogSetup("room", run.scans, run.true_poses.double(), run.odometry.double(), torch.arange(0, n, 2),
+                     torch.arange(1, n, 2), grid, OdometryMotionModel())
+
+    class Learning(LikelihoodFieldModel):
+        """The likelihood field with a range offset that calibrate learns (and the update uses)."""
+
+        def __init__(self, grid):
+            super().__init__(grid)
+            self.register_buffer("offset", torch.zeros(()))
+
+        def log_likelihood(self, scan, poses):
+            return super().log_likelihood(scan, poses) - 10.0 * self.offset * poses[:, 0]
+
+        def calibrate(self, scans, poses, source="the scans"):
+            self.offset += 0.1
+            return {"offset": float(self.offset)}
+
+    model = Learning(grid)
+    first = track(setup, model, 31, seed=1, particles=200, calibration_steps=3)
+    track(setup, model, 31, seed=0, particles=200, calibration_steps=3)
+    again = track(setup, model, 31, seed=1, particles=200, calibration_steps=3)
+    assert float(model.offset) == 0.0
+    assert first["learned"] == again["learned"] == {"offset": pytest.approx(0.1)}
+    assert torch.equal(first["pos"], again["pos"])
+
+
 @pytest.fixture(scope="module")
 def intel(shared_file):
     from gbptorch.experiments.real_log import log_setup

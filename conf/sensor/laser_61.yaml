@@ -4,9 +4,10 @@ num_beams: 61
 fov: 3.141592653589793
 range_min: 0.05
 range_max: 10.0
-# unknown cells (and the map edge) stop rays (AMCL) or pass them (default: on the Intel log,
-# stopping costs the beam model 24 nats per scan at the true pose, 3 of 3 tracking runs lost vs 1;
-# benchmarks/map_semantics.py, docs/real_data.md "Map semantics")
+# unknown cells (and the map edge) stop rays (AMCL) or pass them (default: on the maps built from
+# the Intel, ACES and fr079 logs, stopping lowers the beam model's log-likelihood at the true pose,
+# by 4 nats per scan on Intel; benchmarks/map_semantics.py, docs/real_data.md "Map semantics").
+# The GBP decides for itself (its unknown_cells setting).
 unknown_is_occupied: false
 caster: marching     # exact (reference) | marching (exact to float rounding, ~14x faster) | lut (fastest, discretised)
 noise:

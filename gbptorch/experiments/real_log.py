@@ -155,7 +155,18 @@ def track(setup: LogSetup, model, beams: int, seed: int, particles: int = 500,
           calibration_steps: int = CALIBRATION_STEPS) -> dict[str, Any]:
     """Track the odd records (module docstring); returns per-step position and heading errors
     (``(T,)`` float64), the ESS per step, the seconds per step, the re-initialisations and the
-    model's learned values."""
+    model's learned values. The model's state (what ``calibrate`` learns during the run) is
+    restored afterwards, so each seed starts from the same model whatever ran before it."""
+    saved = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    try:
+        return _track(setup, model, beams, seed, particles, calibration_steps)
+    finally:
+        model.load_state_dict(saved)
+        if hasattr(model, "hyper"):
+            model.hyper.clear_cache()
+
+
+def _track(setup: LogSetup, model, beams: int, seed: int, particles: int, calibration_steps: int) -> dict[str, Any]:
     sub = setup.scans.subsample(beams)
     pf = ParticleFilter(model, setup.motion, particles, generator=torch.Generator().manual_seed(seed), grid=setup.grid)
     idx = [int(i) for i in setup.track_index]
