@@ -7,6 +7,9 @@ module                  its one job
 ``moments``             where the range moments come from: casts, sigma points, a table
 ``density``             ``log p(z | moments)``: state space, dense (the reference), GPyTorch ``ExactGP``
 ``robust``              the outlier mixture, the unknown-cell hypotheses, the tempering
+``pipeline``            the steps of the scoring pipeline: scored beams, hypotheses, mixture, tempering
+``casts``               the likelihoods built from casts: regions, ``*_from_casts``
+``options``             the options' defaults, allowed values and the constructor's checks
 ``model``               :class:`GBPModel`, assembling the parts behind the measurement-model interface
 ``fit``                 :func:`fit_gbp` (GP hyper-parameters from the map), :func:`calibrate` (per log)
 ``io``                  save / load (checksummed JSON of the config and the ``state_dict``)
