@@ -239,7 +239,9 @@ def test_validation_names_the_setting():
     for kw, what in ((dict(sigma_x=(0.1, 0.1)), "sigma_x"), (dict(hyperparameters=dict(distance="euclid")), "distance"),
                      (dict(max_range_readings="keep"), "max_range_readings"), (dict(solver="cg"), "solver"),
                      (dict(dtype="float16"), "dtype"), (dict(moments="grid"), "moments"),
-                     (dict(unknown_cells="maybe"), "unknown_cells")):
+                     (dict(unknown_cells="maybe"), "unknown_cells"),
+                     (dict(moment_options=dict(table="abc")), "moments='table' options are MomentTable's arguments"),
+                     (dict(moments="casts", moment_options=dict(bins=3)), "moments='casts' options")):
         with pytest.raises((ValueError, TypeError), match=what):
             GBPModel(caster, **kw)
     with pytest.raises(TypeError, match="table"):

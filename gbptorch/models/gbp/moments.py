@@ -30,6 +30,7 @@ occupied instead of free (or back): the two hypotheses of ``GBPModel(unknown_cel
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Any, Mapping, Optional, Sequence
 
@@ -38,6 +39,7 @@ from torch import Tensor
 
 from gbptorch.geometry import wrap_angle
 from gbptorch.raycast.base import RayCaster
+from gbptorch.raycast.moments import MomentTable
 from gbptorch.validation import integer, tensor
 
 __all__ = ["MomentSource", "CastMoments", "SigmaPointMoments", "TableMoments", "cast_moments", "make_moment_source",
@@ -327,6 +329,11 @@ def make_moment_source(kind: Any, caster: RayCaster, sigma_x: Sequence[float],
         return kind
     opts = dict(options or {})
     if kind == "table":
+        allowed = set(inspect.signature(MomentTable).parameters) - {"grid", "caster", "sigma_x", "range_max"}
+        unknown = set(opts) - allowed
+        if unknown:
+            raise ValueError(f"moments='table' options are MomentTable's arguments {sorted(allowed)}; got "
+                             f"{sorted(unknown)}")
         return TableMoments(caster, sigma_x, opts)
     if kind == "sigma_points":
         if opts:
