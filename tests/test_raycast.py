@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from gbptorch.data.datasets import reference_rays
+from gbptorch.data.datasets import reference_rays, shared_datasets_dir
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.maps.synthetic import cluttered, office
 from gbptorch.raycast import CASTERS, ExactCaster, RayCaster, make_caster
 
-REF = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "maps" / "raycast_reference_queries.npz"
+_DATA = shared_datasets_dir()  # $GBPTORCH_DATASETS, else ../shared/datasets
+REF = (_DATA or Path("../shared/datasets")) / "maps" / "raycast_reference_queries.npz"
 needs_ref = pytest.mark.skipif(not REF.exists(), reason=f"reference queries not found at {REF}")
 
 # name -> constructor kwargs used in the tests (small LUT: coarse but fast to build)
