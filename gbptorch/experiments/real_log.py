@@ -161,9 +161,7 @@ def track(setup: LogSetup, model, beams: int, seed: int, particles: int = 500,
     try:
         return _track(setup, model, beams, seed, particles, calibration_steps)
     finally:
-        model.load_state_dict(saved)
-        if hasattr(model, "hyper"):
-            model.hyper.clear_cache()
+        model.load_state_dict(saved)  # modules with caches clear them on load (GBPHyperparameters)
 
 
 def _track(setup: LogSetup, model, beams: int, seed: int, particles: int, calibration_steps: int) -> dict[str, Any]:

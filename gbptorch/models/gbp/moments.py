@@ -254,6 +254,11 @@ class TableMoments(MomentSource):
         self._unknown = bool(caster.unknown_is_occupied)
         if table is None or isinstance(table, Mapping):
             self._kwargs = dict(table or {})
+            allowed = set(inspect.signature(MomentTable).parameters) - {"grid", "sigma_x", "range_max"}
+            unknown = set(self._kwargs) - allowed
+            if unknown:
+                raise ValueError(f"moments='table' options are MomentTable's arguments {sorted(allowed)}; got "
+                                 f"{sorted(unknown)}")
             self._unknown = bool(self._kwargs.pop("unknown_is_occupied", self._unknown))
         elif all(hasattr(table, a) for a in ("sigma_x", "range_max", "grid", "moments")):
             self._unknown = bool(getattr(table, "unknown_is_occupied", False))
@@ -329,11 +334,6 @@ def make_moment_source(kind: Any, caster: RayCaster, sigma_x: Sequence[float],
         return kind
     opts = dict(options or {})
     if kind == "table":
-        allowed = set(inspect.signature(MomentTable).parameters) - {"grid", "caster", "sigma_x", "range_max"}
-        unknown = set(opts) - allowed
-        if unknown:
-            raise ValueError(f"moments='table' options are MomentTable's arguments {sorted(allowed)}; got "
-                             f"{sorted(unknown)}")
         return TableMoments(caster, sigma_x, opts)
     if kind == "sigma_points":
         if opts:
