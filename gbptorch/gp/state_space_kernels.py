@@ -9,10 +9,14 @@ the reference these are tested against (``tests/test_state_space.py``); the wrap
 and return torch tensors (float64, CPU, sorted angle order:
 :func:`gbptorch.gp.state_space.gbp_log_likelihood` does the sorting).
 
-Logarithms are the costly scalar operation (no vectorised ``log`` without SVML): the
-innovation variances are multiplied up over ``_LOG_EVERY`` beams and their logarithm taken once
-(each factor lies between the smallest noise level and the prior variance, so the product of a
-few stays far inside the float64 range).
+Logarithms and exponentials are the costly scalar operations (Numba's pip builds have no SVML,
+so ``math.log`` and ``math.exp`` are libm calls that keep a loop from vectorising): the
+innovation variances (and the outlier mixture's factors) are multiplied up over ``_LOG_EVERY``
+beams and their logarithm taken once (each factor lies between the smallest noise level and the
+prior variance, so the product of a few stays far inside the float64 range); the mixture's
+Gaussian factor goes through :func:`_exp_into`, an exponential in plain arithmetic (relative
+error below ``1e-15``, tested against ``numpy.exp``), and the outlier term ``eps u`` is computed
+once per beam, not per particle.
 """
 
 from __future__ import annotations
@@ -228,16 +232,50 @@ def _filter_store(y, r, o, A, Q, P0, xf, pf):  # pragma: no cover - compiled
             pm11[j] = P11; pm12[j] = P12; pm22[j] = P22  # noqa: E702
 
 
+_LOG2E = 1.4426950408889634
+_LN2_HI = 0.6931471803691238
+_LN2_LO = 1.9082149292705877e-10
+
+
 @njit(**_JIT)
-def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pragma: no cover - compiled
+def _exp_into(x, out, kbits):  # pragma: no cover - compiled
+    """``out = exp(x)`` for ``x <= 0`` (``(m,)`` arrays; below ``-708`` the result is 0): ``x = k ln2
+    + y`` with ``|y| <= ln2 / 2``, ``e^y`` by its Taylor series to degree 12 (relative error below
+    ``1e-15``), ``2^k`` written into the exponent bits — plain arithmetic, so the loops vectorise
+    where ``math.exp`` (a libm call) does not."""
+    m = x.shape[0]
+    for j in range(m):
+        xj = max(x[j], -708.0)
+        k = math.floor(xj * _LOG2E + 0.5)
+        y = (xj - k * _LN2_HI) - k * _LN2_LO
+        p = 1.0 / 479001600.0
+        p = p * y + 1.0 / 39916800.0
+        p = p * y + 1.0 / 3628800.0
+        p = p * y + 1.0 / 362880.0
+        p = p * y + 1.0 / 40320.0
+        p = p * y + 1.0 / 5040.0
+        p = p * y + 1.0 / 720.0
+        p = p * y + 1.0 / 120.0
+        p = p * y + 1.0 / 24.0
+        p = p * y + 1.0 / 6.0
+        p = p * y + 0.5
+        p = p * y + 1.0
+        p = p * y + 1.0
+        out[j] = p if x[j] > -708.0 else 0.0
+        kbits[j] = (np.int64(k) + 1023) << 52
+    scale = kbits.view(np.float64)
+    for j in range(m):
+        out[j] *= scale[j]
+
+
+@njit(**_JIT)
+def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp):  # pragma: no cover - compiled
     """Backward pass of the robust score for one block: readings ``zc (B, m)`` (minus the prior
-    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), ``log_out (B, m)``
-    (``log(eps u)``, ``-inf`` for ``eps = 0``); adds each particle's score to ``total (m,)`` and
-    writes outlier responsibilities ``resp (B, m)``."""
+    mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), the outlier term ``out_w (B, m)``
+    (``eps u`` when ``linear``, else ``log(eps u)``, ``-inf`` for ``eps = 0``); adds each
+    particle's score to ``total (m,)`` and writes outlier responsibilities ``resp (B, m)``."""
     b, m = zc.shape
-    linear = log_out[0, 0] > -math.inf  # eps > 0
     c_in = math.exp(log_in) / math.sqrt(2.0 * math.pi)
-    u_lin = np.exp(log_out) if linear else log_out
     prod = np.ones(m)
     count = 0
     M0 = xf[b - 1, 0].copy(); M1 = xf[b - 1, 1].copy(); M2 = xf[b - 1, 2].copy()  # noqa: E702
@@ -246,29 +284,35 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pra
     sk = np.empty(m)
     e = np.empty(m)
     rho = np.empty(m)
+    inv_s = np.empty(m)
+    xarg = np.empty(m)
+    gauss = np.empty(m)
+    kbits = np.empty(m, dtype=np.int64)
     for i in range(b - 1, -1, -1):
         zi = zc[i]
         vi = v[i]
         oi = ok[i]
-        lo_i = log_out[i]
-        u_i = u_lin[i]
+        u_i = out_w[i]
         for j in range(m):
             sk[j] = S00[j] + vi[j]
             e[j] = oi[j] * (zi[j] - M0[j])
         if linear:
-            # the mixture in linear space: one exp and one sqrt per reading, the logarithm of the
-            # product of _LOG_EVERY factors once (each factor lies between eps u > 0 and the
-            # largest inlier density, so a few multiply far inside the float64 range)
+            # the mixture in linear space, branch-free so that the loop vectorises: the Gaussian
+            # factor through _exp_into (a vectorisable exp), the logarithm of the product of
+            # _LOG_EVERY factors once (each factor lies between eps u > 0 and the largest inlier
+            # density, so a few multiply far inside the float64 range)
             for j in range(m):
-                if oi[j] != 0.0:
-                    n_in = c_in * math.exp(-0.5 * e[j] * e[j] / sk[j]) / math.sqrt(sk[j])
-                    mix = n_in + u_i[j]
-                    prod[j] *= mix
-                    rho[j] = n_in / mix
-                    resp[i, j] = 1.0 - rho[j]
-                else:
-                    rho[j] = 0.0
-                    resp[i, j] = 0.0
+                inv_s[j] = 1.0 / sk[j]
+                xarg[j] = -0.5 * e[j] * e[j] * inv_s[j]
+            _exp_into(xarg, gauss, kbits)
+            for j in range(m):
+                o = oi[j]
+                n_in = c_in * gauss[j] * math.sqrt(inv_s[j])
+                mix = n_in + u_i[j]
+                prod[j] *= o * mix + (1.0 - o)
+                r_ = o * n_in / mix
+                rho[j] = r_
+                resp[i, j] = o - r_
             count += 1
             if count == _LOG_EVERY or i == 0:
                 for j in range(m):
@@ -279,7 +323,7 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, log_out, total, resp):  # pra
             for j in range(m):  # eps = 0: the Gaussian term in log space (no outlier floor)
                 if oi[j] != 0.0:
                     l_in = log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
-                    lo_ = lo_i[j]
+                    lo_ = u_i[j]
                     hi_ = max(l_in, lo_)
                     term = hi_ + math.log(math.exp(l_in - hi_) + math.exp(lo_ - hi_))
                     total[j] += term
@@ -375,6 +419,12 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
     ushared = log_u.shape[0] == 1
     want = resp.shape[0] == n  # write the responsibilities (else resp is (0, B))
     log_in = math.log1p(-eps)
+    linear = eps > 0.0
+    # the outlier term per row of log_u: eps u in linear space (eps > 0), else log(eps u) = -inf
+    w_u = np.empty(log_u.shape)
+    for k in range(log_u.shape[0]):
+        for i in range(b):
+            w_u[k, i] = eps * math.exp(log_u[k, i]) if linear else -math.inf
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
         lo = blk * _BLOCK
@@ -385,7 +435,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         zc = np.empty((b, m))
         vv = np.empty((b, m))
         ok = np.empty((b, m))
-        log_out = np.empty((b, m))
+        out_w = np.empty((b, m))
         for j in range(m):
             jj = lo + j
             mu = mean[jj]
@@ -393,7 +443,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
             vr = 0 if vshared else jj
             ur = 0 if ushared else jj
             for i in range(b):
-                log_out[i, j] = math.log(eps) + log_u[ur, i] if eps > 0.0 else -math.inf
+                out_w[i, j] = w_u[ur, i]
                 r[i, j] = v[jj, i] / s
                 vv[i, j] = v[jj, i]
                 if valid[vr, i]:
@@ -409,7 +459,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         _filter_store(y, r, ok, A, Q, P0, xf, pf)
         total = np.zeros(m)
         rb = np.empty((b, m))
-        _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, log_out, total, rb)
+        _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, out_w, linear, total, rb)
         for j in range(m):
             out[lo + j] = total[j]
         if want:
