@@ -65,6 +65,8 @@ def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_ma
     inv = 1.0 / res
     kk = t_bins / (2 * math.pi)
     wp = float(w + 2)
+    tf = float(t_bins)
+    inv_t = 1.0 / tf
     for i in prange(p):
         fx = math.floor(g[i, 0] * inv)
         fy = math.floor(g[i, 1] * inv)
@@ -82,24 +84,31 @@ def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_ma
         fv = pv - r0
         c0 = min(max(c0, -1.0), float(w)) + 1.0
         r0 = min(max(r0, -1.0), float(h)) + 1.0
-        bases = np.empty(4, dtype=np.int64)
-        wcs = np.empty(4, dtype=np.float64)
+        # the 4 cell centres (row-major: (r0, c0), (r0, c0+1), (r0+1, c0), (r0+1, c0+1)); an
+        # uncovered one gets weight 0 (and row 0, never read with weight)
+        wr0 = h + 1.0
+        wc0 = w + 1.0
+        f00 = min(r0, wr0) * wp + min(c0, wc0)
+        f01 = min(r0, wr0) * wp + min(c0 + 1.0, wc0)
+        f10 = min(r0 + 1.0, wr0) * wp + min(c0, wc0)
+        f11 = min(r0 + 1.0, wr0) * wp + min(c0 + 1.0, wc0)
+        n0 = np.int64(cell_row[np.int64(f00)])
+        n1 = np.int64(cell_row[np.int64(f01)])
+        n2 = np.int64(cell_row[np.int64(f10)])
+        n3 = np.int64(cell_row[np.int64(f11)])
+        w0 = (1.0 - fu) * (1.0 - fv) if n0 >= 0 else 0.0
+        w1 = fu * (1.0 - fv) if n1 >= 0 else 0.0
+        w2 = (1.0 - fu) * fv if n2 >= 0 else 0.0
+        w3 = fu * fv if n3 >= 0 else 0.0
         total = 0.0
-        n = 0
-        for dr in range(2):
-            for dc in range(2):
-                wu = fu if dc == 1 else 1.0 - fu
-                wv = fv if dr == 1 else 1.0 - fv
-                wc = wu * wv
-                flat = min(r0 + float(dr), float(h + 1)) * wp + min(c0 + float(dc), float(w + 1))
-                nrow = np.int64(cell_row[np.int64(flat)])
-                if nrow < 0:
-                    wc = 0.0
-                    nrow = 0
-                total = total + wc
-                bases[n] = nrow * t_bins
-                wcs[n] = wc
-                n += 1
+        total = total + w0
+        total = total + w1
+        total = total + w2
+        total = total + w3
+        b0 = max(n0, 0) * t_bins * 2
+        b1 = max(n1, 0) * t_bins * 2
+        b2 = max(n2, 0) * t_bins * 2
+        b3 = max(n3, 0) * t_bins * 2
         if not total > 0:
             total = 1.0
         u = g[i, 2] * kk
@@ -107,21 +116,32 @@ def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_ma
             bf = u + angles[j] * kk
             lo = math.floor(bf)
             ft = bf - lo
-            k0 = np.int64(lo) % t_bins
-            if k0 < 0:
+            # lo mod t_bins without an integer division (|lo| is a few t_bins at most)
+            k0 = np.int64(lo - tf * math.floor(lo * inv_t))
+            if k0 >= t_bins:
+                k0 -= t_bins
+            elif k0 < 0:
                 k0 += t_bins
-            k1 = (k0 + 1) % t_bins
+            k1 = k0 + 1
+            if k1 >= t_bins:
+                k1 = 0
+            e0 = 2 * k0
+            e1 = 2 * k1
+            wa = 1.0 - ft
             mean = 0.0
             var = 0.0
             for q in range(4):
-                for s in range(2):
-                    kq = k0 if s == 0 else k1
-                    wq = 1.0 - ft if s == 0 else ft
-                    idx = (bases[q] + kq) * 2
-                    m = min(float(table[idx]) * scale, range_max)
-                    sd = float(table[idx + 1]) * scale
-                    wgt = wcs[q] * wq
-                    mean = mean + wgt * m
-                    var = var + wgt * (sd * sd)
+                bq = b0 if q == 0 else (b1 if q == 1 else (b2 if q == 2 else b3))
+                wc = w0 if q == 0 else (w1 if q == 1 else (w2 if q == 2 else w3))
+                m = min(float(table[bq + e0]) * scale, range_max)
+                sd = float(table[bq + e0 + 1]) * scale
+                wgt = wc * wa
+                mean = mean + wgt * m
+                var = var + wgt * (sd * sd)
+                m = min(float(table[bq + e1]) * scale, range_max)
+                sd = float(table[bq + e1 + 1]) * scale
+                wgt = wc * ft
+                mean = mean + wgt * m
+                var = var + wgt * (sd * sd)
             out_mean[i, j] = min(mean / total, range_max)
             out_var[i, j] = var / total
