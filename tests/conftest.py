@@ -48,6 +48,21 @@ def shared_file(shared_datasets):
     return get
 
 
+_CONFIGS_REGISTERED = False
+
+
+def _register_configs_once() -> None:
+    """The experiments' structured configs in Hydra's ConfigStore (``register_configs``), stored
+    once per session: the store is a process-wide singleton that nothing in the tests clears, and
+    storing them again (~50 ms) on each of the ~150 compose blocks only repeated the same work."""
+    global _CONFIGS_REGISTERED
+    if not _CONFIGS_REGISTERED:
+        from gbptorch.experiments.configs import register_configs
+
+        register_configs()
+        _CONFIGS_REGISTERED = True
+
+
 @contextlib.contextmanager
 def hydra_on_conf():
     """Hydra initialised on the project's ``conf/`` for ``compose`` within the block (any scope);
@@ -56,9 +71,7 @@ def hydra_on_conf():
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
 
-    from gbptorch.experiments.configs import register_configs
-
-    register_configs()  # the experiments' structured configs (ConfigStore)
+    _register_configs_once()
     GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(REPO_ROOT / "conf"), version_base="1.3"):
