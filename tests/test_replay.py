@@ -85,6 +85,16 @@ def _rows(path: Path) -> list[dict]:
 
 
 @pytest.fixture()
+def no_figures(monkeypatch):
+    """Speed only: the replay's two figures are not drawn (test_replay_tracks_synthetic_log and
+    test_replay_global_and_explicit_init check them)."""
+    from gbptorch.experiments import replay
+
+    monkeypatch.setattr(replay, "_plot_steps", lambda *a, **k: None)
+    monkeypatch.setattr(replay, "_plot_trajectory", lambda *a, **k: None)
+
+
+@pytest.fixture()
 def recorded(monkeypatch):
     """Every UpdateInfo ParticleFilter.update returns (and stores in last_update), in order."""
     infos: list[UpdateInfo] = []
@@ -100,8 +110,8 @@ def recorded(monkeypatch):
     return infos
 
 
-def test_replay_tracks_synthetic_log(hydra_conf, files, tmp_path, sim_run, recorded, monkeypatch):
-    cfg = compose(config_name="config", overrides=_overrides(files))
+def test_replay_tracks_synthetic_log(hydra_conf, compose_quick, files, tmp_path, sim_run, recorded, monkeypatch):
+    cfg = compose_quick(*_overrides(files))
     results = train_eval.run_experiment(cfg, tmp_path)
     rows = _rows(tmp_path / "trajectory_likelihood_field.csv")
     assert len(rows) == STEPS
@@ -137,19 +147,19 @@ def test_replay_tracks_synthetic_log(hydra_conf, files, tmp_path, sim_run, recor
     put = common.ResultsStore.put
     monkeypatch.setattr(common.ResultsStore, "put",
                         lambda self, key, *a, **k: (puts.append(key), put(self, key, *a, **k)))
-    again = train_eval.run_experiment(compose(config_name="config", overrides=_overrides(files)), tmp_path)
+    again = train_eval.run_experiment(compose_quick(*_overrides(files)), tmp_path)
     assert puts == []
     assert again["summary"] == results["summary"]
     # another particle count is another run
-    train_eval.run_experiment(compose(config_name="config", overrides=_overrides(files)[:-3] + [
+    train_eval.run_experiment(compose_quick(*_overrides(files)[:-3] + [
         "experiment.num_particles=150", "experiment.num_beams=31", "experiment.caster=exact",
         "experiment.max_steps=5"]), tmp_path)
     assert puts == ["likelihood_field"]
     assert len(_rows(tmp_path / "trajectory_likelihood_field.csv")) == 5
 
 
-def test_replay_builds_the_map_from_the_log(hydra_conf, files, tmp_path):
-    cfg = compose(config_name="config", overrides=_overrides(files, "experiment.map=build", "experiment.stride=2",
+def test_replay_builds_the_map_from_the_log(hydra_conf, compose_quick, no_figures, files, tmp_path):
+    cfg = compose_quick(*_overrides(files, "experiment.map=build", "experiment.stride=2",
                                                              "experiment.start=1", "experiment.map_stride=2"))
     results = train_eval.run_experiment(cfg, tmp_path)
     assert (tmp_path / "map.yaml").exists() and (tmp_path / "map.pgm").exists()
@@ -158,9 +168,9 @@ def test_replay_builds_the_map_from_the_log(hydra_conf, files, tmp_path):
     assert results["summary"]["likelihood_field"]["mean_error"] < 0.2
 
 
-def test_replay_global_and_explicit_init(hydra_conf, files, tmp_path, sim_run):
+def test_replay_global_and_explicit_init(hydra_conf, compose_quick, files, tmp_path, sim_run):
     pose = sim_run.true_poses[0].tolist()
-    cfg = compose(config_name="config", overrides=_overrides(
+    cfg = compose_quick(*_overrides(
         files, "experiment.ground_truth=none", f"experiment.init=[{pose[0]},{pose[1]},{pose[2]}]",
         "experiment.max_steps=10"))
     results = train_eval.run_experiment(cfg, tmp_path)
@@ -170,7 +180,7 @@ def test_replay_global_and_explicit_init(hydra_conf, files, tmp_path, sim_run):
     assert (tmp_path / "replay_likelihood_field.png").exists()
     # init=truth without ground truth is a clear error
     with pytest.raises(ValueError, match="experiment.init=truth needs ground truth"):
-        train_eval.run_experiment(compose(config_name="config", overrides=_overrides(
+        train_eval.run_experiment(compose_quick(*_overrides(
             files, "experiment.ground_truth=none")), tmp_path / "b")
 
 
@@ -252,10 +262,10 @@ def test_replay_intel_log_with_the_defaults(hydra_conf, shared_file, tmp_path, m
         assert 0 < learned["calibration"]["outlier_probability"] < 0.5
 
 
-def test_replay_learns_the_motion_noise_and_records_it(hydra_conf, files, tmp_path):
+def test_replay_learns_the_motion_noise_and_records_it(hydra_conf, compose_quick, no_figures, files, tmp_path):
     """Motion fitted on the records between the tracked ones, written next to the results with
     the model's calibration; config.yaml names the map actually used, not the map group's."""
-    cfg = compose(config_name="config", overrides=_overrides(files, "experiment.stride=2", "experiment.start=1",
+    cfg = compose_quick(*_overrides(files, "experiment.stride=2", "experiment.start=1",
                                                              "experiment.num_beams=500", "experiment.max_steps=15"))
     results = train_eval.run_experiment(cfg, tmp_path)
     fit = results["motion_fit"]
@@ -268,12 +278,12 @@ def test_replay_learns_the_motion_noise_and_records_it(hydra_conf, files, tmp_pa
     saved = (tmp_path / "config.yaml").read_text()
     assert f"experiment.map={files['map']}" in saved and "office(" not in saved
     # motion=config: the filter group's motion, nothing fitted
-    off = train_eval.run_experiment(compose(config_name="config", overrides=_overrides(
+    off = train_eval.run_experiment(compose_quick(*_overrides(
         files, "experiment.motion=config", "experiment.max_steps=5")), tmp_path / "config")
     assert off["motion_fit"] is None
 
 
-def test_replay_of_a_bag_with_a_ground_truth_topic(hydra_conf, files, tmp_path, sim_run):
+def test_replay_of_a_bag_with_a_ground_truth_topic(hydra_conf, compose_quick, no_figures, files, tmp_path, sim_run):
     pytest.importorskip("rosbags")
     from test_rosbag import Bag, ns_of
 
@@ -289,7 +299,7 @@ def test_replay_of_a_bag_with_a_ground_truth_topic(hydra_conf, files, tmp_path, 
             "/tf_static": [(ns_of(0.0), bag.tf(ns_of(0.0), [("base_link", "laser", (0.0, 0.0, 0.0), 0.0)]))]}
     path = bag.write(msgs)
     over = [o for o in _overrides(files) if not o.startswith(("experiment.log=", "experiment.range_max"))]
-    cfg = compose(config_name="config", overrides=over + [f"experiment.log={path}",
+    cfg = compose_quick(*over + [f"experiment.log={path}",
                                                           "experiment.ground_truth=/ground_truth"])
     results = train_eval.run_experiment(cfg, tmp_path / "out")
     assert results["ground_truth"] is True and results["motion_fit"]["fitted_on"] == "the tracked records"
@@ -299,7 +309,7 @@ def test_replay_of_a_bag_with_a_ground_truth_topic(hydra_conf, files, tmp_path, 
     err = torch.tensor([float(r["position_error"]) for r in rows])
     assert float(err.mean()) < 0.15, err
     with pytest.raises(ValueError, match="experiment.ground_truth=/gt: .*no topic '/gt'"):
-        train_eval.run_experiment(compose(config_name="config", overrides=over + [
+        train_eval.run_experiment(compose_quick(*over + [
             f"experiment.log={path}", "experiment.ground_truth=/gt"]), tmp_path / "bad")
 
 
