@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose
 from omegaconf import OmegaConf
 
 from gbptorch.experiments import common, timing
@@ -93,7 +92,7 @@ def test_full_gp_equals_the_reduced_model_with_rep117_beams(room):
         timing.full_log_likelihood(m, scan, casts)
 
 
-def test_timing_through_compose_both_parts_and_resume(hydra_conf, tmp_path, monkeypatch):
+def test_timing_through_compose_both_parts_and_resume(hydra_conf, compose_quick, tmp_path, monkeypatch):
     base = ROOM + ["experiment=timing", "sensor=laser_31", "experiment.models=[likelihood_field]",
                    "experiment.num_beams=8", "experiment.num_particles=[10]", "experiment.repeats=1",
                    "experiment.warmup=0", "experiment.likelihood.beams=[6,10]", "experiment.likelihood.samples=3",
@@ -101,7 +100,7 @@ def test_timing_through_compose_both_parts_and_resume(hydra_conf, tmp_path, monk
                    "experiment.likelihood.warmup=0", "experiment.likelihood.full_max_points=100",
                    "experiment.likelihood.solvers=[full,state_space]"]
     out = tmp_path / "run"
-    res = _run_experiment(compose(config_name="config", overrides=base), out)
+    res = _run_experiment(compose_quick(*base), out)
     assert set(res["units"]) == {"likelihood_field/10", "likelihood/full/6", "likelihood/full/10",
                                  "likelihood/state_space/6", "likelihood/state_space/10",
                                  "likelihood/dense/6", "likelihood/dense/10"}  # + the reference
@@ -117,9 +116,10 @@ def test_timing_through_compose_both_parts_and_resume(hydra_conf, tmp_path, monk
     put = common.ResultsStore.put
     monkeypatch.setattr(common.ResultsStore, "put", lambda self, key, *a, **k: computed.append(key) or
                         put(self, key, *a, **k))
-    _run_experiment(compose(config_name="config", overrides=base), out)
+    monkeypatch.setattr(timing, "_plot", lambda *a, **k: None)  # speed only: the figure was checked above
+    _run_experiment(compose_quick(*base), out)
     assert computed == []
-    _run_experiment(compose(config_name="config", overrides=base + ["experiment.likelihood.particles=3"]), out)
+    _run_experiment(compose_quick(*base, "experiment.likelihood.particles=3"), out)
     assert computed and all(k.startswith("likelihood/") for k in computed)
     assert len(computed) == 6
 
@@ -146,8 +146,8 @@ def test_bad_likelihood_settings_are_value_errors_naming_the_key(hydra_conf, com
     assert not (tmp_path / "results.json").exists()
 
 
-def test_default_config_runs_the_likelihood_study(hydra_conf):
-    e = compose(config_name="config", overrides=["experiment=timing"]).experiment
+def test_default_config_runs_the_likelihood_study(hydra_conf, compose_quick):
+    e = compose_quick("experiment=timing").experiment
     assert list(e.likelihood.solvers) == ["full", "dense", "state_space"]
     assert e.likelihood.full_max_points < e.likelihood.samples * max(e.likelihood.beams)  # the full GP is cut off
 
