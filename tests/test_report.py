@@ -110,7 +110,7 @@ def _write_replay_inputs(d: Path) -> dict:
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory, train_eval_here, tiny_compare):
+def study(tmp_path_factory, train_eval_here, tiny_compare, compose_quick):
     """A folder holding: a tracking multirun (seed=0,1 x num_runs=2,0: jobs 1 and 3 fail; the
     ``train_eval.py -m`` command line run in this process), one tiny run of every other
     experiment, a copy of a job with a corrupt results.json and an interrupted job (``.hydra``
@@ -132,11 +132,11 @@ def study(tmp_path_factory, train_eval_here, tiny_compare):
         assert "2 of 4 jobs failed" in proc.stderr
         with _Hydra():
             for name, overrides in RUNS.items():
-                run_experiment(compose(config_name="config", overrides=overrides), root / "runs" / name)
+                run_experiment(compose_quick(*overrides), root / "runs" / name)
             replay_run = ["experiment=replay", f"experiment.log={inputs['log']}", f"experiment.map={inputs['map']}",
                           "experiment.models=[likelihood_field,beam]", "experiment.range_max=8.0",
                           "experiment.num_particles=100", "experiment.num_beams=31", "experiment.caster=exact"]
-            run_experiment(compose(config_name="config", overrides=replay_run), root / "runs" / "replay")
+            run_experiment(compose_quick(*replay_run), root / "runs" / "replay")
     shutil.copytree(tiny_compare["dir"], root / "runs" / "compare")
     shutil.copytree(sweep / "0", root / "broken")
     (root / "broken" / "results.json").write_text('{"signature": {"seed": 0}, "units": {')
@@ -330,12 +330,14 @@ def test_command_line_main(study, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------ stale units, duplicates, unknown
-def test_units_a_rerun_no_longer_asks_for_and_duplicates_are_left_out(hydra_conf, tmp_path):
+def test_units_a_rerun_no_longer_asks_for_and_duplicates_are_left_out(hydra_conf, compose_quick, tmp_path,
+                                                                       monkeypatch):
     from train_eval import run_experiment
 
+    monkeypatch.setattr(tracking_mod, "_plot", lambda *a, **k: None)  # speed only: the report reads results.json
     run = tmp_path / "run"
-    run_experiment(compose(config_name="config", overrides=[*TRACK, "experiment.num_runs=2"]), run)
-    run_experiment(compose(config_name="config", overrides=[*TRACK, "experiment.num_runs=1"]), run)
+    run_experiment(compose_quick(*TRACK, "experiment.num_runs=2"), run)
+    run_experiment(compose_quick(*TRACK, "experiment.num_runs=1"), run)
     assert len(json.loads((run / "results.json").read_text())["units"]) == 4  # run 1's units stay on disk
     shutil.copytree(run, tmp_path / "copy")
     skipped: list = []
@@ -389,20 +391,22 @@ def _units(run: Path) -> dict:
     return {k: {f: v for f, v in u.items() if f != "seconds_per_iteration"} for k, u in units.items()}
 
 
-def test_rerun_reuses_units_and_a_changed_model_setting_recomputes_them(hydra_conf, tmp_path, track_calls):
+def test_rerun_reuses_units_and_a_changed_model_setting_recomputes_them(hydra_conf, compose_quick, tmp_path,
+                                                                        track_calls, monkeypatch):
     from train_eval import run_experiment
 
+    monkeypatch.setattr(tracking_mod, "_plot", lambda *a, **k: None)  # speed only: no figure is checked here
     run = tmp_path / "run"
     base = [*TRACK, "experiment.num_runs=2"]
-    run_experiment(compose(config_name="config", overrides=base), run)
+    run_experiment(compose_quick(*base), run)
     assert sorted(track_calls) == ["beam", "beam", "likelihood_field", "likelihood_field"]
     first = _units(run)
     # the same config: every unit reused, nothing computed
     track_calls.clear()
-    run_experiment(compose(config_name="config", overrides=base), run)
+    run_experiment(compose_quick(*base), run)
     assert track_calls == [] and _units(run) == first
     # a changed beam-model setting: the beam units are recomputed, the likelihood-field ones reused
-    run_experiment(compose(config_name="config", overrides=[*base, "model_library.beam.sigma_hit=0.35"]), run)
+    run_experiment(compose_quick(*base, "model_library.beam.sigma_hit=0.35"), run)
     assert track_calls == ["beam", "beam"]
     changed = _units(run)
     for key in ("likelihood_field/31/0", "likelihood_field/31/1"):
@@ -411,7 +415,7 @@ def test_rerun_reuses_units_and_a_changed_model_setting_recomputes_them(hydra_co
         assert changed[key]["position_error"] != first[key]["position_error"]
     # back to the first config: recomputed again, and the same numbers as the first time
     track_calls.clear()
-    run_experiment(compose(config_name="config", overrides=base), run)
+    run_experiment(compose_quick(*base), run)
     assert track_calls == ["beam", "beam"]
     assert _units(run) == first
 
@@ -459,8 +463,8 @@ def _perturbed(key, value):
     pytest.param(True, marks=pytest.mark.e2e, id="computed"),  # each rerun really computes what it does not reuse
     pytest.param(False, id="probed"),  # each rerun stops where it would compute (conftest's ResumeProbe)
 ])
-def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_conf, tmp_path, track_calls,
-                                                                         monkeypatch, request, compute):
+def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_conf, compose_quick, tmp_path,
+                                                                         track_calls, monkeypatch, request, compute):
     """Perturb every leaf of the resolved configuration a tracking run reads, rerun into a copy of
     the finished folder: the units must be recomputed (or the value rejected), never reused;
     the settings in _REUSE must be reused. ``probed``: the same decision, ``ResultsStore.has``
@@ -477,8 +481,8 @@ def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_co
 
     base = [*TRACK, "experiment.num_runs=1", "experiment.max_steps=3"]
     done = tmp_path / "base"
-    run_experiment(compose(config_name="config", overrides=base), done)
-    cfg = OmegaConf.to_container(compose(config_name="config", overrides=base), resolve=True)
+    run_experiment(compose_quick(*base), done)
+    cfg = OmegaConf.to_container(compose_quick(*base), resolve=True)
     cases = {k: _perturbed(k, v) for k, v in _leaves(cfg) if not k.startswith(_UNUSED) and k not in _REUSE}
     cases = {k: v for k, v in cases.items() if v is not None}
     assert {"map.seed", "sensor.noise.sigma_hit", "sensor.range_max", "filter.motion.alpha1", "seed", "dtype",
@@ -492,7 +496,7 @@ def test_every_setting_the_results_depend_on_is_in_the_resume_signature(hydra_co
     else:  # the composed base with the one value set as Hydra parses the override (composing is ~0.1 s)
         from hydra.core.override_parser.overrides_parser import OverridesParser
 
-        parser, composed = OverridesParser.create(), compose(config_name="config", overrides=base)
+        parser, composed = OverridesParser.create(), compose_quick(*base)
 
         def configure(key, value):
             cfg = copy.deepcopy(composed)
