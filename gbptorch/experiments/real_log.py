@@ -127,7 +127,7 @@ def make_model(setup: LogSetup, name: str, beams: int, cache_dir: Optional[str] 
 
 
 def track_log(filt, odometry: Tensor, scans, steps: Sequence[int], calibration_steps: int = CALIBRATION_STEPS,
-              source: str = "the log") -> tuple[Tensor, list, dict]:
+              source: str = "the log", timings: Optional[dict] = None) -> tuple[Tensor, list, dict]:
     """Run any filter (:class:`~gbptorch.filters.Filter`) over the records ``steps`` from its
     current belief: predict with the odometry between consecutive records, update with each
     scan. After the first ``calibration_steps`` updates the model learns its per-log settings
@@ -135,7 +135,8 @@ def track_log(filt, odometry: Tensor, scans, steps: Sequence[int], calibration_s
     goes on with them (``0``: the model as it is).
 
     Returns ``(estimates (len(steps), 3) float64, the UpdateInfo of each update, the learned
-    values)``."""
+    values)``; ``timings``, a dict if given, gets ``calibration_seconds`` (a one-off cost, apart
+    from the filter's time per step)."""
     steps = [int(i) for i in steps]
     k = min(int(calibration_steps), len(steps))
     est, infos, learned = [], [], {}
@@ -146,16 +147,20 @@ def track_log(filt, odometry: Tensor, scans, steps: Sequence[int], calibration_s
         est.append(filt.estimate()[0].to(torch.float64).cpu())
         if j + 1 == k and hasattr(filt.model, "calibrate"):
             first = torch.tensor(steps[:k])
+            t0 = time.perf_counter()
             learned = filt.model.calibrate(scans[first], torch.stack(est).to(torch.float32),
                                            source=f"the first {k} scans of {source} at the filter's estimates")
+            if timings is not None:
+                timings["calibration_seconds"] = time.perf_counter() - t0
     return torch.stack(est), infos, learned
 
 
 def track(setup: LogSetup, model, beams: int, seed: int, particles: int = 500,
           calibration_steps: int = CALIBRATION_STEPS) -> dict[str, Any]:
     """Track the odd records (module docstring); returns per-step position and heading errors
-    (``(T,)`` float64), the ESS per step, the seconds per step, the re-initialisations and the
-    model's learned values. The model's state (what ``calibrate`` learns during the run) is
+    (``(T,)`` float64), the ESS per step, the milliseconds per step (predict and update; the
+    one-off calibration is ``calibration_seconds``), the re-initialisations and the model's
+    learned values. The model's state (what ``calibrate`` learns during the run) is
     restored afterwards, so each seed starts from the same model whatever ran before it."""
     saved = {k: v.detach().clone() for k, v in model.state_dict().items()}
     try:
@@ -170,13 +175,16 @@ def _track(setup: LogSetup, model, beams: int, seed: int, particles: int, calibr
     idx = [int(i) for i in setup.track_index]
     pf.initialize_gaussian(setup.truth[idx[0]], torch.tensor(INIT_STD, dtype=torch.float64) ** 2)
     t0 = time.perf_counter()
-    est, infos, learned = track_log(pf, setup.odometry, sub, idx, calibration_steps, source=setup.name)
-    secs = time.perf_counter() - t0
+    timings = {"calibration_seconds": 0.0}
+    est, infos, learned = track_log(pf, setup.odometry, sub, idx, calibration_steps, source=setup.name,
+                                    timings=timings)
+    secs = time.perf_counter() - t0 - timings["calibration_seconds"]
     g = setup.truth[idx]
     pos = torch.linalg.vector_norm(est[:, :2] - g[:, :2], dim=-1)
     head = wrap_angle(est[:, 2] - g[:, 2]).abs()
     return dict(pos=pos, head=head, ess=torch.tensor([i.ess for i in infos], dtype=torch.float64),
-                ms_per_step=1000.0 * secs / len(idx), reinit=pf.num_reinitializations, learned=learned,
+                ms_per_step=1000.0 * secs / len(idx), calibration_seconds=timings["calibration_seconds"],
+                reinit=pf.num_reinitializations, learned=learned,
                 degenerate=dict(pf.degenerate.counts))
 
 
@@ -251,4 +259,5 @@ def summarize(runs: list[dict], converge_after: int = 20, far: float = 0.5) -> d
                 runs_over_1m=int(sum(w > 1.0 for w in worst)),
                 mean_ess=float(torch.cat([r["ess"] for r in runs]).mean()),
                 ms_per_step=sum(r["ms_per_step"] for r in runs) / len(runs),
+                calibration_seconds=float(np.median([r.get("calibration_seconds", 0.0) for r in runs])),
                 learned=[r["learned"] for r in runs if r["learned"]])
