@@ -257,8 +257,11 @@ def office_run61():
 
 @pytest.fixture(scope="module")
 def office_lut(office_run61):
-    """The LUT caster of the office (about 2 s to build), shared by the beam model and the GBP."""
-    return make_caster("lut", office_run61.grid, 10.0)
+    """The LUT caster of the office, shared by the beam model and the GBP: 36 heading bins (10
+    degrees) instead of the default 108, a third of the build time (about 1 s instead of 2 s), and
+    still far inside the tracking bound (beam model mean error 0.03-0.04 m over filter seeds 0-3,
+    0.03 m with 108 bins)."""
+    return make_caster("lut", office_run61.grid, 10.0, theta_bins=36)
 
 
 def test_tracking_likelihood_field_office(office_run61):
@@ -274,10 +277,11 @@ def test_tracking_beam_model_office(office_run61, office_lut):
 
 def test_tracking_gbp_model_office(office_run61, office_lut):
     """The GBP plugs into the filter like any other model (scans with outlier processes, so its
-    outlier-robust likelihood is on). Its moment table has 90 heading bins (4 degrees, interpolated)
-    instead of the default 360: a quarter of the build time (most of this test's), the same tracking
-    (mean error 0.014 m vs 0.012 m measured)."""
-    model = GBPModel(office_lut, samples=8, outlier_probability=0.05, moment_options=dict(theta_bins=90))
+    outlier-robust likelihood is on). Its moment table has 36 heading bins (10 degrees, interpolated)
+    instead of the default 360: a tenth of the build time (most of this test's), and tracking still
+    far inside the bound (mean error 0.029-0.031 m over filter seeds 0-3, max 0.12 m; 0.017 m with
+    90 bins)."""
+    model = GBPModel(office_lut, samples=8, outlier_probability=0.05, moment_options=dict(theta_bins=36))
     errs, pf = _track(office_run61, model, 300, seed=0)
     assert errs.mean() < 0.15 and pf.num_reinitializations == 0
 
