@@ -313,8 +313,9 @@ class TableMoments(MomentSource):
             self._table = MomentTable(self.caster.grid, self.range_max, sigma_x=[float(v) for v in self.sigma_x], **kw)
 
     def moments(self, sensor_poses: Tensor, angles: Tensor) -> tuple[Tensor, Tensor]:
-        mean, var = self.table.moments(sensor_poses, angles.to(sensor_poses.dtype))
-        return mean.to(torch.float64), var.to(torch.float64)
+        # float64 in: the table's kernels compute in float64 and write the moments in the poses' dtype
+        return self.table.moments(sensor_poses.to(torch.float64), angles.to(device=sensor_poses.device,
+                                                                            dtype=torch.float64))
 
     def describe(self) -> dict:
         out = dict(super().describe(), table={k: (str(v) if not isinstance(v, (int, float, bool, type(None)))

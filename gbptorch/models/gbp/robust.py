@@ -109,6 +109,9 @@ def mix_hypotheses(log_probs: Sequence[Tensor], responsibilities: Optional[Seque
     Returns ``(log p (P,), outlier responsibilities (P, B) or None, posterior weights (H, P))``:
     ``log p = logsumexp_h log p_h - log H``; the outlier responsibility of a reading is its
     responsibility under each hypothesis weighted by that hypothesis' posterior."""
+    if len(log_probs) == 1:  # one hypothesis: nothing to mix
+        lp0 = log_probs[0]
+        return lp0, (responsibilities[0] if responsibilities is not None else None), torch.ones_like(lp0)[None]
     lp = torch.stack(list(log_probs))
     total = torch.logsumexp(lp, 0) - math.log(lp.shape[0])
     post = torch.softmax(lp, 0)
