@@ -127,6 +127,38 @@ def compose_quick():
     return quick
 
 
+# ------------------------------------------------------------------------------ the office's layout, drawn once
+@pytest.fixture(scope="session", autouse=True)
+def _office_layout_drawn_once():
+    """Speed only: ``gbptorch.maps.synthetic.office_layout(seed)`` (~50 ms, called ~80 times by the
+    office map and its waypoints in the tests and the experiments they run) is drawn once per seed
+    and each call gets a deep copy of it, so no caller can change another's. The layout itself
+    (seeded, deterministic) is checked unmemoized in tests/test_synthetic_maps.py, which puts the
+    real function back for its tests (``office_layout.__wrapped__``)."""
+    import copy
+    import functools
+
+    from gbptorch.maps import synthetic
+
+    real = synthetic.office_layout
+    drawn: dict = {}
+
+    @functools.wraps(real)
+    def office_layout(seed=0):
+        try:
+            key = (type(seed), seed)
+            hash(key)
+        except TypeError:  # an unhashable seed: nothing to share
+            return real(seed)
+        if key not in drawn:
+            drawn[key] = real(seed)
+        return copy.deepcopy(drawn[key])
+
+    synthetic.office_layout = office_layout
+    yield
+    synthetic.office_layout = real
+
+
 # ------------------------------------------------------------------------------ shared tiny runs
 #: a KL-D study small enough for every test that needs one (``experiment.kld.<key>=...``)
 KLD_TINY = ["bounds=[1.0,5.0,1.0,5.0]", "cell_size=1.0", "heading_bins=4", "samples=4", "num_true_cells=4",

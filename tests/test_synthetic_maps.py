@@ -11,6 +11,16 @@ from gbptorch.maps import OccupancyGrid, cluttered, office, office_waypoints, re
 from gbptorch.maps.synthetic import office_layout
 
 
+@pytest.fixture(autouse=True)
+def _real_office_layout(monkeypatch):
+    """These tests check the layout itself: the real ``office_layout``, not the session's memo
+    of it (tests/conftest.py)."""
+    from gbptorch.maps import synthetic
+
+    monkeypatch.setattr(synthetic, "office_layout", getattr(synthetic.office_layout, "__wrapped__",
+                                                            synthetic.office_layout))
+
+
 @pytest.fixture(scope="module")
 def office0() -> OccupancyGrid:
     return office(seed=0)
