@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import tempfile
 
 import pytest
 import torch
@@ -27,11 +28,17 @@ def make_model(grid=None, range_max=5.0, **kw) -> GBPModel:
     return GBPModel(BruteForceCaster(grid, range_max), **{**CASTS, **kw})
 
 
+#: speed only: the moment tables of TestGBPModel's models (one map, ~20 models) are built once and
+#: then read from this on-disk cache (the table's own cache_dir option)
+_TABLES = tempfile.TemporaryDirectory(prefix="gbptorch_test_tables_")
+
+
 class TestGBPModel(BaseMeasurementModelTestCase):
     """The defaults: moment tables, the unknown-cell mixture, the outlier term, tempering."""
 
     def create_model(self, grid, dtype, device):
-        return GBPModel(BruteForceCaster(grid, self.range_max), moment_options=dict(theta_bins=90)).to(device)
+        return GBPModel(BruteForceCaster(grid, self.range_max),
+                        moment_options=dict(theta_bins=90, cache_dir=_TABLES.name)).to(device)
 
     @pytest.mark.parametrize("dtype", (torch.float32, torch.float64))
     def test_region_log_likelihood(self, dtype):
@@ -400,15 +407,17 @@ def test_outlier_em_recovers_the_rate():
 
 
 def test_calibrate_learns_the_outlier_rate_and_the_range_offset():
+    # six scans (measured over scan seeds 0-3: offset 0.040-0.042, outlier rate 0.099-0.114)
     model = make_model()
-    scans, poses = _real_like_scans(model, rate=0.08, offset=0.04)
-    learned = calibrate(model, scans, poses, source="twelve test scans")
+    scans, poses = _real_like_scans(model, n=6, rate=0.08, offset=0.04)
+    learned = calibrate(model, scans, poses, source="six test scans")
     assert 0.03 < learned["range_offset"] < 0.05
     assert 0.04 < learned["outlier_probability"] < 0.14
-    assert learned["scans"] == 12 and model.learned == learned
-    assert model.calibrate(scans, poses)["source"] == "the scans"
+    assert learned["scans"] == 6 and learned["source"] == "six test scans" and model.learned == learned
+    # the method's default source (on three of the scans: only the bookkeeping is checked here)
+    assert model.calibrate(LaserScan(scans.ranges[:3], scans.angles, 0.02, 5.0), poses[:3])["source"] == "the scans"
     # scans that do not fit the map: the error names the setting and the data
-    bad = LaserScan(torch.rand(12, 61, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 5.0,
+    bad = LaserScan(torch.rand(6, 61, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 5.0,
                     scans.angles, 0.02, 5.0)
     with pytest.raises(GBPFitError, match="outlier_probability.*noise scans"):
         calibrate(make_model(), bad, poses, source="noise scans")
