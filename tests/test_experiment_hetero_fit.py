@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose
 
 from gbptorch.experiments import common, hetero_fit
 from gbptorch.maps import synthetic
@@ -87,8 +86,8 @@ def test_pose_scans_are_seeded_casts_plus_noise():
     assert torch.equal(b, c) and float(b.std(0).min()) > 0.0
 
 
-def test_hetero_fit_through_compose(hydra_conf, tmp_path, monkeypatch):
-    cfg = compose(config_name="config", overrides=ROOM + TINY)
+def test_hetero_fit_through_compose(hydra_conf, compose_quick, tmp_path, monkeypatch):
+    cfg = compose_quick(*ROOM, *TINY)
     out = tmp_path / "run"
     res = _run_experiment(cfg, out)
     for name in ("results.json", "hetero_fit.csv", "hetero_fit.png"):
@@ -110,9 +109,10 @@ def test_hetero_fit_through_compose(hydra_conf, tmp_path, monkeypatch):
     calls = []
     real = hetero_fit.fit_and_score
     monkeypatch.setattr(hetero_fit, "fit_and_score", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(hetero_fit, "_plot", lambda *a, **k: None)  # speed only: the figure was checked above
     again = _run_experiment(cfg, out)
     assert calls == [] and again["units"] == res["units"]
-    more = _run_experiment(compose(config_name="config", overrides=ROOM + TINY + ["experiment.num_poses=3"]), out)
+    more = _run_experiment(compose_quick(*ROOM, *TINY, "experiment.num_poses=3"), out)
     assert len(calls) == 1 and set(more["units"]) == {"pose/0", "pose/1", "pose/2"}
     assert more["units"]["pose/0"] == res["units"]["pose/0"]
 
@@ -169,5 +169,6 @@ def test_failed_pose_is_retried_by_a_rerun(tmp_path, monkeypatch):
     assert res["units"]["pose/0"]["error"] == "RuntimeError: boom" and res["summary"]["fitted_poses"] == 0
     assert not (tmp_path / "hetero_fit.png").exists()  # nothing to plot
     monkeypatch.setattr(hetero_fit, "fit_and_score", real)
+    monkeypatch.setattr(hetero_fit, "_plot", lambda *a, **k: None)  # speed only: no figure is checked below
     res = hetero_fit.run(room, sensor, tmp_path, **args)
     assert "error" not in res["units"]["pose/0"] and res["summary"]["fitted_poses"] == 1
