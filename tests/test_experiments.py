@@ -37,6 +37,7 @@ def sensor_cfg():
 def library(tmp_path_factory):
     lib = {name: model_config(name) for name in MODEL_NAMES}
     lib["gbp"]["samples"] = 4
+    lib["gbp"]["moment_options"] = dict(theta_bins=90)  # a quarter of the default table's build time
     lib["gbp"]["fit"].update(num_poses=3, samples=6, iterations=1, max_iter=10)
     lib["gbp"]["cache_dir"] = str(tmp_path_factory.mktemp("cache"))
     return lib
@@ -161,7 +162,7 @@ def test_region_scores_match_models(room, sensor_cfg, library):
             torch.testing.assert_close(got[t], ref.double(), rtol=1e-5, atol=1e-4, msg=name)
 
 
-def test_kld_end_to_end_and_resume(room, sensor_cfg, library, tmp_path):
+def test_kld_end_to_end_and_resume(room, sensor_cfg, library, tmp_path, monkeypatch):
     names = ["uniform", "beam", "likelihood_field", "gbp"]
     full = kld.run(room, sensor_cfg, tmp_path / "full", models=names, model_library=library, num_beams=[5, 9],
                    **KLD_TINY)
@@ -186,7 +187,9 @@ def test_kld_end_to_end_and_resume(room, sensor_cfg, library, tmp_path):
     for u in res["units"].values():
         assert all(math.isfinite(v) and v >= -1e-9 for v in u["neg_log_q_true_per_cell"])
     assert (tmp_path / "full" / "kld.png").stat().st_size > 5000 and (tmp_path / "full" / "kld.csv").exists()
-    # interrupted run: a subset first, then the full lists in the same folder
+    # interrupted run: a subset first, then the full lists in the same folder (speed only: no figures)
+    monkeypatch.setattr(kld, "_plot", lambda *a, **k: None)
+    monkeypatch.setattr(kld, "_plot_grids", lambda *a, **k: None)
     part = tmp_path / "part"
     kld.run(room, sensor_cfg, part, models=["beam", "gbp"], model_library=library, num_beams=[5], **KLD_TINY)
     first = json.loads((part / "results.json").read_text())
