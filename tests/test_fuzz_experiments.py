@@ -192,6 +192,9 @@ def _multirun(cli, sweep_dir: Path, values: str):
                f"experiment.num_poses={values}")
 
 
+# two Hydra sweeps of train_eval.py (4 jobs): the e2e tier; tests/test_report.py's study runs a sweep with
+# failing jobs in the default tier
+@pytest.mark.e2e
 def test_multirun_with_a_failing_job_exits_nonzero_and_names_it(train_eval_cli, tmp_path):
     proc = _multirun(train_eval_cli, tmp_path / "bad", "-3,1")
     assert proc.returncode != 0, proc.stderr[-3000:]

@@ -238,6 +238,9 @@ def test_config_has_threads_auto(hydra_conf):
 TINY = ["experiment=simulate", "experiment.num_poses=2", "sensor=laser_31"]
 
 
+# a Hydra sweep of train_eval.py (3 jobs): the e2e tier; one job's logged choice is checked in the default tier
+# by test_train_eval_auto_in_a_parallel_sweep
+@pytest.mark.e2e
 def test_train_eval_sets_and_logs_threads_per_job(train_eval_cli, tmp_path):
     """A sweep over threads=1,auto,0: each job logs its choice; the invalid one fails naming threads."""
     sweep = tmp_path / "sweep"
