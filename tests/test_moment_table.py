@@ -59,7 +59,9 @@ def table(grid):
 
 @pytest.fixture(scope="module")
 def free_poses(grid):
-    return grid.sample_free_poses(40, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    # 20 poses x 21 beams: the Monte Carlo reference below (1024 exact casts per pose) is most of
+    # this module's time, and 420 beams pin the medians and 90th percentiles checked below
+    return grid.sample_free_poses(20, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
 
 
 ANGLES = torch.linspace(-math.pi / 2, math.pi / 2, 21, dtype=torch.float64)
@@ -79,14 +81,14 @@ def test_matches_monte_carlo(table, free_poses, reference, interpolate):
     finally:
         table.interpolate = True
     ref_mean, ref_var = reference
-    # the spread is worth modelling here: median reference std ~9 cm, so mm tolerances mean something
+    # the spread is worth modelling here: median reference std ~7 cm, so mm tolerances mean something
     assert float(ref_var.sqrt().median()) > 0.05
     err_mean = (mean - ref_mean).abs()
     err_std = (var.sqrt() - ref_var.sqrt()).abs()
     err_logvar = (torch.log(var + 1e-4) - torch.log(ref_var + 1e-4)).abs()
     # measured (1024-sample reference, standard error of the mean ~3 mm): trilinear median
-    # 0.9 mm / p90 2.9 cm for the mean, 2.2 mm / 4.5 cm for the std; nearest 1.7 cm / 6.6 cm
-    # and 2.5 mm / 6.9 cm
+    # 0.4 mm / p90 2.1 cm for the mean, 1.5 mm / 3.6 cm for the std; nearest 1.6 cm / 7.0 cm
+    # and 1.5 mm / 6.0 cm (40 poses: 0.9 mm / 2.9 cm, 2.1 mm / 4.5 cm; 1.7 cm / 6.4 cm, 2.5 mm / 6.9 cm)
     if interpolate:
         assert float(err_mean.median()) < 0.005
         assert float(torch.quantile(err_mean, 0.9)) < 0.06
@@ -247,7 +249,7 @@ def test_fallback_rows_are_sigma_points_and_counted():
 
 def test_dtype_and_device(table, free_poses):
     m64, v64 = table.moments(free_poses, ANGLES)
-    assert m64.dtype == v64.dtype == torch.float64 and m64.shape == (40, 21)
+    assert m64.dtype == v64.dtype == torch.float64 and m64.shape == (20, 21)
     m32, v32 = table.moments(free_poses.float(), ANGLES.float())
     assert m32.dtype == v32.dtype == torch.float32
     assert torch.allclose(m32.double(), m64, atol=1e-3)
