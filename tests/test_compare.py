@@ -13,13 +13,13 @@ from hydra import compose
 MODELS = ["uniform", "beam", "likelihood_field", "gbp"]
 
 
-def test_default_experiment_is_compare(hydra_conf):
+def test_default_experiment_is_compare(hydra_conf, compose_quick):
     cfg = compose(config_name="config", return_hydra_config=True)
     assert cfg.hydra.runtime.choices["experiment"] == "compare"
     assert cfg.experiment.name == "compare" and list(cfg.experiment.models) == MODELS
     assert cfg.experiment.num_beams == 31 and cfg.map._target_.endswith("office")
     # the simulate job stays available
-    assert compose(config_name="config", overrides=["experiment=simulate"]).experiment.name == "simulate"
+    assert compose_quick("experiment=simulate").experiment.name == "simulate"
 
 
 def _check_outputs(out, res, models, runs, steps):
@@ -38,10 +38,11 @@ def _check_outputs(out, res, models, runs, steps):
     return rows
 
 
-def test_compare_two_models_table_and_resume(hydra_conf, tiny_compare, tmp_path):
+def test_compare_two_models_table_and_resume(hydra_conf, compose_quick, tiny_compare, tmp_path, monkeypatch):
     """The shared tiny compare run (uniform, likelihood field; 2 runs x 30 steps): its files and
     table, the likelihood field tracking better than the uniform baseline, and a rerun in (a copy
     of) the folder reusing every unit."""
+    from gbptorch.experiments import compare, kld, tracking
     from train_eval import run_experiment
 
     rows = _check_outputs(tiny_compare["dir"], tiny_compare["results"], ["uniform", "likelihood_field"], 2, 30)
@@ -51,7 +52,9 @@ def test_compare_two_models_table_and_resume(hydra_conf, tiny_compare, tmp_path)
     out = tmp_path / "run"
     shutil.copytree(tiny_compare["dir"], out)
     before = json.loads((out / "tracking" / "results.json").read_text())["units"]
-    run_experiment(compose(config_name="config", overrides=tiny_compare["overrides"]), out)
+    for mod, name in ((compare, "_plot"), (tracking, "_plot"), (kld, "_plot"), (kld, "_plot_grids")):
+        monkeypatch.setattr(mod, name, lambda *a, **k: None)  # speed only: the rerun's figures are not checked
+    run_experiment(compose_quick(*tiny_compare["overrides"]), out)
     assert json.loads((out / "tracking" / "results.json").read_text())["units"] == before
 
 
