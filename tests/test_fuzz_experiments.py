@@ -69,12 +69,15 @@ GLOBAL_TINY = ["experiment=global_localization", "experiment.models=[beam,likeli
                f"experiment.waypoints={WAYPOINTS}", "sensor=laser_31"]
 
 
-def test_resume_recomputes_units_after_a_model_setting_changes(hydra_conf, computed, tmp_path):
+def test_resume_recomputes_units_after_a_model_setting_changes(hydra_conf, compose_quick, computed, tmp_path,
+                                                               monkeypatch):
     """The reported case through train_eval's compose path: global localization rerun in the same
     folder with ``model_library.beam.sigma_hit=5.0`` recomputes the beam units (and only them),
     and gives what a fresh run with that setting gives; an unchanged rerun reuses every unit."""
+    monkeypatch.setattr(global_localization, "_plot", lambda *a, **k: None)  # speed only: no figure is checked
+
     def job(run_dir, *extra):
-        cfg = compose(config_name="config", overrides=ROOM + GLOBAL_TINY + list(extra))
+        cfg = compose_quick(*ROOM, *GLOBAL_TINY, *extra)
         train_eval.run_experiment(cfg, run_dir)
         return _units(run_dir)
 
