@@ -141,9 +141,9 @@ def test_gbp_defaults_track_every_log(three_logs, log):
     assert three_logs(log, "gbp")["median"] <= 0.10
 
 
-FR079_GAP = ("open: on fr079 about one GBP run in seven loses track in the corridor of odd scans 686-710, "
-             "where the odometry under-reports the translation; the likelihood field passes it "
-             "(docs/real_data.md, 'What happens on fr079')")
+FR079_GAP = ("open: on fr079 GBP runs stray above 0.5 m in the corridor of odd scans 686-710, where the "
+             "odometry under-reports the translation, more often than the likelihood field's "
+             "(0.14-0.26 % of the steps against 0-0.03 % over 10 seeds; docs/real_data.md, 'What happens on fr079')")
 
 
 @pytest.mark.slow
