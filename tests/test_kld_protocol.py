@@ -83,10 +83,17 @@ TINY = dict(bounds=None, cell_size=1.0, heading_bins=4, samples=4, region_sample
             num_beams=[7], oracle=False, untempered=False)
 
 
-def test_protocol_options_in_the_experiment(room, setting, tmp_path):
+def _no_figures(monkeypatch):
+    """Speed only: the study's figures are not drawn (test_posterior_image_and_grid_plot checks them)."""
+    monkeypatch.setattr(kld, "_plot", lambda *a, **k: None)
+    monkeypatch.setattr(kld, "_plot_grids", lambda *a, **k: None)
+
+
+def test_protocol_options_in_the_experiment(room, setting, tmp_path, monkeypatch):
     """The default is KL(truth || model) with multiplied likelihoods; the literal KL(model ||
     truth) with summed likelihoods is an option and stored beside it; every variant is stored,
     and the other options change what is scored."""
+    _no_figures(monkeypatch)
     sensor, lib = setting
     models = ["uniform", "beam", "likelihood_field"]
     a = kld.run(room, sensor, tmp_path / "a", models=models, model_library=lib, **TINY)
@@ -181,8 +188,9 @@ def test_unknown_setting_is_named(room, setting, tmp_path):
         kld.run(room, sensor, tmp_path, models=["uniform"], model_library=lib, num_cels=3, **TINY)
 
 
-def test_top1_does_not_count_ties(room, setting, tmp_path):
+def test_top1_does_not_count_ties(room, setting, tmp_path, monkeypatch):
     """The uniform model ties every cell: its top-1 rate is 0, not 1."""
+    _no_figures(monkeypatch)
     sensor, lib = setting
     res = kld.run(room, sensor, tmp_path, models=["uniform", "beam"], model_library=lib, **TINY)
     assert res["units"]["uniform/7"]["top1"] == 0.0

@@ -20,6 +20,14 @@ TINY = dict(bounds=None, cell_size=1.0, heading_bins=4, samples=4, num_true_cell
 MODELS = ["uniform", "beam", "likelihood_field", "gbp"]
 
 
+@pytest.fixture(autouse=True)
+def _no_figures(monkeypatch):
+    """Speed only: the study's figures are not drawn here (tests/test_experiments.py and
+    tests/test_kld_protocol.py check them)."""
+    monkeypatch.setattr(kld, "_plot", lambda *a, **k: None)
+    monkeypatch.setattr(kld, "_plot_grids", lambda *a, **k: None)
+
+
 @pytest.fixture(scope="module")
 def room():
     return synthetic.rectangular_room(5.0, 4.0)
