@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose
 from omegaconf import OmegaConf
 
 from gbptorch.experiments import common, predictive
@@ -41,21 +40,20 @@ def library(tmp_path_factory):
     return lib
 
 
-def test_config_defaults(hydra_conf):
-    cfg = compose(config_name="config", overrides=["experiment=predictive"])
+def test_config_defaults(hydra_conf, compose_quick):
+    cfg = compose_quick("experiment=predictive")
     e = cfg.experiment
     assert e._target_ == "gbptorch.experiments.predictive.run" and e.name == "predictive"
     assert e.models == "gbp" and e.band == 2.0
     assert list(e.sigma_x)[:2] == [0.0, 0.0] and math.degrees(e.sigma_x[2]) == pytest.approx(5.0, abs=1e-4)
 
 
-def test_predictive_through_compose(hydra_conf, tmp_path):
+def test_predictive_through_compose(hydra_conf, compose_quick, tmp_path, monkeypatch):
     """The band covers most beams of held-out scans, the dense prediction is finite and wider
     where the casts spread, and a rerun reuses the unit."""
-    cfg = compose(config_name="config", overrides=ROOM + TINY_GBP + [
-        "experiment=predictive", "sensor=laser_31", "experiment.pose=[2.0,1.5,0.4]", "experiment.num_beams=15",
-        "experiment.samples=8", "experiment.test_scans=12", "experiment.num_test_angles=60",
-        f"model_library.gbp.cache_dir={tmp_path / 'cache'}"])
+    cfg = compose_quick(*ROOM, *TINY_GBP, "experiment=predictive", "sensor=laser_31", "experiment.pose=[2.0,1.5,0.4]",
+                        "experiment.num_beams=15", "experiment.samples=8", "experiment.test_scans=12",
+                        "experiment.num_test_angles=60", f"model_library.gbp.cache_dir={tmp_path / 'cache'}")
     out = tmp_path / "run"
     res = _run_experiment(cfg, out)
     for name in ("results.json", "predictive.csv", "predictive.png", "config.yaml"):
@@ -80,6 +78,7 @@ def test_predictive_through_compose(hydra_conf, tmp_path):
         assert float(r["upper"]) - float(r["lower"]) == pytest.approx(4 * float(r["std"]), rel=1e-6)
     stored = json.loads((out / "results.json").read_text())
     assert stored == json.loads(json.dumps(res))
+    monkeypatch.setattr(predictive, "_plot", lambda *a, **k: None)  # speed only: the figure was checked above
     again = _run_experiment(cfg, out)
     assert again["units"] == stored["units"]
 
