@@ -222,7 +222,8 @@ def test_tracking_needs_waypoints_off_office(room, sensor_cfg, library, tmp_path
         tracking.run(room, sensor_cfg, tmp_path, models=["uniform"], model_library=library, num_runs=1)
 
 
-def test_tracking_histogram_filter(room, sensor_cfg, library, tmp_path):
+def test_tracking_histogram_filter(room, sensor_cfg, library, tmp_path, monkeypatch):
+    monkeypatch.setattr(tracking, "_plot", lambda *a, **k: None)  # speed only: test_tracking_end_to_end checks it
     hist = dict(filter_config("histogram"), cell_size=0.5, heading_bins=8, samples=2)
     res = tracking.run(room, sensor_cfg, tmp_path, models=["likelihood_field"], model_library=library, filter=hist,
                        num_beams=[8], num_runs=1, num_particles=None, waypoints=WAYPOINTS, max_steps=4,
@@ -243,7 +244,8 @@ def test_global_localization_end_to_end(room, sensor_cfg, library, particle_cfg,
     assert (tmp_path / "global_localization.png").exists()
 
 
-def test_timing_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path):
+def test_timing_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path, monkeypatch):
+    monkeypatch.setattr(timing, "_plot", lambda *a, **k: None)  # speed only: tests/test_experiment_timing.py checks it
     res = timing.run(room, sensor_cfg, tmp_path, models=["likelihood_field", "gbp"], model_library=library,
                      filter=particle_cfg, num_beams=8, num_particles=[10, 40], repeats=1, warmup=0, likelihood=None)
     assert set(res["units"]) == {"likelihood_field/10", "likelihood_field/40", "gbp/10", "gbp/40"}
@@ -255,8 +257,16 @@ def test_timing_end_to_end(room, sensor_cfg, library, particle_cfg, tmp_path):
 
 
 # ------------------------------------------------------------------------------ entry point
-def test_train_eval_kld_job(train_eval_cli, tmp_path):
+def _no_kld_figures(monkeypatch):
+    """Speed only, in this process (the ``[here]`` runs): the KL-D figures are not drawn
+    (test_kld_end_to_end_and_resume checks them)."""
+    monkeypatch.setattr(kld, "_plot", lambda *a, **k: None)
+    monkeypatch.setattr(kld, "_plot_grids", lambda *a, **k: None)
+
+
+def test_train_eval_kld_job(train_eval_cli, tmp_path, monkeypatch):
     """`train_eval.py experiment=kld` on a small part of the office, models from the library."""
+    _no_kld_figures(monkeypatch)
     run_dir = tmp_path / "run"
     proc = train_eval_cli(f"hydra.run.dir={run_dir}", "experiment=kld",
                           "experiment.models=[uniform,likelihood_field]", "experiment.num_beams=[7]",
@@ -267,7 +277,8 @@ def test_train_eval_kld_job(train_eval_cli, tmp_path):
     assert set(res["units"]) == {"uniform/7", "likelihood_field/7"}
 
 
-def test_train_eval_model_group_when_models_null(train_eval_cli, tmp_path):
+def test_train_eval_model_group_when_models_null(train_eval_cli, tmp_path, monkeypatch):
+    _no_kld_figures(monkeypatch)
     run_dir = tmp_path / "run"
     proc = train_eval_cli(f"hydra.run.dir={run_dir}", "experiment=kld",
                           "experiment.models=null", "model=uniform", "experiment.num_beams=null", "sensor=laser_31",
@@ -277,9 +288,10 @@ def test_train_eval_model_group_when_models_null(train_eval_cli, tmp_path):
     assert set(json.loads((run_dir / "results.json").read_text())["units"]) == {"uniform/31"}
 
 
-def test_summaries_describe_only_the_units_this_run_asked_for(room, sensor_cfg, library, tmp_path):
+def test_summaries_describe_only_the_units_this_run_asked_for(room, sensor_cfg, library, tmp_path, monkeypatch):
     """A rerun with fewer runs in the same folder reuses the stored units but summarises only
     the ones it asked for (results.json keeps the others for later reuse)."""
+    monkeypatch.setattr(tracking, "_plot", lambda *a, **k: None)  # speed only: no figure is checked here
     kw = dict(models=["likelihood_field"], model_library=library, num_beams=[9], max_steps=4, num_particles=50,
               waypoints=WAYPOINTS)
     tracking.run(room, sensor_cfg, tmp_path, num_runs=2, **kw)
