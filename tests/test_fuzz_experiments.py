@@ -173,6 +173,8 @@ def test_every_setting_is_in_the_resume_signature_without_recomputing(name, setu
     records the units ``ResultsStore.has`` says are missing (those the rerun would compute) and
     stands the stored ones in for them instead of computing them: the same units as above."""
     monkeypatch.setattr(EXPERIMENT_MODULES[name], "_plot", lambda *a, **k: None)  # speed only
+    if name == "kld":
+        monkeypatch.setattr(kld, "_plot_grids", lambda *a, **k: None)
     done = tmp_path / "done"
     _tiny_run(name, setup, done)
     units = sorted(computed)
