@@ -73,7 +73,8 @@ class LowRankSmoother:
     faster than exponentially, so only ``r`` components have ``w_k > tol`` (about the field of
     view over the lengthscale, independent of ``B``); the others change ``g`` by less than
     ``tol |z - m_g|``. With ``tol = 1e-13`` the result equals the dense smoother to float64
-    rounding. When ``r > B / 4`` the dense ``W`` is kept instead (``rank = None``).
+    rounding. When ``2 r >= B`` (no fewer multiply-adds than ``B^2``) the dense ``W`` is kept
+    instead (``rank = None``). Either way the product and the mean are one fused ``addmm``.
 
     Args:
         kg: ``(B, B)`` noise-kernel matrix over the beam angles.
@@ -100,11 +101,13 @@ class LowRankSmoother:
         w = lam / (lam + noise)
         keep = w > tol
         r = int(keep.sum())
-        if r <= b // 4:
+        if 2 * r < b:
             self.rank: Optional[int] = r
             self.basis = u[:, keep].contiguous()  # (B, r)
             self.weights = w[keep]  # (r,)
             self.dense = None
+            self._left = (self.basis * self.weights).contiguous()  # (B, r): U diag(w)
+            self._right = self.basis.mT.contiguous()  # (r, B)
         else:
             self.rank = None
             self.basis = self.weights = None
@@ -112,10 +115,14 @@ class LowRankSmoother:
 
     def apply(self, z: Tensor, mean: Tensor | float) -> Tensor:
         """``g = m_g + W (z - m_g)`` for log-variances ``z (..., B)`` -> ``(..., B)``."""
-        d = z - mean
+        b = z.shape[-1]
+        m = torch.as_tensor(mean, dtype=z.dtype, device=z.device).reshape(1, 1)
+        d = (z - m).reshape(-1, b)
         if self.rank is None:
-            return mean + d @ self.dense
-        return mean + ((d @ self.basis) * self.weights) @ self.basis.mT
+            g = torch.addmm(m, d, self.dense)
+        else:
+            g = torch.addmm(m, d @ self._left, self._right)
+        return g.reshape(z.shape)
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:
