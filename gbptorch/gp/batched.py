@@ -74,7 +74,9 @@ class LowRankSmoother:
     view over the lengthscale, independent of ``B``); the others change ``g`` by less than
     ``tol |z - m_g|``. With ``tol = 1e-13`` the result equals the dense smoother to float64
     rounding. When ``2 r >= B`` (no fewer multiply-adds than ``B^2``) the dense ``W`` is kept
-    instead (``rank = None``). Either way the product and the mean are one fused ``addmm``.
+    instead (``rank = None``). (The mean is added apart from the product, not in one ``addmm``:
+    MKL's ``addmm`` rounds a one-row product differently, and a pose's value must not depend
+    on the chunk it is scored in.)
 
     Args:
         kg: ``(B, B)`` noise-kernel matrix over the beam angles.
@@ -115,14 +117,10 @@ class LowRankSmoother:
 
     def apply(self, z: Tensor, mean: Tensor | float) -> Tensor:
         """``g = m_g + W (z - m_g)`` for log-variances ``z (..., B)`` -> ``(..., B)``."""
-        b = z.shape[-1]
-        m = torch.as_tensor(mean, dtype=z.dtype, device=z.device).reshape(1, 1)
-        d = (z - m).reshape(-1, b)
+        d = z - mean
         if self.rank is None:
-            g = torch.addmm(m, d, self.dense)
-        else:
-            g = torch.addmm(m, d @ self._left, self._right)
-        return g.reshape(z.shape)
+            return mean + d @ self.dense
+        return mean + (d @ self._left) @ self._right
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:
