@@ -11,10 +11,14 @@ Convention:
     :func:`use_numba` decides per call: Numba is used for CPU tensors that do not require
     gradients, when it is importable and not disabled with ``GBPTORCH_NUMBA=0``.
     :func:`sync_threads` makes Numba use as many threads as torch (``torch.get_num_threads()``),
-    so the two never oversubscribe the cores together. Numba runs on its ``workqueue`` threading
-    layer (unless ``NUMBA_THREADING_LAYER`` says otherwise): its OpenMP layer shares libgomp with
-    torch, and launching it raised torch's own thread count (measured: 1 -> 2 after the first
-    parallel kernel); :func:`sync_threads` also puts torch's count back should it change.
+    so the two never oversubscribe the cores together, and puts torch's count back should a
+    Numba launch change it. Numba runs on its OpenMP threading layer where it is available
+    (Numba's ``THREADING_LAYER_PRIORITY`` ``omp``, ``tbb``, ``workqueue``, unless
+    ``NUMBA_THREADING_LAYER`` says otherwise): it shares the OpenMP runtime, and so the worker
+    threads, with torch. With Numba's own ``workqueue`` threads, torch's OpenMP threads still
+    spin after each torch operation and take the cores from the next kernel: inside the GBP's
+    update the kernels then ran at about half their speed alone (benchmarks/gbp.py: a PF step of
+    10,000 x 181 took 0.118 s on ``workqueue``, 0.080 s on ``omp``, 2 threads, same run).
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ try:  # pragma: no cover - depends on the environment
     import numba as _numba
     from numba import njit, prange
 
-    if "NUMBA_THREADING_LAYER" not in os.environ:
-        _numba.config.THREADING_LAYER = "workqueue"
+    if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+        _numba.config.THREADING_LAYER = "default"  # the first available of the priority list
+        _numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     _numba = None

@@ -324,8 +324,8 @@ def test_nan_input_behaves_as_reference(monkeypatch):
 @needs_numba
 def test_numba_pool_launch_keeps_torch_threads():
     """Launching Numba's thread pool (the first kernel call) leaves torch's thread count as it was
-    (Numba's OpenMP layer would reset the OpenMP runtime torch shares to Numba's pool size; see
-    gbptorch._jit). In a fresh process: the pool may already run in this one."""
+    (Numba's OpenMP layer shares the OpenMP runtime with torch; see gbptorch._jit). In a fresh
+    process: the pool may already run in this one."""
     code = (
         "import torch, math\n"
         "torch.set_num_threads(1)\n"
@@ -345,17 +345,19 @@ def test_numba_pool_launch_keeps_torch_threads():
 
 
 @needs_numba
-def test_numba_runs_on_the_workqueue_layer_and_keeps_torch_threads():
-    """In this process (the pool may already run): Numba's threading layer is ``workqueue`` unless
-    NUMBA_THREADING_LAYER chooses one (its OpenMP layer shares the runtime with torch), and kernel
-    calls at 1 and 2 torch threads leave torch's count as it was (the fresh-process launch itself:
-    the e2e test above)."""
+def test_numba_shares_torchs_openmp_layer_and_keeps_torch_threads():
+    """In this process (the pool may already run): Numba takes its OpenMP threading layer first
+    (the runtime, and so the threads, torch uses; on Linux torch ships libgomp) unless
+    NUMBA_THREADING_LAYER chooses one, and kernel calls at 1 and 2 torch threads leave torch's
+    count as it was (the fresh-process launch itself: the e2e test above)."""
     import numba
 
     from gbptorch import _jit
 
-    if "NUMBA_THREADING_LAYER" not in os.environ:
-        assert numba.config.THREADING_LAYER == "workqueue"
+    chosen = "NUMBA_THREADING_LAYER" in os.environ or "NUMBA_THREADING_LAYER_PRIORITY" in os.environ
+    if not chosen:
+        assert numba.config.THREADING_LAYER == "default"
+        assert numba.config.THREADING_LAYER_PRIORITY[0] == "omp"
     occ = torch.zeros(20, 30, dtype=torch.bool)
     occ[:, 0] = occ[:, -1] = True
     lut = LookupTableCaster(OccupancyGrid.from_occupancy(occ, 0.1), 4.0, theta_bins=12)
@@ -367,6 +369,8 @@ def test_numba_runs_on_the_workqueue_layer_and_keeps_torch_threads():
             lut.cast(torch.tensor([[1.0, 1.0, 0.0]]), torch.linspace(-1, 1, 5))
             lut.cast_rays(torch.tensor([1.0]), torch.tensor([1.0]), torch.tensor([0.5]))
             assert torch.get_num_threads() == n
+        if not chosen and sys.platform.startswith("linux"):
+            assert numba.threading_layer() == "omp"
     finally:
         torch.set_num_threads(before)
         _jit.sync_threads()
