@@ -5,6 +5,8 @@ PYTHON ?= python3
 VENV   ?= .venv
 TORCH  ?= torch==2.13.0
 PY      = $(VENV)/bin/python
+# pytest-xdist processes of the default test tier (each gets its share of the cores for torch)
+JOBS   ?= 2
 
 .PHONY: run test test-e2e test-slow test-all bench clean-venv
 
@@ -18,11 +20,11 @@ run: $(VENV)/.installed
 	$(PY) train_eval.py $(ARGS)
 
 # Test tiers (markers in pyproject.toml): `test` is the default tier (addopts: not slow and not e2e,
-# plus the doctests); `test-e2e` the end-to-end runs (train_eval.py / report subprocesses, launcher
+# plus the doctests), in $(JOBS) pytest-xdist processes; `test-e2e` the end-to-end runs (train_eval.py / report subprocesses, launcher
 # sweeps, notebooks, full experiment studies); `test-slow` the real-log runs on the shared data
 # sets (they skip where the data are absent); `test-all` every test.
 test: $(VENV)/.installed
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q -n $(JOBS) $(ARGS)
 
 test-e2e: $(VENV)/.installed
 	$(PY) -m pytest -q -m e2e $(ARGS)

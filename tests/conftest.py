@@ -26,6 +26,17 @@ def shared_datasets_path() -> Optional[Path]:
     return p if p.is_dir() else None
 
 
+def pytest_configure(config):
+    """Under pytest-xdist (``make test`` runs ``-n 2``) each worker gets its share of the cores
+    for torch (and Numba, which follows torch): two workers with every core each would
+    oversubscribe the machine."""
+    workers = os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if workers and workers.isdigit() and int(workers) > 1:
+        import torch
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(workers)))
+
+
 @pytest.fixture(scope="session")
 def shared_datasets() -> Path:
     """Path of the shared data folder; skips the test when it is absent."""
