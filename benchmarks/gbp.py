@@ -14,7 +14,7 @@
 
 Usage::
 
-    .venv/bin/python benchmarks/gbp.py --threads 2          # everything (~3 minutes on 2 cores)
+    .venv/bin/python benchmarks/gbp.py --threads 2          # everything (under a minute on 2 cores, table cached)
     .venv/bin/python benchmarks/gbp.py --quick --threads 2  # fewer sizes
 
 Writes ``benchmarks/results/gbp.json``; ``--cache-dir`` (default outputs/cache) holds the tables.
