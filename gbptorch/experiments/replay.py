@@ -243,13 +243,15 @@ def _load_grid(map_spec: Any, grid: Optional[OccupancyGrid], data: ReplayLog, ma
     return load_map(p)
 
 
-def replay(filt, data: ReplayLog, steps: Sequence[int], calibration_steps: int = CALIBRATION_STEPS
-           ) -> tuple[torch.Tensor, list, dict]:
+def replay(filt, data: ReplayLog, steps: Sequence[int], calibration_steps: int = CALIBRATION_STEPS,
+           timings: Optional[dict] = None) -> tuple[torch.Tensor, list, dict]:
     """Run any filter (:class:`~gbptorch.filters.Filter`) over the rows ``steps`` of ``data`` from
     its current belief, the model calibrated on the first ``calibration_steps`` scans
-    (:func:`~gbptorch.experiments.real_log.track_log`): the estimates ``(S, 3)`` float64, the
+    (:func:`~gbptorch.experiments.real_log.track_log`; ``timings`` gets its
+    ``calibration_seconds``): the estimates ``(S, 3)`` float64, the
     :class:`~gbptorch.filters.UpdateInfo` of each update and the model's learned values."""
-    return track_log(filt, data.odometry, data.scans, steps, calibration_steps, source=Path(data.path).name)
+    return track_log(filt, data.odometry, data.scans, steps, calibration_steps, source=Path(data.path).name,
+                     timings=timings)
 
 
 def _fit_motion(data: ReplayLog, steps: Sequence[int], stride: int, mode: str) -> Optional[dict]:
@@ -370,10 +372,13 @@ def run(grid: Optional[OccupancyGrid], sensor: Mapping[str, Any], output_dir, se
             mean = data.truth[first] if init == "truth" else torch.tensor(init_pose, dtype=torch.float64)
             filt.initialize_gaussian(mean, torch.diag(std ** 2))
         t0 = time.perf_counter()
-        est, infos, calibrated = replay(filt, data, steps, calibration_steps)
-        sec = (time.perf_counter() - t0) / len(steps)
+        timings = {"calibration_seconds": 0.0}
+        est, infos, calibrated = replay(filt, data, steps, calibration_steps, timings)
+        # seconds per step: predict + update; the one-off calibration apart
+        sec = (time.perf_counter() - t0 - timings["calibration_seconds"]) / len(steps)
         unit = _unit(name, data, steps, est.cpu(), infos, sec)
-        unit["learned"] = dict(motion=fitted, calibration=calibrated)
+        unit["learned"] = dict(motion=fitted, calibration=calibrated,
+                               calibration_seconds=timings["calibration_seconds"])
         write_json(dict(model=name, **unit["learned"]), out / f"learned_{_safe(name)}.json")
         store.put(name, unit, usig)
         s = unit["summary"]
