@@ -17,8 +17,9 @@ Convention:
     ``NUMBA_THREADING_LAYER`` says otherwise): it shares the OpenMP runtime, and so the worker
     threads, with torch. With Numba's own ``workqueue`` threads, torch's OpenMP threads still
     spin after each torch operation and take the cores from the next kernel: inside the GBP's
-    update the kernels then ran at about half their speed alone (benchmarks/gbp.py: a PF step of
-    10,000 x 181 took 0.118 s on ``workqueue``, 0.080 s on ``omp``, 2 threads, same run).
+    update the kernels then ran at about half their speed alone (a PF step of 10,000 x 181 at 2
+    threads: 0.118 s on ``workqueue``, 0.080 s on ``omp``, two processes run back to back: a
+    process keeps the layer it starts).
 """
 
 from __future__ import annotations
