@@ -109,7 +109,6 @@ class LowRankSmoother:
             self.weights = w[keep]  # (r,)
             self.dense = None
             self._left = (self.basis * self.weights).contiguous()  # (B, r): U diag(w)
-            self._right = self.basis.mT.contiguous()  # (r, B)
         else:
             self.rank = None
             self.basis = self.weights = None
@@ -120,7 +119,7 @@ class LowRankSmoother:
         d = z - mean
         if self.rank is None:
             return mean + d @ self.dense
-        return mean + (d @ self._left) @ self._right
+        return mean + (d @ self._left) @ self.basis.mT
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:

@@ -272,8 +272,9 @@ def _exp_into(x, out, kbits):  # pragma: no cover - compiled
 def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp):  # pragma: no cover - compiled
     """Backward pass of the robust score for one block: readings ``zc (B, m)`` (minus the prior
     mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), the outlier term ``out_w (B, m)``
-    (``eps u`` when ``linear``, else ``log(eps u)``, ``-inf`` for ``eps = 0``); adds each
-    particle's score to ``total (m,)`` and writes outlier responsibilities ``resp (B, m)``."""
+    (``eps u``, read when ``linear``: ``eps > 0``; with ``eps = 0`` every reading is an inlier);
+    adds each particle's score to ``total (m,)`` and writes outlier responsibilities
+    ``resp (B, m)``."""
     b, m = zc.shape
     c_in = math.exp(log_in) / math.sqrt(2.0 * math.pi)
     prod = np.ones(m)
@@ -320,18 +321,13 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp): 
                     prod[j] = 1.0
                 count = 0
         else:
-            for j in range(m):  # eps = 0: the Gaussian term in log space (no outlier floor)
+            for j in range(m):  # eps = 0: the Gaussian term in log space, every reading an inlier
                 if oi[j] != 0.0:
-                    l_in = log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
-                    lo_ = u_i[j]
-                    hi_ = max(l_in, lo_)
-                    term = hi_ + math.log(math.exp(l_in - hi_) + math.exp(lo_ - hi_))
-                    total[j] += term
-                    rho[j] = math.exp(l_in - term)
-                    resp[i, j] = 1.0 - rho[j]
+                    total[j] += log_in - 0.5 * (e[j] * e[j] / sk[j] + math.log(sk[j]) + _LOG_2PI)
+                    rho[j] = 1.0
                 else:
                     rho[j] = 0.0
-                    resp[i, j] = 0.0
+                resp[i, j] = 0.0
         for j in range(m):
             inv = 1.0 / sk[j]
             k0 = S00[j] * inv; k1 = S01[j] * inv; k2 = S02[j] * inv  # noqa: E702
@@ -420,11 +416,12 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
     want = resp.shape[0] == n  # write the responsibilities (else resp is (0, B))
     log_in = math.log1p(-eps)
     linear = eps > 0.0
-    # the outlier term per row of log_u: eps u in linear space (eps > 0), else log(eps u) = -inf
+    # the outlier term eps u per row of log_u (eps > 0 only: with eps = 0 there is none)
     w_u = np.empty(log_u.shape)
-    for k in range(log_u.shape[0]):
-        for i in range(b):
-            w_u[k, i] = eps * math.exp(log_u[k, i]) if linear else -math.inf
+    if linear:
+        for k in range(log_u.shape[0]):
+            for i in range(b):
+                w_u[k, i] = eps * math.exp(log_u[k, i])
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
         lo = blk * _BLOCK
@@ -443,7 +440,8 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
             vr = 0 if vshared else jj
             ur = 0 if ushared else jj
             for i in range(b):
-                out_w[i, j] = w_u[ur, i]
+                if linear:
+                    out_w[i, j] = w_u[ur, i]
                 r[i, j] = v[jj, i] / s
                 vv[i, j] = v[jj, i]
                 if valid[vr, i]:

@@ -55,6 +55,22 @@ def nearest_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_m
             out_var[i, j] = std * std
 
 
+@njit(cache=True, inline="always")
+def _corner(table, i0, i1, wc, wa, ft, scale, range_max, mean, var):  # pragma: no cover - compiled
+    """One cell centre of the trilinear sum, added to ``(mean, var)`` in the order of
+    ``moments_torch``: the two heading bins at ``table[i0]`` and ``table[i1]`` (mean, std pairs)
+    with weights ``wc * wa`` and ``wc * ft``."""
+    m = min(float(table[i0]) * scale, range_max)
+    sd = float(table[i0 + 1]) * scale
+    wgt = wc * wa
+    mean = mean + wgt * m
+    var = var + wgt * (sd * sd)
+    m = min(float(table[i1]) * scale, range_max)
+    sd = float(table[i1 + 1]) * scale
+    wgt = wc * ft
+    return mean + wgt * m, var + wgt * (sd * sd)
+
+
 @njit(parallel=True, cache=True)
 def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_max,
                    out_mean, out_var, out_rows):  # pragma: no cover - compiled
@@ -100,11 +116,7 @@ def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_ma
         w1 = fu * (1.0 - fv) if n1 >= 0 else 0.0
         w2 = (1.0 - fu) * fv if n2 >= 0 else 0.0
         w3 = fu * fv if n3 >= 0 else 0.0
-        total = 0.0
-        total = total + w0
-        total = total + w1
-        total = total + w2
-        total = total + w3
+        total = w0 + w1 + w2 + w3
         b0 = max(n0, 0) * t_bins * 2
         b1 = max(n1, 0) * t_bins * 2
         b2 = max(n2, 0) * t_bins * 2
@@ -128,20 +140,9 @@ def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_ma
             e0 = 2 * k0
             e1 = 2 * k1
             wa = 1.0 - ft
-            mean = 0.0
-            var = 0.0
-            for q in range(4):
-                bq = b0 if q == 0 else (b1 if q == 1 else (b2 if q == 2 else b3))
-                wc = w0 if q == 0 else (w1 if q == 1 else (w2 if q == 2 else w3))
-                m = min(float(table[bq + e0]) * scale, range_max)
-                sd = float(table[bq + e0 + 1]) * scale
-                wgt = wc * wa
-                mean = mean + wgt * m
-                var = var + wgt * (sd * sd)
-                m = min(float(table[bq + e1]) * scale, range_max)
-                sd = float(table[bq + e1 + 1]) * scale
-                wgt = wc * ft
-                mean = mean + wgt * m
-                var = var + wgt * (sd * sd)
+            mean, var = _corner(table, b0 + e0, b0 + e1, w0, wa, ft, scale, range_max, 0.0, 0.0)
+            mean, var = _corner(table, b1 + e0, b1 + e1, w1, wa, ft, scale, range_max, mean, var)
+            mean, var = _corner(table, b2 + e0, b2 + e1, w2, wa, ft, scale, range_max, mean, var)
+            mean, var = _corner(table, b3 + e0, b3 + e1, w3, wa, ft, scale, range_max, mean, var)
             out_mean[i, j] = min(mean / total, range_max)
             out_var[i, j] = var / total
