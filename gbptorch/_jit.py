@@ -29,7 +29,7 @@ from typing import Callable
 
 import torch
 
-__all__ = ["HAVE_NUMBA", "njit", "prange", "use_numba", "sync_threads", "FASTMATH"]
+__all__ = ["HAVE_NUMBA", "njit", "prange", "use_numba", "sync_threads", "FASTMATH", "KERNEL_OPTIONS"]
 
 try:  # pragma: no cover - depends on the environment
     import numba as _numba
@@ -59,6 +59,36 @@ except ImportError:  # pragma: no cover
 #: LLVM fast-math flags for the kernels: FMA contraction and reciprocal approximations only — no
 #: ``nnan`` / ``ninf``, so NaN and infinity keep their IEEE meaning (the kernels test for them).
 FASTMATH = {"contract", "arcp"}
+
+
+def _register_noalias() -> bool:
+    """Expose Numba's ``noalias`` compiler flag (LLVM ``noalias`` on every array argument) as a
+    jit option; Numba has the flag but its decorator does not pass it on. Without it, a loop
+    that writes some arrays and reads others needs a run-time overlap check per pair of arrays,
+    and past eight pairs LLVM does not vectorise it ("too many memory checks"): the state-space
+    filter's loop over the particles of a block then runs scalar, at half its speed. ``False``
+    (kernels correct, not vectorised) where this Numba has no such flag."""
+    if not HAVE_NUMBA:
+        return False
+    try:  # pragma: no cover - depends on the Numba version
+        from numba.core import compiler, cpu, options
+
+        if not hasattr(compiler.Flags, "noalias"):
+            return False
+        if not hasattr(cpu.CPUTargetOptions, "noalias"):
+            cpu.CPUTargetOptions.noalias = options._mapping("noalias")
+        return True
+    except (ImportError, AttributeError):  # pragma: no cover
+        return False
+
+
+#: The options of the compiled kernels: cached on disk, :data:`FASTMATH`, NumPy's error model
+#: (no zero-division checks), and ``noalias`` where this Numba has it (:func:`_register_noalias`):
+#: a kernel's array arguments must then not overlap where one of them is written (each kernel's
+#: wrapper passes fresh arrays for its outputs).
+KERNEL_OPTIONS = dict(cache=True, fastmath=FASTMATH, error_model="numpy")
+if _register_noalias():
+    KERNEL_OPTIONS["noalias"] = True
 
 
 def use_numba(*tensors: torch.Tensor) -> bool:

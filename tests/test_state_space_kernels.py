@@ -25,3 +25,14 @@ def test_vectorisable_exp_matches_numpy_to_a_few_ulp_and_underflows_to_zero():
     assert np.all(out[x == 0.0] == 1.0)
     assert np.all(out[x < -708.0] == 0.0)
     assert np.all(out >= 0.0) and np.all(np.isfinite(out))
+
+
+def test_vectorisable_exp_of_positive_arguments_matches_numpy():
+    # the local GBP's noise levels exp(g) use it for g of either sign
+    from gbptorch.gp.state_space_kernels import _exp_into
+
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.uniform(-20.0, 20.0, 20000), rng.uniform(0.0, 709.0, 5000), [1e-300, 0.5, 1.0, 708.9]])
+    out = np.empty_like(x)
+    _exp_into(x, out, np.empty(x.shape, dtype=np.int64))
+    assert np.abs(out / np.exp(x) - 1.0).max() < 1e-15

@@ -116,10 +116,13 @@ class LowRankSmoother:
 
     def apply(self, z: Tensor, mean: Tensor | float) -> Tensor:
         """``g = m_g + W (z - m_g)`` for log-variances ``z (..., B)`` -> ``(..., B)``."""
-        d = z - mean
+        return mean + self.product(z - mean)
+
+    def product(self, d: Tensor) -> Tensor:
+        """``W d`` for ``d (..., B)`` (row by row) -> ``(..., B)``."""
         if self.rank is None:
-            return mean + d @ self.dense
-        return mean + (d @ self._left) @ self.basis.mT
+            return d @ self.dense
+        return (d @ self._left) @ self.basis.mT
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:

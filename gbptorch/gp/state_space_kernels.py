@@ -27,35 +27,41 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gbptorch._jit import FASTMATH, njit, prange
+from gbptorch._jit import KERNEL_OPTIONS, njit, prange
 
 __all__ = ["uw_log_likelihood", "robust_log_likelihood"]
 
 _BLOCK = 64
 _LOG_EVERY = 8
 _LOG_2PI = math.log(2.0 * math.pi)
-_JIT = dict(cache=True, fastmath=FASTMATH, error_model="numpy")
+_JIT = KERNEL_OPTIONS
 
 
 @njit(**_JIT)
-def _kf_block(y, r, o, A, Q, P0):  # pragma: no cover - compiled
+def _kf_block(y, r, o, A, Q, P0, st):  # pragma: no cover - compiled
     """Kalman-filter log-likelihood of one block: ``y, r, o (B, m)`` -> ``(m,)``; ``o`` is 1.0
     where the beam is observed, 0.0 where it is skipped (``A_0 = I``, ``Q_0 = 0``, so the first
-    predict step is the identity and the loop needs no branch)."""
+    predict step is the identity and the loop needs no branch). ``st (13, m)``: work space (the
+    state, and the sums of the score), an argument so that it is known not to overlap the data."""
     b, m = y.shape
-    x0 = np.zeros(m)
-    x1 = np.zeros(m)
-    x2 = np.zeros(m)
-    p00 = np.full(m, P0[0, 0])
-    p01 = np.full(m, P0[0, 1])
-    p02 = np.full(m, P0[0, 2])
-    p11 = np.full(m, P0[1, 1])
-    p12 = np.full(m, P0[1, 2])
-    p22 = np.full(m, P0[2, 2])
-    quad = np.zeros(m)
-    logdet = np.zeros(m)
-    prod = np.ones(m)
-    count = np.zeros(m)
+    x0 = st[0]
+    x1 = st[1]
+    x2 = st[2]
+    p00 = st[3]
+    p01 = st[4]
+    p02 = st[5]
+    p11 = st[6]
+    p12 = st[7]
+    p22 = st[8]
+    quad = st[9]
+    logdet = st[10]
+    prod = st[11]
+    count = st[12]
+    for j in range(m):
+        x0[j] = 0.0; x1[j] = 0.0; x2[j] = 0.0  # noqa: E702
+        p00[j] = P0[0, 0]; p01[j] = P0[0, 1]; p02[j] = P0[0, 2]  # noqa: E702
+        p11[j] = P0[1, 1]; p12[j] = P0[1, 2]; p22[j] = P0[2, 2]  # noqa: E702
+        quad[j] = 0.0; logdet[j] = 0.0; prod[j] = 1.0; count[j] = 0.0  # noqa: E702
     for i in range(b):
         a00 = A[i, 0, 0]; a01 = A[i, 0, 1]; a02 = A[i, 0, 2]  # noqa: E702
         a10 = A[i, 1, 0]; a11 = A[i, 1, 1]; a12 = A[i, 1, 2]  # noqa: E702
@@ -163,8 +169,9 @@ def _uw_kernel(rbar, v, z, valid, mean, s, A, Q, P0, out):  # pragma: no cover -
                     yr[i, j] = 0.0
             logc += math.log(prod)
             indep[j] = -0.5 * (quad + logc + count * _LOG_2PI)
-        llw = _kf_block(yw, nw, ob, A, Q, P0)
-        llr = _kf_block(yr, nr, ob, A, Q, P0)
+        st = np.empty((13, m))
+        llw = _kf_block(yw, nw, ob, A, Q, P0, st)
+        llr = _kf_block(yr, nr, ob, A, Q, P0, st)
         for j in range(m):
             out[lo + j] = indep[j] + llw[j] - llr[j]
 
@@ -172,33 +179,27 @@ def _uw_kernel(rbar, v, z, valid, mean, s, A, Q, P0, out):  # pragma: no cover -
 @njit(**_JIT)
 def _filter_store(y, r, o, A, Q, P0, xf, pf):  # pragma: no cover - compiled
     """Forward filter of one block (``y, r, o (B, m)``, ``o`` as in :func:`_kf_block`) keeping the filtered moments:
-    ``xf (B, 3, m)`` means, ``pf (B, 6, m)`` covariances (00, 01, 02, 11, 12, 22)."""
+    ``xf (B, 3, m)`` means, ``pf (B, 6, m)`` covariances (00, 01, 02, 11, 12, 22). The state at a
+    beam is read from the previous beam's stored moments (the prior at the first), so the loop
+    touches only its arguments and vectorises."""
     b, m = y.shape
-    x0 = np.zeros(m)
-    x1 = np.zeros(m)
-    x2 = np.zeros(m)
-    p00 = np.full(m, P0[0, 0])
-    p01 = np.full(m, P0[0, 1])
-    p02 = np.full(m, P0[0, 2])
-    p11 = np.full(m, P0[1, 1])
-    p12 = np.full(m, P0[1, 2])
-    p22 = np.full(m, P0[2, 2])
     for i in range(b):
         a00 = A[i, 0, 0]; a01 = A[i, 0, 1]; a02 = A[i, 0, 2]  # noqa: E702
         a10 = A[i, 1, 0]; a11 = A[i, 1, 1]; a12 = A[i, 1, 2]  # noqa: E702
         a20 = A[i, 2, 0]; a21 = A[i, 2, 1]; a22 = A[i, 2, 2]  # noqa: E702
         q00 = Q[i, 0, 0]; q01 = Q[i, 0, 1]; q02 = Q[i, 0, 2]  # noqa: E702
         q11 = Q[i, 1, 1]; q12 = Q[i, 1, 2]; q22 = Q[i, 2, 2]  # noqa: E702
-        yi = y[i]
-        ri = r[i]
-        oi = o[i]
-        xm0 = xf[i, 0]; xm1 = xf[i, 1]; xm2 = xf[i, 2]  # noqa: E702
-        pm00 = pf[i, 0]; pm01 = pf[i, 1]; pm02 = pf[i, 2]  # noqa: E702
-        pm11 = pf[i, 3]; pm12 = pf[i, 4]; pm22 = pf[i, 5]  # noqa: E702
+        first = i == 0
+        ip = i - 1 if i > 0 else 0
         for j in range(m):
-            X0 = x0[j]; X1 = x1[j]; X2 = x2[j]  # noqa: E702
-            P00 = p00[j]; P01 = p01[j]; P02 = p02[j]  # noqa: E702
-            P11 = p11[j]; P12 = p12[j]; P22 = p22[j]  # noqa: E702
+            if first:
+                X0 = 0.0; X1 = 0.0; X2 = 0.0  # noqa: E702
+                P00 = P0[0, 0]; P01 = P0[0, 1]; P02 = P0[0, 2]  # noqa: E702
+                P11 = P0[1, 1]; P12 = P0[1, 2]; P22 = P0[2, 2]  # noqa: E702
+            else:
+                X0 = xf[ip, 0, j]; X1 = xf[ip, 1, j]; X2 = xf[ip, 2, j]  # noqa: E702
+                P00 = pf[ip, 0, j]; P01 = pf[ip, 1, j]; P02 = pf[ip, 2, j]  # noqa: E702
+                P11 = pf[ip, 3, j]; P12 = pf[ip, 4, j]; P22 = pf[ip, 5, j]  # noqa: E702
             n0 = a00 * X0 + a01 * X1 + a02 * X2
             n1 = a10 * X0 + a11 * X1 + a12 * X2
             n2 = a20 * X0 + a21 * X1 + a22 * X2
@@ -217,19 +218,13 @@ def _filter_store(y, r, o, A, Q, P0, xf, pf):  # pragma: no cover - compiled
             P11 = t10 * a10 + t11 * a11 + t12 * a12 + q11
             P12 = t10 * a20 + t11 * a21 + t12 * a22 + q12
             P22 = t20 * a20 + t21 * a21 + t22 * a22 + q22
-            s = P00 + ri[j]
-            inv = oi[j] / s
-            e = yi[j] - n0
+            s = P00 + r[i, j]
+            inv = o[i, j] / s
+            e = y[i, j] - n0
             k0 = P00 * inv; k1 = P01 * inv; k2 = P02 * inv  # noqa: E702
-            X0 = n0 + k0 * e; X1 = n1 + k1 * e; X2 = n2 + k2 * e  # noqa: E702
-            P11 = P11 - k1 * P01; P12 = P12 - k1 * P02; P22 = P22 - k2 * P02  # noqa: E702
-            P01 = P01 - k1 * P00; P02 = P02 - k2 * P00; P00 = P00 - k0 * P00  # noqa: E702
-            x0[j] = X0; x1[j] = X1; x2[j] = X2  # noqa: E702
-            p00[j] = P00; p01[j] = P01; p02[j] = P02  # noqa: E702
-            p11[j] = P11; p12[j] = P12; p22[j] = P22  # noqa: E702
-            xm0[j] = X0; xm1[j] = X1; xm2[j] = X2  # noqa: E702
-            pm00[j] = P00; pm01[j] = P01; pm02[j] = P02  # noqa: E702
-            pm11[j] = P11; pm12[j] = P12; pm22[j] = P22  # noqa: E702
+            xf[i, 0, j] = n0 + k0 * e; xf[i, 1, j] = n1 + k1 * e; xf[i, 2, j] = n2 + k2 * e  # noqa: E702
+            pf[i, 3, j] = P11 - k1 * P01; pf[i, 4, j] = P12 - k1 * P02; pf[i, 5, j] = P22 - k2 * P02  # noqa: E702
+            pf[i, 1, j] = P01 - k1 * P00; pf[i, 2, j] = P02 - k2 * P00; pf[i, 0, j] = P00 - k0 * P00  # noqa: E702
 
 
 _LOG2E = 1.4426950408889634
@@ -269,26 +264,30 @@ def _exp_into(x, out, kbits):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp):  # pragma: no cover - compiled
+def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, st, kbits):  # pragma: no cover
     """Backward pass of the robust score for one block: readings ``zc (B, m)`` (minus the prior
     mean), noise ``v (B, m)``, validity ``ok (B, m)`` (1.0 / 0.0), the outlier term ``out_w (B, m)``
     (``eps u``, read when ``linear``: ``eps > 0``; with ``eps = 0`` every reading is an inlier);
     adds each particle's score to ``total (m,)`` and writes outlier responsibilities
-    ``resp (B, m)``."""
+    ``resp (B, m)``. ``st (16, m)`` and ``kbits (m,)`` (int64): work space, arguments so that
+    they are known not to overlap the data."""
     b, m = zc.shape
     c_in = math.exp(log_in) / math.sqrt(2.0 * math.pi)
-    prod = np.ones(m)
     count = 0
-    M0 = xf[b - 1, 0].copy(); M1 = xf[b - 1, 1].copy(); M2 = xf[b - 1, 2].copy()  # noqa: E702
-    S00 = pf[b - 1, 0].copy(); S01 = pf[b - 1, 1].copy(); S02 = pf[b - 1, 2].copy()  # noqa: E702
-    S11 = pf[b - 1, 3].copy(); S12 = pf[b - 1, 4].copy(); S22 = pf[b - 1, 5].copy()  # noqa: E702
-    sk = np.empty(m)
-    e = np.empty(m)
-    rho = np.empty(m)
-    inv_s = np.empty(m)
-    xarg = np.empty(m)
-    gauss = np.empty(m)
-    kbits = np.empty(m, dtype=np.int64)
+    M0 = st[0]; M1 = st[1]; M2 = st[2]  # noqa: E702
+    S00 = st[3]; S01 = st[4]; S02 = st[5]; S11 = st[6]; S12 = st[7]; S22 = st[8]  # noqa: E702
+    sk = st[9]
+    e = st[10]
+    rho = st[11]
+    inv_s = st[12]
+    xarg = st[13]
+    gauss = st[14]
+    prod = st[15]
+    for j in range(m):
+        M0[j] = xf[b - 1, 0, j]; M1[j] = xf[b - 1, 1, j]; M2[j] = xf[b - 1, 2, j]  # noqa: E702
+        S00[j] = pf[b - 1, 0, j]; S01[j] = pf[b - 1, 1, j]; S02[j] = pf[b - 1, 2, j]  # noqa: E702
+        S11[j] = pf[b - 1, 3, j]; S12[j] = pf[b - 1, 4, j]; S22[j] = pf[b - 1, 5, j]  # noqa: E702
+        prod[j] = 1.0
     for i in range(b - 1, -1, -1):
         zi = zc[i]
         vi = v[i]
@@ -457,7 +456,8 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         _filter_store(y, r, ok, A, Q, P0, xf, pf)
         total = np.zeros(m)
         rb = np.empty((b, m))
-        _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, out_w, linear, total, rb)
+        _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
+                      np.empty(m, dtype=np.int64))
         for j in range(m):
             out[lo + j] = total[j]
         if want:

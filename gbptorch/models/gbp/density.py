@@ -42,6 +42,7 @@ import gpytorch
 import torch
 from torch import Tensor
 
+from gbptorch._jit import sync_threads, use_numba
 from gbptorch.gp.batched import (
     NotPositiveDefiniteError,
     masked_gaussian_log_prob,
@@ -144,10 +145,14 @@ class GBPDensity:
         obs = obs.to(device=dev, dtype=dt)
         valid = valid.to(dev)
         mask = valid if per_pose_mask else None
-        rbar, v, m = self.local_model(mean, var, angles, range_max, mask)
         solver = self.solver_for(angles)
         eps = float(outlier_probability)
         resp = None
+        if solver == "state_space" and mask is None and self._fused(mean, var, obs, valid):
+            ll, resp = self._fused_log_prob(obs, mean, var, angles.to(dev), samples, range_max, eps,
+                                            log_outlier_density, return_responsibilities)
+            return self._checked(ll, solver, resp, return_responsibilities)
+        rbar, v, m = self.local_model(mean, var, angles, range_max, mask)
         if solver == "state_space":
             chain = self.hyper.chain(angles.to(dev), dt)
             backend = "torch" if self.hyper.training else "auto"
@@ -174,6 +179,10 @@ class GBPDensity:
                 vv = torch.where(full_mask, v, torch.zeros_like(v))
                 ll, resp = sequential_outlier_log_prob(obs, mu, cov, vv, full_mask, eps, log_outlier_density,
                                                        order=torch.argsort(angles), return_responsibilities=True)
+        return self._checked(ll, solver, resp, return_responsibilities)
+
+    @staticmethod
+    def _checked(ll: Tensor, solver: str, resp: Optional[Tensor], return_responsibilities: bool):
         bad = ~torch.isfinite(ll)
         if bool(bad.any()):
             i = int(bad.nonzero()[0, 0])
@@ -181,6 +190,34 @@ class GBPDensity:
                 f"GBP: log-likelihood not finite for pose index {i} (solver {solver!r}; NaN or infinite moments, or "
                 f"a predictive covariance that is not positive definite)")
         return (ll, resp) if return_responsibilities else ll
+
+    def _fused(self, mean: Tensor, var: Tensor, obs: Tensor, valid: Tensor) -> bool:
+        """The one-pass Numba kernel (:mod:`gbptorch.gp.local_gbp_kernels`) scores these inputs:
+        evaluation mode, float64 CPU tensors without gradients, every beam scored."""
+        return (not self.hyper.training and self.dtype == torch.float64 and use_numba(mean, var, obs)
+                and bool(valid.all()))
+
+    def _fused_log_prob(self, obs: Tensor, mean: Tensor, var: Tensor, angles: Tensor, samples: int,
+                        range_max: float, eps: float, log_outlier_density, return_responsibilities: bool):
+        """:meth:`log_prob` through :func:`~gbptorch.gp.local_gbp_kernels.local_gbp_log_likelihood`
+        (the same model as :meth:`local_model` followed by the state-space density)."""
+        from gbptorch.gp.local_gbp_kernels import local_gbp_log_likelihood
+
+        dt = self.dtype
+        chain = self.hyper.chain(angles, dt)
+        hp = self.hyper.values(angles.device, dt)
+        n, b = mean.shape
+        mean, var = mean.to(dt), var.to(dt)
+        m_g = hp["noise_mean"]
+        wd = self.hyper.noise_smoother(angles, dt).product(torch.log(var + hp["variance_floor"]).sub_(m_g))
+        log_u = torch.as_tensor(log_outlier_density, dtype=dt)
+        log_u = log_u.reshape(1, 1).expand(1, b) if log_u.numel() == 1 else (
+            log_u.reshape(-1, 1).expand(n, b) if log_u.dim() == 1 else chain.sort(log_u))
+        sync_threads()
+        ll, resp = local_gbp_log_likelihood(
+            chain, chain.sort(mean), chain.sort(wd), float(m_g), chain.sort(obs if obs.dim() == 2 else obs[None]),
+            samples, float(hp["range_offset"]), float(range_max), eps, log_u, responsibilities=return_responsibilities)
+        return ll, (chain.unsort(resp) if resp is not None else None)
 
     def posterior(self, mean: Tensor, var: Tensor, angles: Tensor, samples: int, range_max: float
                   ) -> tuple[Tensor, Tensor]:

@@ -320,7 +320,10 @@ class GBPHyperparameters(gpytorch.Module):
                                                                                               device=a.device),
                                                          name="GBP noise GP")).mT
             return torch.exp(m + (z - m) @ w.mT)
-        smoother = self._cached(("W", dt) + _angle_key(angles),
-                                lambda: LowRankSmoother(self.noise_kernel_matrix(angles.to(dt), dtype=dt),
-                                                        hp["noise_noise"]))
-        return torch.exp(smoother.apply(z, m))
+        return torch.exp(self.noise_smoother(angles, dt).apply(z, m))
+
+    def noise_smoother(self, angles: Tensor, dtype: torch.dtype = torch.float64) -> LowRankSmoother:
+        """The noise GP's smoother ``W`` at ``angles (B,)`` (cached; evaluation only)."""
+        return self._cached(("W", dtype) + _angle_key(angles),
+                            lambda: LowRankSmoother(self.noise_kernel_matrix(angles.to(dtype), dtype=dtype),
+                                                    self.values(angles.device, dtype)["noise_noise"]))

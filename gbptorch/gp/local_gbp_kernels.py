@@ -1,0 +1,208 @@
+r"""Numba kernels that build the local GBP from range moments and score a scan in one pass.
+
+:class:`~gbptorch.models.gbp.density.GBPDensity` turns the moments of the cast ranges
+(``mean, var (N, B)``) into the local model and scores it:
+
+.. math::
+
+    \bar r = \min(\mathrm{mean} + b, r_{top}), \quad g = m_g + W (\log(\mathrm{var} + \text{floor}) - m_g),
+    \quad v = \exp(g), \quad m = \tfrac1B \textstyle\sum_i \bar r_i
+
+then the state-space density of :mod:`gbptorch.gp.state_space_kernels` (the (u, w) form without
+outliers, the sequential mixture with them). The noise GP's smoother ``W`` is a matrix product
+(:class:`gbptorch.gp.batched.LowRankSmoother`, torch's BLAS: a BLAS called from inside a Numba
+parallel loop would fight OpenMP for the threads); everything after it runs here, per block of
+``64`` particles in ``(B, 64)`` arrays: the offset, the clamp, the mean, the exponential
+(:func:`~gbptorch.gp.state_space_kernels._exp_into`'s plain arithmetic) and the density. Written
+as torch operations these steps are a chain of ``(N, B)`` temporaries that cost as much as the
+density itself.
+
+Every beam is scored (a per-pose mask of scored beams takes the torch path of
+:meth:`GBPDensity.local_model`). The torch composition (:meth:`GBPDensity.local_model` and
+:func:`gbptorch.gp.state_space.gbp_robust_log_likelihood`) is the reference these kernels are
+tested against (``tests/test_local_gbp_kernels.py``). A row with a NaN or infinite moment scores
+NaN, so that the caller's finiteness check names it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gbptorch._jit import njit, prange
+from gbptorch.gp.state_space_kernels import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _exp_into, _filter_store, \
+    _kf_block, _robust_block
+
+__all__ = ["local_gbp_log_likelihood"]
+
+_MAX_EXP = 709.0  # exp overflows above this (a noise level of e^709 m^2 is no noise level)
+
+
+@njit(**_JIT)
+def _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, x, kbits):  # pragma: no cover - compiled
+    """The local model of the particles ``lo : lo + m`` from their moments ``mean (N, B)`` and
+    the smoothed log noise ``g = m_g + wd`` (``wd (N, B)``): ``rbar, v (B, m)``, the prior means
+    ``mu (m,)`` and ``bad (m,)`` (1.0 where a mean or ``g`` is NaN or infinite). ``x (m,)``,
+    ``kbits (m,)``: work space."""
+    b = rbar.shape[0]
+    for j in range(m):
+        jj = lo + j
+        acc = 0.0
+        check = 0.0
+        for i in range(b):
+            mi = mean[jj, i]
+            gi = m_g + wd[jj, i]
+            check += mi + gi
+            rb = min(mi + offset, top)
+            rbar[i, j] = rb
+            acc += rb
+            v[i, j] = min(gi, _MAX_EXP) if math.isfinite(gi) else 0.0
+        mu[j] = acc / b
+        bad[j] = 0.0 if math.isfinite(check) else 1.0
+    for i in range(b):
+        vi = v[i]
+        for j in range(m):
+            x[j] = vi[j]
+        _exp_into(x, vi, kbits)
+
+
+@njit(parallel=True, **_JIT)
+def _local_robust_kernel(mean, wd, m_g, z, offset, top, s, eps, log_u, A, Q, P0, out, resp):  # pragma: no cover - compiled
+    n, b = mean.shape
+    shared = z.shape[0] == 1
+    ushared = log_u.shape[0] == 1
+    want = resp.shape[0] == n
+    log_in = math.log1p(-eps)
+    linear = eps > 0.0
+    w_u = np.empty(log_u.shape)
+    if linear:
+        for k in range(log_u.shape[0]):
+            for i in range(b):
+                w_u[k, i] = eps * math.exp(log_u[k, i])
+    nblk = (n + _BLOCK - 1) // _BLOCK
+    for blk in prange(nblk):
+        lo = blk * _BLOCK
+        hi = min(n, lo + _BLOCK)
+        m = hi - lo
+        rbar = np.empty((b, m))
+        v = np.empty((b, m))
+        mu = np.empty(m)
+        bad = np.empty(m)
+        _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, np.empty(m), np.empty(m, dtype=np.int64))
+        y = np.empty((b, m))
+        r = np.empty((b, m))
+        zc = np.empty((b, m))
+        ok = np.ones((b, m))
+        out_w = np.empty((b, m))
+        for i in range(b):
+            for j in range(m):
+                y[i, j] = rbar[i, j] - mu[j]
+                r[i, j] = v[i, j] / s
+                zc[i, j] = z[0 if shared else lo + j, i] - mu[j]
+                if linear:
+                    out_w[i, j] = w_u[0 if ushared else lo + j, i]
+        xf = np.empty((b, 3, m))
+        pf = np.empty((b, 6, m))
+        _filter_store(y, r, ok, A, Q, P0, xf, pf)
+        total = np.zeros(m)
+        rb = np.empty((b, m))
+        _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
+                      np.empty(m, dtype=np.int64))
+        for j in range(m):
+            out[lo + j] = np.nan if bad[j] != 0.0 else total[j]
+        if want:
+            for j in range(m):
+                for i in range(b):
+                    resp[lo + j, i] = rb[i, j]
+
+
+@njit(parallel=True, **_JIT)
+def _local_uw_kernel(mean, wd, m_g, z, offset, top, s, A, Q, P0, out):  # pragma: no cover - compiled
+    n, b = mean.shape
+    shared = z.shape[0] == 1
+    nblk = (n + _BLOCK - 1) // _BLOCK
+    for blk in prange(nblk):
+        lo = blk * _BLOCK
+        hi = min(n, lo + _BLOCK)
+        m = hi - lo
+        rbar = np.empty((b, m))
+        v = np.empty((b, m))
+        mu = np.empty(m)
+        bad = np.empty(m)
+        _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, np.empty(m), np.empty(m, dtype=np.int64))
+        yr = np.empty((b, m))
+        nr = np.empty((b, m))
+        yw = np.empty((b, m))
+        nw = np.empty((b, m))
+        ob = np.ones((b, m))
+        quad = np.zeros(m)
+        logc = np.zeros(m)
+        prod = np.ones(m)
+        for i in range(b):
+            for j in range(m):
+                rb = rbar[i, j]
+                vi = v[i, j]
+                zi = z[0 if shared else lo + j, i]
+                yr[i, j] = rb - mu[j]
+                nr[i, j] = vi / s
+                nw[i, j] = vi / (s + 1.0)
+                yw[i, j] = (s * rb + zi) / (s + 1.0) - mu[j]
+                c = vi * (1.0 + 1.0 / s)
+                u = zi - rb
+                quad[j] += u * u / c
+                prod[j] *= c
+            if (i + 1) % _LOG_EVERY == 0 or i == b - 1:
+                for j in range(m):
+                    logc[j] += math.log(prod[j])
+                    prod[j] = 1.0
+        st = np.empty((13, m))
+        llw = _kf_block(yw, nw, ob, A, Q, P0, st)
+        llr = _kf_block(yr, nr, ob, A, Q, P0, st)
+        for j in range(m):
+            ll = -0.5 * (quad[j] + logc[j] + b * _LOG_2PI) + llw[j] - llr[j]
+            out[lo + j] = np.nan if bad[j] != 0.0 else ll
+
+
+def _np(x: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(x.detach().to(torch.float64).numpy())
+
+
+def local_gbp_log_likelihood(chain, mean: Tensor, wd: Tensor, noise_mean: float, z: Tensor, samples: int,
+                             offset: float, top: float,
+                             eps: float = 0.0, log_u: Tensor | None = None, responsibilities: bool = False
+                             ) -> tuple[Tensor, Tensor | None]:
+    """The local GBP of the moments scored at every beam, in one pass (module docstring).
+
+    Args:
+        chain: the range process (:class:`~gbptorch.gp.state_space.MaternChain`) over the beams.
+        mean: ``(N, B)`` mean cast ranges, sorted angle order (``chain.sort``), float64 CPU.
+        wd, noise_mean: the noise GP's smoothed log noise levels ``g = noise_mean + wd`` (``wd
+            (N, B)``: ``W (log(var + floor) - noise_mean)``, sorted); the noise levels are
+            ``v = exp(g)``.
+        z: ``(N, B)`` or ``(1, B)`` readings, sorted.
+        samples: ``S``, the replicate count behind each mean.
+        offset, top: the range offset ``b`` and the clamp of the expected ranges.
+        eps, log_u: the outlier rate and the ``(1, B)`` or ``(N, B)`` log outlier densities
+            (sorted); ``eps = 0`` scores the Gaussian density (the (u, w) form).
+        responsibilities: also return the ``(N, B)`` outlier responsibilities (sorted order).
+
+    Returns:
+        ``(ll (N,), resp (N, B) or None)``; ``ll`` is NaN for a row with a NaN or infinite
+        ``mean`` or ``wd``.
+    """
+    n, b = mean.shape
+    out = np.empty(n)
+    resp = np.zeros((n, b)) if responsibilities else np.zeros((0, b))
+    zz = _np(z[None] if z.dim() == 1 else z)
+    tensors = (_np(chain.transitions), _np(chain.process_noise), _np(chain.initial))
+    if n:
+        args = (_np(mean), _np(wd), float(noise_mean), zz, float(offset), float(top), float(samples))
+        if eps > 0.0 or responsibilities:
+            lu = np.zeros((1, b)) if log_u is None else _np(log_u)
+            _local_robust_kernel(*args, float(eps), lu, *tensors, out, resp)
+        else:
+            _local_uw_kernel(*args, *tensors, out)
+    return torch.from_numpy(out), (torch.from_numpy(resp) if responsibilities else None)
