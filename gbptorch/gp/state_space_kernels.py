@@ -3,8 +3,11 @@
 Each kernel fuses the per-beam ``3 x 3`` algebra of :mod:`gbptorch.gp.state_space` into one
 compiled loop: particles in blocks (a block's state lives in ``(block,)`` arrays and the inner
 loop over the particles of a block is SIMD-vectorised: row slices, no branches, Numba's
-``error_model="numpy"`` so divisions carry no zero checks), blocks in parallel (``prange``),
-beams in order within a block. The plain PyTorch functions of :mod:`gbptorch.gp.state_space` are
+``error_model="numpy"`` so divisions carry no zero checks, and every array the loop writes is an
+argument of a function compiled with ``noalias``, :data:`gbptorch._jit.KERNEL_OPTIONS`, so that
+LLVM needs no overlap checks between them), blocks in parallel (``prange``), beams in order
+within a block. The smoother's gain solves with the ``LDL^T`` factors of the predicted
+covariance (three divisions, no square roots; a pivot that is not positive gives NaN). The plain PyTorch functions of :mod:`gbptorch.gp.state_space` are
 the reference these are tested against (``tests/test_state_space.py``); the wrappers here take
 and return torch tensors (float64, CPU, sorted angle order:
 :func:`gbptorch.gp.state_space.gbp_log_likelihood` does the sorting).
@@ -295,6 +298,7 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
         u_i = out_w[i]
         for j in range(m):
             sk[j] = S00[j] + vi[j]
+            inv_s[j] = 1.0 / sk[j]
             e[j] = oi[j] * (zi[j] - M0[j])
         if linear:
             # the mixture in linear space, branch-free so that the loop vectorises: the Gaussian
@@ -302,7 +306,6 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
             # _LOG_EVERY factors once (each factor lies between eps u > 0 and the largest inlier
             # density, so a few multiply far inside the float64 range)
             for j in range(m):
-                inv_s[j] = 1.0 / sk[j]
                 xarg[j] = -0.5 * e[j] * e[j] * inv_s[j]
             _exp_into(xarg, gauss, kbits)
             for j in range(m):
@@ -328,7 +331,7 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
                     rho[j] = 0.0
                 resp[i, j] = 0.0
         for j in range(m):
-            inv = 1.0 / sk[j]
+            inv = inv_s[j]
             k0 = S00[j] * inv; k1 = S01[j] * inv; k2 = S02[j] * inv  # noqa: E702
             g = rho[j] * e[j]
             M0[j] += g * k0; M1[j] += g * k1; M2[j] += g * k2  # noqa: E702
@@ -367,18 +370,23 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
             q12 = c10 * a20 + c11 * a21 + c12 * a22 + g12
             q22 = c20 * a20 + c21 * a21 + c22 * a22 + g22
             # Cholesky of Pp, then X = Pp^{-1} C (= J^T) column by column
-            l00 = math.sqrt(q00)
-            l10 = q01 / l00
-            l20 = q02 / l00
-            l11 = math.sqrt(q11 - l10 * l10)
-            l21 = (q12 - l20 * l10) / l11
-            l22 = math.sqrt(q22 - l20 * l20 - l21 * l21)
-            y0 = c00 / l00; y1 = (c10 - l10 * y0) / l11; y2 = (c20 - l20 * y0 - l21 * y1) / l22  # noqa: E702
-            x20 = y2 / l22; x10 = (y1 - l21 * x20) / l11; x00 = (y0 - l10 * x10 - l20 * x20) / l00  # noqa: E702
-            y0 = c01 / l00; y1 = (c11 - l10 * y0) / l11; y2 = (c21 - l20 * y0 - l21 * y1) / l22  # noqa: E702
-            x21 = y2 / l22; x11 = (y1 - l21 * x21) / l11; x01 = (y0 - l10 * x11 - l20 * x21) / l00  # noqa: E702
-            y0 = c02 / l00; y1 = (c12 - l10 * y0) / l11; y2 = (c22 - l20 * y0 - l21 * y1) / l22  # noqa: E702
-            x22 = y2 / l22; x12 = (y1 - l21 * x22) / l11; x02 = (y0 - l10 * x12 - l20 * x22) / l00  # noqa: E702
+            # LDL^T of Pp (no square roots; a pivot that is not positive, Pp not positive definite
+            # in rounding, makes the score NaN as a Cholesky factor would), then X = Pp^{-1} C
+            # (= J^T) column by column
+            i0 = 1.0 / q00 if q00 > 0.0 else np.nan
+            l10 = q01 * i0
+            l20 = q02 * i0
+            d1 = q11 - l10 * q01
+            i1 = 1.0 / d1 if d1 > 0.0 else np.nan
+            l21 = (q12 - l20 * q01) * i1
+            d2 = q22 - l20 * q02 - l21 * l21 * d1
+            i2 = 1.0 / d2 if d2 > 0.0 else np.nan
+            y1 = c10 - l10 * c00; y2 = (c20 - l20 * c00 - l21 * y1) * i2  # noqa: E702
+            x20 = y2; x10 = y1 * i1 - l21 * x20; x00 = c00 * i0 - l10 * x10 - l20 * x20  # noqa: E702
+            y1 = c11 - l10 * c01; y2 = (c21 - l20 * c01 - l21 * y1) * i2  # noqa: E702
+            x21 = y2; x11 = y1 * i1 - l21 * x21; x01 = c01 * i0 - l10 * x11 - l20 * x21  # noqa: E702
+            y1 = c12 - l10 * c02; y2 = (c22 - l20 * c02 - l21 * y1) * i2  # noqa: E702
+            x22 = y2; x12 = y1 * i1 - l21 * x22; x02 = c02 * i0 - l10 * x12 - l20 * x22  # noqa: E702
             # mean: Ff + J (M - A Ff)
             d0 = M0[j] - (a00 * F0 + a01 * F1 + a02 * F2)
             d1 = M1[j] - (a10 * F0 + a11 * F1 + a12 * F2)
