@@ -118,11 +118,17 @@ class LowRankSmoother:
         """``g = m_g + W (z - m_g)`` for log-variances ``z (..., B)`` -> ``(..., B)``."""
         return mean + self.product(z - mean)
 
-    def product(self, d: Tensor) -> Tensor:
-        """``W d`` for ``d (..., B)`` (row by row) -> ``(..., B)``."""
+    def product(self, d: Tensor, out: Optional[Tensor] = None, work: Optional[Tensor] = None) -> Tensor:
+        """``W d`` for ``d (N, B)`` (row by row) -> ``(N, B)``, into ``out (N, B)`` when given
+        (with ``work (N, r)`` for the low-rank form's intermediate product)."""
+        if out is None:
+            if self.rank is None:
+                return d @ self.dense
+            return (d @ self._left) @ self.basis.mT
         if self.rank is None:
-            return d @ self.dense
-        return (d @ self._left) @ self.basis.mT
+            return torch.matmul(d, self.dense, out=out)
+        c = torch.matmul(d, self._left, out=work)
+        return torch.matmul(c, self.basis.mT, out=out)
 
 
 def cholesky_jitter(a: Tensor, name: str = "GBP", index_offset: int = 0) -> Tensor:

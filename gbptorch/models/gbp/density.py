@@ -102,6 +102,16 @@ class GBPDensity:
         self.hyper = hyper
         self.solver = solver
         self.dtype = dtype
+        self._work: dict[str, Tensor] = {}  # the one-pass path's (N, B) work arrays, reused across calls
+
+    def _buffer(self, name: str, shape: tuple[int, ...]) -> Tensor:
+        """A float64 CPU work array of ``shape``, reused while the shape stays (a fresh array of a
+        few MB per call costs its page faults, more than the arithmetic on it)."""
+        buf = self._work.get(name)
+        if buf is None or tuple(buf.shape) != shape:
+            buf = torch.empty(shape, dtype=torch.float64)
+            self._work[name] = buf
+        return buf
 
     def solver_for(self, angles: Tensor) -> str:
         return solver_for(self.solver, angles, self.hyper.nu, self.hyper.distance)
@@ -209,7 +219,10 @@ class GBPDensity:
         n, b = mean.shape
         mean, var = mean.to(dt), var.to(dt)
         m_g = hp["noise_mean"]
-        wd = self.hyper.noise_smoother(angles, dt).product(torch.log(var + hp["variance_floor"]).sub_(m_g))
+        smoother = self.hyper.noise_smoother(angles, dt)
+        d = torch.add(var, hp["variance_floor"], out=self._buffer("d", (n, b))).log_().sub_(m_g)
+        wd = smoother.product(d, out=self._buffer("wd", (n, b)),
+                              work=self._buffer("c", (n, smoother.rank or 0)))
         log_u = torch.as_tensor(log_outlier_density, dtype=dt)
         log_u = log_u.reshape(1, 1).expand(1, b) if log_u.numel() == 1 else (
             log_u.reshape(-1, 1).expand(n, b) if log_u.dim() == 1 else chain.sort(log_u))
