@@ -15,6 +15,8 @@ from gbptorch._jit import njit, prange
 
 __all__ = ["nearest_kernel", "interp_kernel"]
 
+_POSES = 64  # poses per parallel task of interp_kernel (its work arrays are allocated per task)
+
 
 # The kernels repeat the arithmetic of MomentTable.moments_torch operation by operation in
 # float64, without fast-math (no FMA contraction), so the two paths give identical numbers.
@@ -55,27 +57,15 @@ def nearest_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_m
             out_var[i, j] = std * std
 
 
-@njit(cache=True, inline="always")
-def _corner(table, i0, i1, wc, wa, ft, scale, range_max, mean, var):  # pragma: no cover - compiled
-    """One cell centre of the trilinear sum, added to ``(mean, var)`` in the order of
-    ``moments_torch``: the two heading bins at ``table[i0]`` and ``table[i1]`` (mean, std pairs)
-    with weights ``wc * wa`` and ``wc * ft``."""
-    m = min(float(table[i0]) * scale, range_max)
-    sd = float(table[i0 + 1]) * scale
-    wgt = wc * wa
-    mean = mean + wgt * m
-    var = var + wgt * (sd * sd)
-    m = min(float(table[i1]) * scale, range_max)
-    sd = float(table[i1 + 1]) * scale
-    wgt = wc * ft
-    return mean + wgt * m, var + wgt * (sd * sd)
-
-
 @njit(parallel=True, cache=True)
-def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_max,
+def interp_kernel(g, angles, pairs, cell_row, h, w, res, t_bins, scale, range_max,
                    out_mean, out_var, out_rows):  # pragma: no cover - compiled
     """Trilinear: 4 cell centres x 2 bins, uncovered neighbours dropped and the cell weights
-    renormalised; uncovered poses (their own cell) get row -1 and are left to the caller."""
+    renormalised; uncovered poses (their own cell) get row -1 and are left to the caller.
+
+    ``pairs``: the table's int16 (mean, std) pairs read as one little-endian int32 each (mean in
+    the low half), so that a bin is one load and the loop over the beams vectorises with gathers;
+    per pose, the heading bins of all beams first, then the lookups."""
     p = g.shape[0]
     b = angles.shape[0]
     inv = 1.0 / res
@@ -83,66 +73,84 @@ def interp_kernel(g, angles, table, cell_row, h, w, res, t_bins, scale, range_ma
     wp = float(w + 2)
     tf = float(t_bins)
     inv_t = 1.0 / tf
-    for i in prange(p):
-        fx = math.floor(g[i, 0] * inv)
-        fy = math.floor(g[i, 1] * inv)
-        cx = min(max(fx, -1.0), float(w)) + 1.0
-        cy = min(max(fy, -1.0), float(h)) + 1.0
-        row = np.int64(cell_row[np.int64(cy * wp + cx)])
-        out_rows[i] = row
-        if row < 0:
-            continue
-        pu = g[i, 0] * inv - 0.5
-        pv = g[i, 1] * inv - 0.5
-        c0 = math.floor(pu)
-        r0 = math.floor(pv)
-        fu = pu - c0
-        fv = pv - r0
-        c0 = min(max(c0, -1.0), float(w)) + 1.0
-        r0 = min(max(r0, -1.0), float(h)) + 1.0
-        # the 4 cell centres (row-major: (r0, c0), (r0, c0+1), (r0+1, c0), (r0+1, c0+1)); an
-        # uncovered one gets weight 0 (and row 0, never read with weight)
-        wr0 = h + 1.0
-        wc0 = w + 1.0
-        f00 = min(r0, wr0) * wp + min(c0, wc0)
-        f01 = min(r0, wr0) * wp + min(c0 + 1.0, wc0)
-        f10 = min(r0 + 1.0, wr0) * wp + min(c0, wc0)
-        f11 = min(r0 + 1.0, wr0) * wp + min(c0 + 1.0, wc0)
-        n0 = np.int64(cell_row[np.int64(f00)])
-        n1 = np.int64(cell_row[np.int64(f01)])
-        n2 = np.int64(cell_row[np.int64(f10)])
-        n3 = np.int64(cell_row[np.int64(f11)])
-        w0 = (1.0 - fu) * (1.0 - fv) if n0 >= 0 else 0.0
-        w1 = fu * (1.0 - fv) if n1 >= 0 else 0.0
-        w2 = (1.0 - fu) * fv if n2 >= 0 else 0.0
-        w3 = fu * fv if n3 >= 0 else 0.0
-        total = w0 + w1 + w2 + w3
-        b0 = max(n0, 0) * t_bins * 2
-        b1 = max(n1, 0) * t_bins * 2
-        b2 = max(n2, 0) * t_bins * 2
-        b3 = max(n3, 0) * t_bins * 2
-        if not total > 0:
-            total = 1.0
-        u = g[i, 2] * kk
-        for j in range(b):
-            bf = u + angles[j] * kk
-            lo = math.floor(bf)
-            ft = bf - lo
-            # lo mod t_bins without an integer division (|lo| is a few t_bins at most)
-            k0 = np.int64(lo - tf * math.floor(lo * inv_t))
-            if k0 >= t_bins:
-                k0 -= t_bins
-            elif k0 < 0:
-                k0 += t_bins
-            k1 = k0 + 1
-            if k1 >= t_bins:
-                k1 = 0
-            e0 = 2 * k0
-            e1 = 2 * k1
-            wa = 1.0 - ft
-            mean, var = _corner(table, b0 + e0, b0 + e1, w0, wa, ft, scale, range_max, 0.0, 0.0)
-            mean, var = _corner(table, b1 + e0, b1 + e1, w1, wa, ft, scale, range_max, mean, var)
-            mean, var = _corner(table, b2 + e0, b2 + e1, w2, wa, ft, scale, range_max, mean, var)
-            mean, var = _corner(table, b3 + e0, b3 + e1, w3, wa, ft, scale, range_max, mean, var)
-            out_mean[i, j] = min(mean / total, range_max)
-            out_var[i, j] = var / total
+    nblk = (p + _POSES - 1) // _POSES
+    for blk in prange(nblk):
+        ftv = np.empty(b)
+        k0v = np.empty(b, dtype=np.int64)
+        k1v = np.empty(b, dtype=np.int64)
+        bases = np.empty(4, dtype=np.int64)
+        wts = np.empty(4)
+        for i in range(blk * _POSES, min(p, (blk + 1) * _POSES)):
+            fx = math.floor(g[i, 0] * inv)
+            fy = math.floor(g[i, 1] * inv)
+            cx = min(max(fx, -1.0), float(w)) + 1.0
+            cy = min(max(fy, -1.0), float(h)) + 1.0
+            row = np.int64(cell_row[np.int64(cy * wp + cx)])
+            out_rows[i] = row
+            if row < 0:
+                continue
+            pu = g[i, 0] * inv - 0.5
+            pv = g[i, 1] * inv - 0.5
+            c0 = math.floor(pu)
+            r0 = math.floor(pv)
+            fu = pu - c0
+            fv = pv - r0
+            c0 = min(max(c0, -1.0), float(w)) + 1.0
+            r0 = min(max(r0, -1.0), float(h)) + 1.0
+            # the 4 cell centres (row-major: (r0, c0), (r0, c0+1), (r0+1, c0), (r0+1, c0+1)); an
+            # uncovered one gets weight 0 (and row 0, never read with weight)
+            wr0 = h + 1.0
+            wc0 = w + 1.0
+            f00 = min(r0, wr0) * wp + min(c0, wc0)
+            f01 = min(r0, wr0) * wp + min(c0 + 1.0, wc0)
+            f10 = min(r0 + 1.0, wr0) * wp + min(c0, wc0)
+            f11 = min(r0 + 1.0, wr0) * wp + min(c0 + 1.0, wc0)
+            n0 = np.int64(cell_row[np.int64(f00)])
+            n1 = np.int64(cell_row[np.int64(f01)])
+            n2 = np.int64(cell_row[np.int64(f10)])
+            n3 = np.int64(cell_row[np.int64(f11)])
+            w0 = (1.0 - fu) * (1.0 - fv) if n0 >= 0 else 0.0
+            w1 = fu * (1.0 - fv) if n1 >= 0 else 0.0
+            w2 = (1.0 - fu) * fv if n2 >= 0 else 0.0
+            w3 = fu * fv if n3 >= 0 else 0.0
+            total = w0 + w1 + w2 + w3
+            if not total > 0:
+                total = 1.0
+            bases[0] = max(n0, 0) * t_bins; bases[1] = max(n1, 0) * t_bins  # noqa: E702
+            bases[2] = max(n2, 0) * t_bins; bases[3] = max(n3, 0) * t_bins  # noqa: E702
+            wts[0] = w0; wts[1] = w1; wts[2] = w2; wts[3] = w3  # noqa: E702
+            u = g[i, 2] * kk
+            for j in range(b):
+                bf = u + angles[j] * kk
+                lo = math.floor(bf)
+                ftv[j] = bf - lo
+                k0 = np.int64(lo - tf * math.floor(lo * inv_t))
+                k0 = k0 - t_bins if k0 >= t_bins else k0
+                k0 = k0 + t_bins if k0 < 0 else k0
+                k1 = k0 + 1
+                k0v[j] = k0
+                k1v[j] = 0 if k1 >= t_bins else k1
+            for j in range(b):
+                ft = ftv[j]
+                wa = 1.0 - ft
+                k0 = k0v[j]
+                k1 = k1v[j]
+                mean = 0.0
+                var = 0.0
+                for c in range(4):
+                    base = bases[c]
+                    wc = wts[c]
+                    p0 = np.int64(pairs[base + k0])
+                    p1 = np.int64(pairs[base + k1])
+                    m = min(float((p0 << 48) >> 48) * scale, range_max)
+                    sd = float(p0 >> 16) * scale
+                    wgt = wc * wa
+                    mean = mean + wgt * m
+                    var = var + wgt * (sd * sd)
+                    m = min(float((p1 << 48) >> 48) * scale, range_max)
+                    sd = float(p1 >> 16) * scale
+                    wgt = wc * ft
+                    mean = mean + wgt * m
+                    var = var + wgt * (sd * sd)
+                out_mean[i, j] = min(mean / total, range_max)
+                out_var[i, j] = var / total

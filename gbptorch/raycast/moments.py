@@ -53,6 +53,7 @@ import hashlib
 import logging
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -349,7 +350,7 @@ class MomentTable:
         exactly). Raises ``ValueError`` for poses not ``(P, 3)`` floating point, angles not
         ``(B,)``, or non-finite values."""
         self._check(poses, angles)
-        if use_numba(poses, angles):
+        if use_numba(poses, angles) and sys.byteorder == "little":  # the kernel reads int16 pairs as int32
             return self._moments_numba(poses, angles)
         return self._moments_torch(poses, angles)
 
@@ -448,6 +449,8 @@ class MomentTable:
         rows = torch.empty(p, dtype=torch.int64)
         args = (g.numpy(), angles.to(torch.float64).contiguous().numpy(), table.numpy(), cell_row.numpy(),
                 h, w, self.cell_size, self.theta_bins, self.scale, self.range_max)
+        if self.interpolate:  # the (mean, std) int16 pairs as one int32 each (little-endian: mean low)
+            args = args[:2] + (table.view(torch.int32).numpy(),) + args[3:]
         n_torch = torch.get_num_threads()
         sync_threads()
         try:
