@@ -330,16 +330,8 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
                 else:
                     rho[j] = 0.0
                 resp[i, j] = 0.0
-        for j in range(m):
-            inv = inv_s[j]
-            k0 = S00[j] * inv; k1 = S01[j] * inv; k2 = S02[j] * inv  # noqa: E702
-            g = rho[j] * e[j]
-            M0[j] += g * k0; M1[j] += g * k1; M2[j] += g * k2  # noqa: E702
-            c = rho[j] * sk[j] - rho[j] * (1.0 - rho[j]) * e[j] * e[j]
-            S00[j] -= c * k0 * k0; S01[j] -= c * k0 * k1; S02[j] -= c * k0 * k2  # noqa: E702
-            S11[j] -= c * k1 * k1; S12[j] -= c * k1 * k2; S22[j] -= c * k2 * k2  # noqa: E702
         if i == 0:
-            break
+            break  # the score is complete; the state at the first beam is not needed
         a00 = A[i, 0, 0]; a01 = A[i, 0, 1]; a02 = A[i, 0, 2]  # noqa: E702
         a10 = A[i, 1, 0]; a11 = A[i, 1, 1]; a12 = A[i, 1, 2]  # noqa: E702
         a20 = A[i, 2, 0]; a21 = A[i, 2, 1]; a22 = A[i, 2, 2]  # noqa: E702
@@ -349,6 +341,18 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
         f00r = pf[i - 1, 0]; f01r = pf[i - 1, 1]; f02r = pf[i - 1, 2]  # noqa: E702
         f11r = pf[i - 1, 3]; f12r = pf[i - 1, 4]; f22r = pf[i - 1, 5]  # noqa: E702
         for j in range(m):
+            # the reading's update of the state at beam i (weight rho: moment matching) ...
+            inv = inv_s[j]
+            s00 = S00[j]; s01 = S01[j]; s02 = S02[j]  # noqa: E702
+            k0 = s00 * inv; k1 = s01 * inv; k2 = s02 * inv  # noqa: E702
+            r_ = rho[j]
+            ej = e[j]
+            g = r_ * ej
+            m0 = M0[j] + g * k0; m1 = M1[j] + g * k1; m2 = M2[j] + g * k2  # noqa: E702
+            c = r_ * sk[j] - r_ * (1.0 - r_) * ej * ej
+            s11 = S11[j] - c * k1 * k1; s12 = S12[j] - c * k1 * k2; s22 = S22[j] - c * k2 * k2  # noqa: E702
+            s00 = s00 - c * k0 * k0; s01 = s01 - c * k0 * k1; s02 = s02 - c * k0 * k2  # noqa: E702
+            # ... then the RTS step to beam i - 1
             F0 = F0r[j]; F1 = F1r[j]; F2 = F2r[j]  # noqa: E702
             f00 = f00r[j]; f01 = f01r[j]; f02 = f02r[j]  # noqa: E702
             f11 = f11r[j]; f12 = f12r[j]; f22 = f22r[j]  # noqa: E702
@@ -369,7 +373,6 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
             q11 = c10 * a10 + c11 * a11 + c12 * a12 + g11
             q12 = c10 * a20 + c11 * a21 + c12 * a22 + g12
             q22 = c20 * a20 + c21 * a21 + c22 * a22 + g22
-            # Cholesky of Pp, then X = Pp^{-1} C (= J^T) column by column
             # LDL^T of Pp (no square roots; a pivot that is not positive, Pp not positive definite
             # in rounding, makes the score NaN as a Cholesky factor would), then X = Pp^{-1} C
             # (= J^T) column by column
@@ -388,15 +391,15 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
             y1 = c12 - l10 * c02; y2 = (c22 - l20 * c02 - l21 * y1) * i2  # noqa: E702
             x22 = y2; x12 = y1 * i1 - l21 * x22; x02 = c02 * i0 - l10 * x12 - l20 * x22  # noqa: E702
             # mean: Ff + J (M - A Ff)
-            d0 = M0[j] - (a00 * F0 + a01 * F1 + a02 * F2)
-            d1 = M1[j] - (a10 * F0 + a11 * F1 + a12 * F2)
-            d2 = M2[j] - (a20 * F0 + a21 * F1 + a22 * F2)
+            d0 = m0 - (a00 * F0 + a01 * F1 + a02 * F2)
+            d1 = m1 - (a10 * F0 + a11 * F1 + a12 * F2)
+            d2 = m2 - (a20 * F0 + a21 * F1 + a22 * F2)
             M0[j] = F0 + x00 * d0 + x10 * d1 + x20 * d2
             M1[j] = F1 + x01 * d0 + x11 * d1 + x21 * d2
             M2[j] = F2 + x02 * d0 + x12 * d1 + x22 * d2
             # covariance: Pf + X^T (S - Pp) X
-            e00 = S00[j] - q00; e01 = S01[j] - q01; e02 = S02[j] - q02  # noqa: E702
-            e11 = S11[j] - q11; e12 = S12[j] - q12; e22 = S22[j] - q22  # noqa: E702
+            e00 = s00 - q00; e01 = s01 - q01; e02 = s02 - q02  # noqa: E702
+            e11 = s11 - q11; e12 = s12 - q12; e22 = s22 - q22  # noqa: E702
             t00 = e00 * x00 + e01 * x10 + e02 * x20
             t01 = e00 * x01 + e01 * x11 + e02 * x21
             t02 = e00 * x02 + e01 * x12 + e02 * x22
