@@ -11,7 +11,7 @@ pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="needs numba")
 
 
 def test_vectorisable_exp_matches_numpy_to_a_few_ulp_and_underflows_to_zero():
-    from gbptorch.gp.state_space_kernels import _exp_into
+    from gbptorch.gp.kalman_blocks import _exp_into
 
     rng = np.random.default_rng(0)
     x = np.concatenate([-rng.exponential(5.0, 20000), -rng.uniform(0, 700, 5000),
@@ -29,7 +29,7 @@ def test_vectorisable_exp_matches_numpy_to_a_few_ulp_and_underflows_to_zero():
 
 def test_vectorisable_exp_of_positive_arguments_matches_numpy():
     # the local GBP's noise levels exp(g) use it for g of either sign
-    from gbptorch.gp.state_space_kernels import _exp_into
+    from gbptorch.gp.kalman_blocks import _exp_into
 
     rng = np.random.default_rng(1)
     x = np.concatenate([rng.uniform(-20.0, 20.0, 20000), rng.uniform(0.0, 709.0, 5000), [1e-300, 0.5, 1.0, 708.9]])

@@ -8,12 +8,12 @@ r"""Numba kernels that build the local GBP from range moments and score a scan i
     \bar r = \min(\mathrm{mean} + b, r_{top}), \quad g = m_g + W (\log(\mathrm{var} + \text{floor}) - m_g),
     \quad v = \exp(g), \quad m = \tfrac1B \textstyle\sum_i \bar r_i
 
-then the state-space density of :mod:`gbptorch.gp.state_space_kernels` (the (u, w) form without
+then the state-space density of :mod:`gbptorch.gp.kalman_blocks` (the (u, w) form without
 outliers, the sequential mixture with them). The noise GP's smoother ``W`` is a matrix product
 (:class:`gbptorch.gp.batched.LowRankSmoother`, torch's BLAS: a BLAS called from inside a Numba
 parallel loop would fight OpenMP for the threads); everything after it runs here, per block of
 ``64`` particles in ``(B, 64)`` arrays: the offset, the clamp, the mean, the exponential
-(:func:`~gbptorch.gp.state_space_kernels._exp_into`'s plain arithmetic) and the density. Written
+(:func:`~gbptorch.gp.kalman_blocks._exp_into`'s plain arithmetic) and the density. Written
 as torch operations these steps are a chain of ``(N, B)`` temporaries that cost as much as the
 density itself.
 
@@ -33,8 +33,8 @@ import torch
 from torch import Tensor
 
 from gbptorch._jit import njit, prange
-from gbptorch.gp.state_space_kernels import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _exp_into, _filter_store, \
-    _kf_block, _robust_block
+from gbptorch.gp.kalman_blocks import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _exp_into, _filter_store, _kf_block, \
+    _robust_block
 
 __all__ = ["local_gbp_log_likelihood"]
 
