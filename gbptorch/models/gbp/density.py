@@ -104,14 +104,15 @@ class GBPDensity:
         self.dtype = dtype
         self._work: dict[str, Tensor] = {}  # the one-pass path's (N, B) work arrays, reused across calls
 
-    def _buffer(self, name: str, shape: tuple[int, ...]) -> Tensor:
-        """A float64 CPU work array of ``shape``, reused while the shape stays (a fresh array of a
-        few MB per call costs its page faults, more than the arithmetic on it)."""
+    def _buffer(self, name: str, shape: tuple[int, int]) -> Tensor:
+        """A float64 CPU work array ``(N, K)``: the first ``N`` rows of one kept while ``K`` stays
+        and ``N`` fits (a fresh array of a few MB per call costs its page faults, more than the
+        arithmetic on it)."""
         buf = self._work.get(name)
-        if buf is None or tuple(buf.shape) != shape:
+        if buf is None or buf.shape[1] != shape[1] or buf.shape[0] < shape[0]:
             buf = torch.empty(shape, dtype=torch.float64)
             self._work[name] = buf
-        return buf
+        return buf[:shape[0]]
 
     def solver_for(self, angles: Tensor) -> str:
         return solver_for(self.solver, angles, self.hyper.nu, self.hyper.distance)
