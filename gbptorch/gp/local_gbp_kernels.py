@@ -48,25 +48,40 @@ def _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, x, kbits):
     ``mu (m,)`` and ``bad (m,)`` (1.0 where a mean or ``g`` is NaN or infinite). ``x (m,)``,
     ``kbits (m,)``: work space."""
     b = rbar.shape[0]
+    # the transpose in tiles of 8 beams (a tile's (8, m) rows stay in L1; a fixed trip count of
+    # 8 lets LLVM unroll it: 4x faster than the plain double loop), then the remaining beams
+    full = b - b % 8
+    for i0 in range(0, full, 8):
+        for j in range(m):
+            mj = mean[lo + j]
+            wj = wd[lo + j]
+            for di in range(8):
+                rbar[i0 + di, j] = mj[i0 + di] + offset
+                v[i0 + di, j] = m_g + wj[i0 + di]
     for j in range(m):
-        jj = lo + j
-        acc = 0.0
-        check = 0.0
-        for i in range(b):
-            mi = mean[jj, i]
-            gi = m_g + wd[jj, i]
-            check += mi + gi
-            rb = min(mi + offset, top)
-            rbar[i, j] = rb
-            acc += rb
-            v[i, j] = min(gi, _MAX_EXP) if math.isfinite(gi) else 0.0
-        mu[j] = acc / b
-        bad[j] = 0.0 if math.isfinite(check) else 1.0
-    for i in range(b):
+        mj = mean[lo + j]
+        wj = wd[lo + j]
+        for i in range(full, b):
+            rbar[i, j] = mj[i] + offset
+            v[i, j] = m_g + wj[i]
+    for j in range(m):
+        mu[j] = 0.0
+        bad[j] = 0.0
+    for i in range(b):  # then by beam: the sums and the exponential, vectorised over the particles
+        ri = rbar[i]
         vi = v[i]
         for j in range(m):
-            x[j] = vi[j]
+            gi = vi[j]
+            rb = ri[j]
+            bad[j] += rb + gi  # NaN or infinite once any term is
+            rb = min(rb, top)
+            ri[j] = rb
+            mu[j] += rb
+            x[j] = min(gi, _MAX_EXP) if math.isfinite(gi) else 0.0
         _exp_into(x, vi, kbits)
+    for j in range(m):
+        mu[j] = mu[j] / b
+        bad[j] = 0.0 if math.isfinite(bad[j]) else 1.0
 
 
 @njit(parallel=True, **_JIT)
