@@ -128,3 +128,64 @@ def test_training_mode_and_float32_take_the_torch_path():
     density.hyper.eval()
     assert not GBPDensity(density.hyper, dtype=torch.float32)._fused(mean, var, obs, valid)
     assert not density._fused(mean, var, obs, valid & (torch.arange(angles.shape[0]) != 3))
+
+
+@pytest.mark.parametrize("b", [1, 5, 8, 13])
+def test_fewer_beams_than_a_tile_and_responsibilities_without_outliers(b):
+    angles, mean, var, obs = _inputs(p=70, b=b, fov=math.radians(60))
+    density = _density()
+    for eps in (0.0, 0.04):
+        ll_ref, resp_ref = _reference(density, obs, mean, var, angles, 8, 5.0, eps, -math.log(5.0),
+                                      responsibilities=True)
+        ll, resp = _fused(density, obs, mean, var, angles, 8, 5.0, eps, -math.log(5.0), responsibilities=True)
+        torch.testing.assert_close(ll, ll_ref, rtol=1e-11, atol=1e-9)
+        torch.testing.assert_close(resp, resp_ref, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_a_bad_reading_or_an_infinite_mean_is_an_error_on_both_paths(bad):
+    angles, mean, var, obs = _inputs(p=20)
+    density = _density()
+    valid = torch.ones(angles.shape[0], dtype=torch.bool)
+    for i in (0, 30, angles.shape[0] - 1):  # the first sorted beam, too (the backward pass ends there)
+        z = obs.clone()
+        z[i] = bad
+        with pytest.raises(NotPositiveDefiniteError, match=r"pose index 0"):
+            density.log_prob(z, valid, mean, var, angles, 8, 5.0, 0.03, -math.log(5.0))
+    m = mean.clone()
+    m[4, 7] = math.inf
+    with pytest.raises(NotPositiveDefiniteError, match=r"pose index 4"):
+        density.log_prob(obs, valid, m, var, angles, 8, 5.0, 0.03, -math.log(5.0))
+    density.hyper.train()  # the torch path does not clamp an infinite mean into a score either
+    with torch.no_grad(), pytest.raises(NotPositiveDefiniteError, match=r"pose index 4"):
+        density.log_prob(obs, valid, m, var, angles, 8, 5.0, 0.03, -math.log(5.0))
+
+
+def test_the_one_pass_wrapper_checks_its_inputs():
+    from gbptorch.gp.local_gbp_kernels import local_gbp_log_likelihood
+
+    angles, mean, var, obs = _inputs(p=6, b=11)
+    chain = _density().hyper.chain(angles)
+    wd = torch.zeros_like(mean)
+    with pytest.raises(ValueError, match="outlier probability"):
+        local_gbp_log_likelihood(chain, mean, wd, -4.0, obs, 8, 0.0, 5.0, eps=-0.1)
+    with pytest.raises(ValueError, match="must be"):
+        local_gbp_log_likelihood(chain, mean, wd, -4.0, obs[:7], 8, 0.0, 5.0)
+    with pytest.raises(ValueError, match="log outlier densities"):
+        local_gbp_log_likelihood(chain, mean, wd, -4.0, obs, 8, 0.0, 5.0, eps=0.1, log_u=torch.zeros(3, 11))
+
+
+def test_the_robust_numba_kernel_scores_a_nan_reading_nan():
+    # the sequential mixture takes a NaN reading's Gaussian factor as 0 (an outlier); at the
+    # first sorted beam nothing after it would turn the score NaN, so the kernel checks the readings
+    angles, mean, var, obs = _inputs(p=9)
+    density = _density()
+    rbar, v, m = density.local_model(mean, var, angles, 5.0)
+    z = obs.clone()
+    z[0] = math.nan
+    valid = torch.ones(angles.shape[0], dtype=torch.bool)
+    ll = gbp_robust_log_likelihood(density.hyper.chain(angles), rbar, v, z, valid, m, 8, 0.05, -1.0, backend="numba")
+    assert bool(torch.isnan(ll).all())
+    valid[0] = False  # an unscored beam's reading is ignored
+    ll = gbp_robust_log_likelihood(density.hyper.chain(angles), rbar, v, z, valid, m, 8, 0.05, -1.0, backend="numba")
+    assert bool(torch.isfinite(ll).all())

@@ -2,9 +2,9 @@
 
 A block is up to 64 particles; its arrays are ``(B, m)`` (beam, particle), and the inner loop of
 every recursion runs over the particles of a block, SIMD-vectorised: row slices, no branches,
-Numba's ``error_model="numpy"`` so divisions carry no zero checks, and every array a loop writes
-is an argument of a function compiled with ``noalias`` (:data:`gbptorch._jit.KERNEL_OPTIONS`),
-so that LLVM needs no overlap checks between them. The parallel kernels that call these are
+Numba's ``error_model="numpy"`` so divisions carry no zero checks, and the arrays a loop writes
+are arguments (or rows of one work-space argument) of a function compiled with ``noalias``
+(:data:`gbptorch._jit.KERNEL_OPTIONS`), so that LLVM needs no overlap checks against the data. The parallel kernels that call these are
 :mod:`gbptorch.gp.state_space_kernels` (from expected ranges and noise levels) and
 :mod:`gbptorch.gp.local_gbp_kernels` (from range moments).
 
@@ -180,7 +180,7 @@ _LN2_LO = 1.9082149292705877e-10
 
 @njit(**_JIT)
 def _exp_into(x, out, kbits):  # pragma: no cover - compiled
-    """``out = exp(x)`` for ``x <= 0`` (``(m,)`` arrays; below ``-708`` the result is 0): ``x = k ln2
+    """``out = exp(x)`` for ``x <= 709`` (``(m,)`` arrays; below ``-708`` the result is 0): ``x = k ln2
     + y`` with ``|y| <= ln2 / 2``, ``e^y`` by its Taylor series to degree 12 (relative error below
     ``1e-15``), ``2^k`` written into the exponent bits — plain arithmetic, so the loops vectorise
     where ``math.exp`` (a libm call) does not."""

@@ -112,11 +112,13 @@ def _local_robust_kernel(mean, wd, m_g, z, offset, top, s, eps, log_u, A, Q, P0,
         zc = np.empty((b, m))
         ok = np.ones((b, m))
         out_w = np.empty((b, m))
+        zsum = np.zeros(m)
         for i in range(b):
             for j in range(m):
                 y[i, j] = rbar[i, j] - mu[j]
                 r[i, j] = v[i, j] / s
                 zc[i, j] = z[0 if shared else lo + j, i] - mu[j]
+                zsum[j] += zc[i, j]
                 if linear:
                     out_w[i, j] = w_u[0 if ushared else lo + j, i]
         xf = np.empty((b, 3, m))
@@ -126,8 +128,8 @@ def _local_robust_kernel(mean, wd, m_g, z, offset, top, s, eps, log_u, A, Q, P0,
         rb = np.empty((b, m))
         _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
                       np.empty(m, dtype=np.int64))
-        for j in range(m):
-            out[lo + j] = np.nan if bad[j] != 0.0 else total[j]
+        for j in range(m):  # a NaN or infinite reading, too, scores NaN (the mixture would take it as an outlier)
+            out[lo + j] = np.nan if (bad[j] != 0.0 or not math.isfinite(zsum[j])) else total[j]
         if want:
             for j in range(m):
                 for i in range(b):
@@ -208,10 +210,19 @@ def local_gbp_log_likelihood(chain, mean: Tensor, wd: Tensor, noise_mean: float,
         ``(ll (N,), resp (N, B) or None)``; ``ll`` is NaN for a row with a NaN or infinite
         ``mean`` or ``wd``.
     """
+    eps = float(eps)
+    if not (math.isfinite(eps) and 0.0 <= eps < 1.0):
+        raise ValueError(f"outlier probability must be in [0, 1), got {eps}")
     n, b = mean.shape
+    z = z[None] if z.dim() == 1 else z
+    if tuple(wd.shape) != (n, b) or z.dim() != 2 or z.shape[1] != b or z.shape[0] not in (1, n):
+        raise ValueError(f"local_gbp_log_likelihood: mean {tuple(mean.shape)}, wd {tuple(wd.shape)} and readings "
+                         f"{tuple(z.shape)} must be (N, B), (N, B) and (1 or N, B)")
+    if log_u is not None and (log_u.dim() != 2 or log_u.shape[1] != b or log_u.shape[0] not in (1, n)):
+        raise ValueError(f"local_gbp_log_likelihood: log outlier densities {tuple(log_u.shape)} must be (1 or N, {b})")
     out = np.empty(n)
     resp = np.zeros((n, b)) if responsibilities else np.zeros((0, b))
-    zz = _np(z[None] if z.dim() == 1 else z)
+    zz = _np(z)
     tensors = (_np(chain.transitions), _np(chain.process_noise), _np(chain.initial))
     if n:
         args = (_np(mean), _np(wd), float(noise_mean), zz, float(offset), float(top), float(samples))

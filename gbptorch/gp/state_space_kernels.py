@@ -105,6 +105,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         vv = np.empty((b, m))
         ok = np.empty((b, m))
         out_w = np.empty((b, m))
+        zsum = np.zeros(m)  # of the scored readings: a NaN or infinite one scores NaN
         for j in range(m):
             jj = lo + j
             mu = mean[jj]
@@ -120,6 +121,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
                     ok[i, j] = 1.0
                     y[i, j] = rbar[jj, i] - mu
                     zc[i, j] = z[zr, i] - mu
+                    zsum[j] += zc[i, j]
                 else:
                     ok[i, j] = 0.0
                     y[i, j] = 0.0
@@ -132,7 +134,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
         _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
                       np.empty(m, dtype=np.int64))
         for j in range(m):
-            out[lo + j] = total[j]
+            out[lo + j] = total[j] if math.isfinite(zsum[j]) else np.nan
         if want:
             for j in range(m):
                 for i in range(b):

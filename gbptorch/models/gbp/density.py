@@ -64,6 +64,7 @@ __all__ = ["SOLVERS", "solver_for", "GBPDensity"]
 
 SOLVERS = ("auto", "state_space", "dense", "gpytorch")
 _SPAN_TOLERANCE = 1e-6
+_KEPT_BYTES = 64 << 20  # the largest work array kept between calls (a chunk of 40,000 poses x 200 beams)
 
 
 def solver_for(solver: str, angles: Tensor, nu: float, distance: str) -> str:
@@ -107,11 +108,13 @@ class GBPDensity:
     def _buffer(self, name: str, shape: tuple[int, int]) -> Tensor:
         """A float64 CPU work array ``(N, K)``: the first ``N`` rows of one kept while ``K`` stays
         and ``N`` fits (a fresh array of a few MB per call costs its page faults, more than the
-        arithmetic on it)."""
+        arithmetic on it); arrays above :data:`_KEPT_BYTES` are not kept. The work arrays make a
+        ``GBPDensity`` unsafe to call from two threads at once."""
         buf = self._work.get(name)
         if buf is None or buf.shape[1] != shape[1] or buf.shape[0] < shape[0]:
             buf = torch.empty(shape, dtype=torch.float64)
-            self._work[name] = buf
+            if buf.numel() * 8 <= _KEPT_BYTES:
+                self._work[name] = buf
         return buf[:shape[0]]
 
     def solver_for(self, angles: Tensor) -> str:
@@ -127,6 +130,7 @@ class GBPDensity:
         mean, var = mean.to(dt), var.to(dt)
         z = torch.log(var + hp["variance_floor"])
         rbar = (mean + hp["range_offset"]).clamp(max=float(range_max))
+        rbar = torch.where(torch.isfinite(mean), rbar, torch.full_like(rbar, math.nan))  # no clamped infinity
         v = self.hyper.noise_levels(z, angles.to(mean.device), mask)
         if mask is None:
             m = rbar.mean(-1)
@@ -159,7 +163,7 @@ class GBPDensity:
         solver = self.solver_for(angles)
         eps = float(outlier_probability)
         resp = None
-        if solver == "state_space" and mask is None and self._fused(mean, var, obs, valid):
+        if solver == "state_space" and mask is None and self._fused(mean, var, obs, valid, log_outlier_density):
             ll, resp = self._fused_log_prob(obs, mean, var, angles.to(dev), samples, range_max, eps,
                                             log_outlier_density, return_responsibilities)
             return self._checked(ll, solver, resp, return_responsibilities)
@@ -202,10 +206,11 @@ class GBPDensity:
                 f"a predictive covariance that is not positive definite)")
         return (ll, resp) if return_responsibilities else ll
 
-    def _fused(self, mean: Tensor, var: Tensor, obs: Tensor, valid: Tensor) -> bool:
+    def _fused(self, mean: Tensor, var: Tensor, obs: Tensor, valid: Tensor, log_outlier_density=0.0) -> bool:
         """The one-pass Numba kernel (:mod:`gbptorch.gp.local_gbp_kernels`) scores these inputs:
         evaluation mode, float64 CPU tensors without gradients, every beam scored."""
-        return (not self.hyper.training and self.dtype == torch.float64 and use_numba(mean, var, obs)
+        extra = (log_outlier_density,) if isinstance(log_outlier_density, Tensor) else ()
+        return (not self.hyper.training and self.dtype == torch.float64 and use_numba(mean, var, obs, *extra)
                 and bool(valid.all()))
 
     def _fused_log_prob(self, obs: Tensor, mean: Tensor, var: Tensor, angles: Tensor, samples: int,
