@@ -36,3 +36,14 @@ def test_vectorisable_exp_of_positive_arguments_matches_numpy():
     out = np.empty_like(x)
     _exp_into(x, out, np.empty(x.shape, dtype=np.int64))
     assert np.abs(out / np.exp(x) - 1.0).max() < 1e-15
+
+
+def test_kernels_compile_with_noalias_where_numba_has_the_flag():
+    # without it the forward filter's loop over a block's particles does not vectorise
+    # (docs/benchmarks.md); a Numba without the flag compiles the kernels plainly
+    from numba.core import compiler
+
+    from gbptorch._jit import KERNEL_OPTIONS
+
+    assert KERNEL_OPTIONS.get("noalias", False) == hasattr(compiler.Flags, "noalias")
+    assert KERNEL_OPTIONS["cache"] and KERNEL_OPTIONS["error_model"] == "numpy"
