@@ -14,6 +14,7 @@ are arguments (or rows of one work-space argument) of a function compiled with `
   angle order, moment-matched, and an RTS step per beam whose gain solves with the ``LDL^T``
   factors of the predicted covariance: three divisions, no square roots; a pivot that is not
   positive gives NaN);
+* :func:`_robust_score`: the two together for one block, with :func:`_outlier_terms` (``eps u``);
 * :func:`_exp_into`: an exponential in plain arithmetic (relative error below ``1e-15``).
 
 Logarithms and exponentials are the costly scalar operations (Numba's pip builds have no SVML,
@@ -358,3 +359,31 @@ def _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, resp, s
             S11[j] = f11 + x01 * t01 + x11 * t11 + x21 * t21
             S12[j] = f12 + x01 * t02 + x11 * t12 + x21 * t22
             S22[j] = f22 + x02 * t02 + x12 * t12 + x22 * t22
+
+
+@njit(**_JIT)
+def _outlier_terms(eps, log_u):  # pragma: no cover - compiled
+    """The outlier term ``eps u`` of each row of ``log_u (K, B)`` (zeros with ``eps = 0``, where
+    there is none), computed once per kernel call and not per particle."""
+    w_u = np.zeros(log_u.shape)
+    if eps > 0.0:
+        for k in range(log_u.shape[0]):
+            for i in range(log_u.shape[1]):
+                w_u[k, i] = eps * math.exp(log_u[k, i])
+    return w_u
+
+
+@njit(**_JIT)
+def _robust_score(y, r, zc, v, ok, A, Q, P0, log_in, out_w, linear):  # pragma: no cover - compiled
+    """The robust score of one block: the forward filter on the casts (``y, r (B, m)``), then the
+    backward pass over the readings (``zc, v, ok, out_w (B, m)``, as :func:`_robust_block`) ->
+    ``(total (m,), outlier responsibilities (B, m))``."""
+    b, m = y.shape
+    xf = np.empty((b, 3, m))
+    pf = np.empty((b, 6, m))
+    _filter_store(y, r, ok, A, Q, P0, xf, pf)
+    total = np.zeros(m)
+    rb = np.empty((b, m))
+    _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
+                  np.empty(m, dtype=np.int64))
+    return total, rb

@@ -33,8 +33,8 @@ import torch
 from torch import Tensor
 
 from gbptorch._jit import njit, prange
-from gbptorch.gp.kalman_blocks import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _exp_into, _filter_store, _kf_block, \
-    _robust_block
+from gbptorch.gp.kalman_blocks import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _exp_into, _kf_block, _outlier_terms, \
+    _robust_score
 
 __all__ = ["local_gbp_log_likelihood"]
 
@@ -84,6 +84,18 @@ def _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, x, kbits):
         bad[j] = 0.0 if math.isfinite(bad[j]) else 1.0
 
 
+@njit(**_JIT)
+def _local_model(mean, wd, m_g, lo, m, offset, top):  # pragma: no cover - compiled
+    """:func:`_local_block` into fresh arrays: ``(rbar (B, m), v (B, m), mu (m,), bad (m,))``."""
+    b = mean.shape[1]
+    rbar = np.empty((b, m))
+    v = np.empty((b, m))
+    mu = np.empty(m)
+    bad = np.empty(m)
+    _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, np.empty(m), np.empty(m, dtype=np.int64))
+    return rbar, v, mu, bad
+
+
 @njit(parallel=True, **_JIT)
 def _local_robust_kernel(mean, wd, m_g, z, offset, top, s, eps, log_u, A, Q, P0, out, resp):  # pragma: no cover - compiled
     n, b = mean.shape
@@ -92,21 +104,12 @@ def _local_robust_kernel(mean, wd, m_g, z, offset, top, s, eps, log_u, A, Q, P0,
     want = resp.shape[0] == n
     log_in = math.log1p(-eps)
     linear = eps > 0.0
-    w_u = np.empty(log_u.shape)
-    if linear:
-        for k in range(log_u.shape[0]):
-            for i in range(b):
-                w_u[k, i] = eps * math.exp(log_u[k, i])
+    w_u = _outlier_terms(eps, log_u)
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
         lo = blk * _BLOCK
-        hi = min(n, lo + _BLOCK)
-        m = hi - lo
-        rbar = np.empty((b, m))
-        v = np.empty((b, m))
-        mu = np.empty(m)
-        bad = np.empty(m)
-        _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, np.empty(m), np.empty(m, dtype=np.int64))
+        m = min(n, lo + _BLOCK) - lo
+        rbar, v, mu, bad = _local_model(mean, wd, m_g, lo, m, offset, top)
         y = np.empty((b, m))
         r = np.empty((b, m))
         zc = np.empty((b, m))
@@ -121,13 +124,7 @@ def _local_robust_kernel(mean, wd, m_g, z, offset, top, s, eps, log_u, A, Q, P0,
                 zsum[j] += zc[i, j]
                 if linear:
                     out_w[i, j] = w_u[0 if ushared else lo + j, i]
-        xf = np.empty((b, 3, m))
-        pf = np.empty((b, 6, m))
-        _filter_store(y, r, ok, A, Q, P0, xf, pf)
-        total = np.zeros(m)
-        rb = np.empty((b, m))
-        _robust_block(xf, pf, zc, v, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
-                      np.empty(m, dtype=np.int64))
+        total, rb = _robust_score(y, r, zc, v, ok, A, Q, P0, log_in, out_w, linear)
         for j in range(m):  # a NaN or infinite reading, too, scores NaN (the mixture would take it as an outlier)
             out[lo + j] = np.nan if (bad[j] != 0.0 or not math.isfinite(zsum[j])) else total[j]
         if want:
@@ -143,13 +140,8 @@ def _local_uw_kernel(mean, wd, m_g, z, offset, top, s, A, Q, P0, out):  # pragma
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
         lo = blk * _BLOCK
-        hi = min(n, lo + _BLOCK)
-        m = hi - lo
-        rbar = np.empty((b, m))
-        v = np.empty((b, m))
-        mu = np.empty(m)
-        bad = np.empty(m)
-        _local_block(mean, wd, m_g, lo, m, offset, top, rbar, v, mu, bad, np.empty(m), np.empty(m, dtype=np.int64))
+        m = min(n, lo + _BLOCK) - lo
+        rbar, v, mu, bad = _local_model(mean, wd, m_g, lo, m, offset, top)
         yr = np.empty((b, m))
         nr = np.empty((b, m))
         yw = np.empty((b, m))

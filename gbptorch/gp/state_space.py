@@ -87,6 +87,7 @@ __all__ = [
     "MaternChain",
     "STATE_SPACE_NUS",
     "state_space_exact",
+    "outlier_log_density_rows",
     "kalman_log_likelihood",
     "kalman_smoother",
     "gbp_log_likelihood",
@@ -386,21 +387,29 @@ def gbp_robust_log_likelihood(chain: MaternChain, rbar: Tensor, v: Tensor, z: Te
     dt = chain.initial.dtype
     rbar, v, mean, z = rbar.to(dt), v.to(dt), mean.to(dt), z.to(dt)
     n = rbar.shape[0]
-    log_u = torch.as_tensor(log_outlier_density, dtype=dt, device=rbar.device)
-    scalar_u = log_u.numel() == 1
-    log_u = (log_u.reshape(-1, 1) if log_u.dim() <= 1 else chain.sort(log_u)).expand(n, rbar.shape[-1])
+    log_u = outlier_log_density_rows(chain, log_outlier_density, n, dt, rbar.device)
     if _numba_backend(backend, rbar, v, z, mean, log_u, *chain.tensors()):
         from gbptorch.gp.state_space_kernels import robust_log_likelihood
 
         sync_threads()
         out = robust_log_likelihood(chain, chain.sort(rbar), chain.sort(v), chain.sort(z), chain.sort(valid),
-                                    mean, int(samples), eps, log_u[:1] if scalar_u else log_u,
-                                    responsibilities=return_responsibilities)
+                                    mean, int(samples), eps, log_u, responsibilities=return_responsibilities)
         return (out[0], chain.unsort(out[1])) if return_responsibilities else out[0]
-    log_u = log_u.contiguous()
+    log_u = log_u.expand(n, rbar.shape[-1]).contiguous()
     ll, resp = _robust_torch(chain, chain.sort(rbar), chain.sort(v), chain.sort(_expand_rows(z, n)),
                              chain.sort(_expand_rows(valid, n)), mean, float(samples), eps, log_u)
     return (ll, chain.unsort(resp)) if return_responsibilities else ll
+
+
+def outlier_log_density_rows(chain: MaternChain, log_outlier_density: Union[float, Tensor], n: int,
+                             dtype: torch.dtype, device) -> Tensor:
+    """``log u`` (a float, ``(N,)`` per pose or ``(N, B)`` per reading in the input angle order)
+    as rows in sorted angle order: ``(1, B)`` shared by every pose, or ``(N, B)``."""
+    log_u = torch.as_tensor(log_outlier_density, dtype=dtype, device=device)
+    b = chain.num_beams
+    if log_u.numel() == 1:
+        return log_u.reshape(1, 1).expand(1, b)
+    return (log_u.reshape(-1, 1) if log_u.dim() <= 1 else chain.sort(log_u)).expand(n, b)
 
 
 def _numba_backend(backend: str, *tensors: Tensor) -> bool:

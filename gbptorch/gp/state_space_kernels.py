@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from gbptorch._jit import njit, prange
-from gbptorch.gp.kalman_blocks import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _filter_store, _kf_block, _robust_block
+from gbptorch.gp.kalman_blocks import _BLOCK, _JIT, _LOG_2PI, _LOG_EVERY, _kf_block, _outlier_terms, _robust_score
 
 __all__ = ["uw_log_likelihood", "robust_log_likelihood"]
 
@@ -88,12 +88,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
     want = resp.shape[0] == n  # write the responsibilities (else resp is (0, B))
     log_in = math.log1p(-eps)
     linear = eps > 0.0
-    # the outlier term eps u per row of log_u (eps > 0 only: with eps = 0 there is none)
-    w_u = np.empty(log_u.shape)
-    if linear:
-        for k in range(log_u.shape[0]):
-            for i in range(b):
-                w_u[k, i] = eps * math.exp(log_u[k, i])
+    w_u = _outlier_terms(eps, log_u)
     nblk = (n + _BLOCK - 1) // _BLOCK
     for blk in prange(nblk):
         lo = blk * _BLOCK
@@ -126,13 +121,7 @@ def _robust_kernel(rbar, v, z, valid, mean, s, eps, log_u, A, Q, P0, out, resp):
                     ok[i, j] = 0.0
                     y[i, j] = 0.0
                     zc[i, j] = 0.0
-        xf = np.empty((b, 3, m))
-        pf = np.empty((b, 6, m))
-        _filter_store(y, r, ok, A, Q, P0, xf, pf)
-        total = np.zeros(m)
-        rb = np.empty((b, m))
-        _robust_block(xf, pf, zc, vv, ok, A, Q, log_in, out_w, linear, total, rb, np.empty((16, m)),
-                      np.empty(m, dtype=np.int64))
+        total, rb = _robust_score(y, r, zc, vv, ok, A, Q, P0, log_in, out_w, linear)
         for j in range(m):
             out[lo + j] = total[j] if math.isfinite(zsum[j]) else np.nan
         if want:

@@ -56,6 +56,7 @@ from gbptorch.gp.state_space import (
     gbp_log_likelihood,
     gbp_robust_log_likelihood,
     kalman_smoother,
+    outlier_log_density_rows,
     state_space_exact,
 )
 from gbptorch.models.gbp.hyper import GBPHyperparameters
@@ -229,9 +230,7 @@ class GBPDensity:
         d = torch.add(var, hp["variance_floor"], out=self._buffer("d", (n, b))).log_().sub_(m_g)
         wd = smoother.product(d, out=self._buffer("wd", (n, b)),
                               work=self._buffer("c", (n, smoother.rank or 0)))
-        log_u = torch.as_tensor(log_outlier_density, dtype=dt)
-        log_u = log_u.reshape(1, 1).expand(1, b) if log_u.numel() == 1 else (
-            log_u.reshape(-1, 1).expand(n, b) if log_u.dim() == 1 else chain.sort(log_u))
+        log_u = outlier_log_density_rows(chain, log_outlier_density, n, dt, angles.device)
         sync_threads()
         ll, resp = local_gbp_log_likelihood(
             chain, chain.sort(mean), chain.sort(wd), float(m_g), chain.sort(obs if obs.dim() == 2 else obs[None]),
