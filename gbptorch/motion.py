@@ -33,6 +33,13 @@ Convention:
     The book's density (Table 5.5) evaluates them at the hypothesised increments instead, which
     makes its density differ from its sampler; here :meth:`OdometryMotionModel.log_density` is
     exactly the density of :meth:`OdometryMotionModel.sample`.
+
+    Two learned extensions for real odometry (:func:`fit_motion_noise`): Student-t noise
+    (``dof``: slips and bumps) and a **reversal** share ``reverse_probability = w``: with
+    probability ``w`` a step's true translation is ``-trans`` (same turns, same noise), an
+    odometry that cannot tell forward from backward (wheel encoders that count ticks without
+    their direction, or a driver that reports speed magnitudes). The increment density is
+    ``(1 - w) p(n | rot1, trans, rot2) + w p(n | rot1, -trans, rot2)``.
 """
 
 from __future__ import annotations
@@ -50,6 +57,10 @@ from gbptorch.validation import number
 __all__ = ["OdometryMotionModel", "fit_motion_noise", "decompose_odometry", "compose_increment", "check_odometry", "MAX_ODOMETRY"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+
+MIN_REVERSE_PROBABILITY = 1e-4
+""":func:`fit_motion_noise` returns ``reverse_probability=0`` below this share of reversed steps
+(one in 10,000: too rare to change a filter of a few thousand particles)."""
 
 MAX_ODOMETRY = 1e6
 """Largest accepted odometry coordinate magnitude (m for x, y; rad for an unwrapped heading):
@@ -132,6 +143,9 @@ class OdometryMotionModel:
             per step and particle: heavy tails for wheel slip, bumps, an odometry that loses
             the sign when reversing); ``None`` (default): the book's Gaussian.
             :func:`fit_motion_noise` learns it from a reference trajectory.
+        reverse_probability: ``w`` in ``[0, 1]``: the share of steps whose true translation is
+            the reverse of the odometry's (module docstring); ``0`` (default): the odometry's
+            sign is right. :func:`fit_motion_noise` learns it.
 
     Example:
         >>> m = OdometryMotionModel(0.01, 0.01, 0.01, 0.01)
@@ -144,7 +158,7 @@ class OdometryMotionModel:
 
     def __init__(self, alpha1: float = 0.01, alpha2: float = 0.01, alpha3: float = 0.01,
                  alpha4: float = 0.01, eps: float = 0.01, min_var: float = 0.0,
-                 dof: Optional[float] = None) -> None:
+                 dof: Optional[float] = None, reverse_probability: float = 0.0) -> None:
         alphas = (alpha1, alpha2, alpha3, alpha4)
         self.alpha1, self.alpha2, self.alpha3, self.alpha4 = (
             number(a, f"alpha{i + 1}", low=0.0) for i, a in enumerate(alphas))
@@ -152,16 +166,18 @@ class OdometryMotionModel:
         self.min_var = number(min_var, "min_var", low=0.0)  # NaN / inf would make every particle NaN
         self.dof = None if dof is None else number(dof, "dof (Student-t degrees of freedom, or None)", low=0.0,
                                                    low_open=True)
+        self.reverse_probability = number(reverse_probability, "reverse_probability", low=0.0, high=1.0)
 
     def __repr__(self) -> str:
         return (f"OdometryMotionModel(alpha1={self.alpha1:.4g}, alpha2={self.alpha2:.4g}, alpha3={self.alpha3:.4g}, "
                 f"alpha4={self.alpha4:.4g}, eps={self.eps}, min_var={self.min_var:.4g}, "
-                f"dof={self.dof if self.dof is None else round(self.dof, 4)})")
+                f"dof={self.dof if self.dof is None else round(self.dof, 4)}, "
+                f"reverse_probability={self.reverse_probability:.4g})")
 
     def settings(self) -> dict[str, float]:
         """The constructor arguments (for records)."""
         return dict(alpha1=self.alpha1, alpha2=self.alpha2, alpha3=self.alpha3, alpha4=self.alpha4, eps=self.eps,
-                    min_var=self.min_var, dof=self.dof)
+                    min_var=self.min_var, dof=self.dof, reverse_probability=self.reverse_probability)
 
     @property
     def alphas(self) -> tuple[float, float, float, float]:
@@ -197,7 +213,11 @@ class OdometryMotionModel:
             w = _gamma_sample(self.dof, poses.shape[:-1], generator).to(device=poses.device, dtype=poses.dtype)
             noise = noise / w.sqrt()[..., None]
         rot1 = inc.rot1 + noise[..., 0] * inc.var_rot1.sqrt()
-        trans = inc.trans + noise[..., 1] * inc.var_trans.sqrt()
+        mean_trans = inc.trans
+        if self.reverse_probability > 0:  # no extra draws at 0: seeded runs of the plain model repeat
+            u = torch.rand(poses.shape[:-1], generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
+            mean_trans = torch.where(u < self.reverse_probability, -inc.trans, inc.trans)
+        trans = mean_trans + noise[..., 1] * inc.var_trans.sqrt()
         rot2 = inc.rot2 + noise[..., 2] * inc.var_rot2.sqrt()
         return compose_increment(poses, rot1, trans, rot2)
 
@@ -234,12 +254,19 @@ class OdometryMotionModel:
         return torch.logaddexp(lp_a, lp_b) - torch.log(d.clamp(min=1e-12))
 
     def _log_mixture(self, inc: _Increment, rot1: Tensor, trans: Tensor, rot2: Tensor) -> Tensor:
-        """The increment density: three Gaussians, or their joint Student-t (``dof``)."""
+        """The increment density: three Gaussians, or their joint Student-t (``dof``), mixed with
+        its reversed-translation copy (``reverse_probability``)."""
         var = [inc.var_rot1.clamp(min=1e-12), inc.var_trans.clamp(min=1e-12), inc.var_rot2.clamp(min=1e-12)]
-        res = [wrap_angle(rot1 - inc.rot1), trans - inc.trans, wrap_angle(rot2 - inc.rot2)]
-        q = sum(r * r / v for r, v in zip(res, var))
         logdet = sum(torch.log(v) for v in var)
-        return _log_density(q, logdet, self.dof)
+        turns = wrap_angle(rot1 - inc.rot1) ** 2 / var[0] + wrap_angle(rot2 - inc.rot2) ** 2 / var[2]
+        lp = _log_density(turns + (trans - inc.trans) ** 2 / var[1], logdet, self.dof)
+        w = self.reverse_probability
+        if w == 0:
+            return lp
+        lp_rev = _log_density(turns + (trans + inc.trans) ** 2 / var[1], logdet, self.dof)
+        if w == 1:
+            return lp_rev
+        return torch.logaddexp(math.log1p(-w) + lp, math.log(w) + lp_rev)
 
 
 def _gamma_sample(dof: float, shape, generator: Optional[torch.Generator]) -> Tensor:
@@ -340,26 +367,32 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
     e_rot = wrap_angle(rel[:, 2] - (rot1 + rot2))
     r1s, ts, r2s = rot1 * rot1, trans * trans, rot2 * rot2
 
-    def log_lik(a1, a2, a3, a4, min_var, dof) -> Tensor:
+    def log_lik(a1, a2, a3, a4, min_var, dof, w) -> Tensor:
         v1 = a1 * r1s + a2 * ts + min_var
         vt = a3 * ts + a4 * (r1s + r2s) + min_var
         v2 = a1 * r2s + a2 * ts + min_var
         saa, sar, srr = ts * v1 + min_var, trans * v1, v1 + v2
         det = saa * srr - sar * sar
-        q = (srr * e_across ** 2 - 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + e_along ** 2 / vt
-        return _log_density(q, torch.log(det) + torch.log(vt), dof)
+        logdet = torch.log(det) + torch.log(vt)
+        cross = (srr * e_across ** 2 + saa * e_rot ** 2) / det
+        lp = _log_density(cross - 2 * sar * e_across * e_rot / det + e_along ** 2 / vt, logdet, dof)
+        # the reversed step: along = -trans + n2, across = -trans n1 (so Cov(across, rotation) flips)
+        lp_rev = _log_density(cross + 2 * sar * e_across * e_rot / det + (e_along + 2 * trans) ** 2 / vt, logdet, dof)
+        return torch.logaddexp(math.log1p(-w) + lp, math.log(w) + lp_rev)
 
     def nll(x: np.ndarray) -> float:
-        a1, a2, a3, a4, min_var, dof = np.exp(x).tolist()
-        return -float(log_lik(a1, a2, a3, a4, min_var, dof).mean())
+        return -float(log_lik(*np.exp(x).tolist()).mean())
 
     lo, hi = math.log(1e-6), math.log(number(max_alpha, "max_alpha", low=1e-6, low_open=True))
-    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), math.log(10.0)])
-    bounds = [(lo, hi)] * 4 + [(math.log(1e-8), 0.0), (math.log(0.5), math.log(1e4))]
+    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), math.log(10.0), math.log(0.01)])
+    bounds = ([(lo, hi)] * 4 + [(math.log(1e-8), 0.0), (math.log(0.5), math.log(1e4))]
+              + [(math.log(MIN_REVERSE_PROBABILITY) - 2.0, math.log(0.5))])
     res = minimize(nll, start, method="L-BFGS-B", bounds=bounds)
     if not res.success:  # e.g. a line search stuck on a flat ridge (dof -> the Gaussian): finish derivative-free
         res = minimize(nll, res.x, method="Powell", bounds=bounds, options=dict(xtol=1e-6, ftol=1e-10))
     values = np.exp(res.x).tolist()
     if not (res.success and all(math.isfinite(a) for a in values)):
-        raise ValueError(f"fit_motion_noise did not converge ({res.message}); alpha1..4, min_var, dof reached {values}")
-    return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], dof=None if values[5] > 1e3 else values[5])
+        raise ValueError(f"fit_motion_noise did not converge ({res.message}); alpha1..4, min_var, dof, "
+                         f"reverse_probability reached {values}")
+    return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], dof=None if values[5] > 1e3 else values[5],
+                               reverse_probability=0.0 if values[6] < MIN_REVERSE_PROBABILITY else values[6])

@@ -51,6 +51,26 @@ def test_motion_update_moves_the_mode_by_the_odometry():
     assert float(cov1[0, 0]) > float(cov0[0, 0]) and float(cov1[2, 2]) > float(cov0[2, 2])  # motion noise spreads it
 
 
+def test_motion_update_moves_the_reversed_share_backwards():
+    """With the motion model's ``reverse_probability = w`` a share ``w`` of the belief moves against
+    the odometry and the rest with it, as the particle filter's sampler does."""
+    grid = asymmetric_room()
+    w = 0.25
+    hf = HistogramFilter(LikelihoodFieldModel(grid, sigma_hit=0.1),
+                         OdometryMotionModel(0.02, 0.02, 0.02, 0.02, reverse_probability=w), grid, cell_size=0.1,
+                         heading_bins=16)
+    start = torch.tensor([3.05, 2.05, float(hf.thetas[0])])  # heading -pi: forward is -x
+    hf.initialize_gaussian(start, std=(0.05, 0.05, 0.05))
+    hf.predict(torch.zeros(3), torch.tensor([0.8, 0.0, 0.0]))
+    p = hf.probabilities().sum(dim=(0, 1))  # (X,) mass per column
+    xs = hf.xs
+    ahead, behind = float(p[xs < 3.05 - 0.4].sum()), float(p[xs > 3.05 + 0.4].sum())
+    assert abs(ahead - (1 - w)) < 0.02 and abs(behind - w) < 0.02, (ahead, behind)
+    mean_ahead = float((p * xs)[xs < 3.05 - 0.4].sum()) / ahead
+    mean_behind = float((p * xs)[xs > 3.05 + 0.4].sum()) / behind
+    assert abs(mean_ahead - 2.25) < 0.05 and abs(mean_behind - 3.85) < 0.05, (mean_ahead, mean_behind)
+
+
 def test_pure_rotation_keeps_position_and_free_cells_only():
     grid = asymmetric_room()
     hf = make_filter(grid, cell_size=0.2, heading_bins=12)

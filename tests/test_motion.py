@@ -51,11 +51,12 @@ def test_backwards_motion_pose_and_noise_scale():
     assert torch.allclose(out, torch.tensor([[1.0, 0.5, math.pi / 2]], dtype=D).expand(1000, 3), atol=1e-12)
 
 
-def _grid(prev, now, m, n=(81, 81, 120), pad=0.6):
+def _grid(prev, now, m, n=(81, 81, 120), pad=0.6, around_start=False):
     # 81 x 81 x 120 nodes: the integrals of the cases below are within 0.004 of 1 (as at 121 x 121 x
-    # 180, a sixth of the cost), the moments within 2e-4 of the finer grid's
+    # 180, a sixth of the cost), the moments within 2e-4 of the finer grid's. around_start: centred
+    # on the start pose (both the forward and the reversed end poses inside)
     inc = relative(prev, now)
-    c = compose(prev, inc)
+    c = prev if around_start else compose(prev, inc)
     # grid nodes offset by a third of a cell from the start pose: the pose-space density has an
     # integrable 1/|trans| singularity there
     xs = torch.linspace(float(c[0]) - pad, float(c[0]) + pad, n[0], dtype=D) + pad / (3 * (n[0] - 1))
@@ -67,14 +68,15 @@ def _grid(prev, now, m, n=(81, 81, 120), pad=0.6):
     return P, vol
 
 
-@pytest.mark.parametrize("odom_now,min_var", [((0.3, 0.1, 0.4), 0.0), ((-0.3, 0.05, 0.2), 0.0),
-                                               ((0.0, 0.0, 0.5), 1e-2)])
-def test_density_integrates_to_one(odom_now, min_var):
+@pytest.mark.parametrize("odom_now,min_var,reverse", [((0.3, 0.1, 0.4), 0.0, 0.0), ((-0.3, 0.05, 0.2), 0.0, 0.0),
+                                                       ((0.0, 0.0, 0.5), 1e-2, 0.0), ((0.3, 0.1, 0.4), 0.0, 0.3),
+                                                       ((-0.3, 0.05, 0.2), 1e-3, 1.0)])
+def test_density_integrates_to_one(odom_now, min_var, reverse):
     # a rotation in place is degenerate without a variance floor (rot1 := 0 exactly)
-    m = OdometryMotionModel(0.05, 0.05, 0.05, 0.05, min_var=min_var)
+    m = OdometryMotionModel(0.05, 0.05, 0.05, 0.05, min_var=min_var, reverse_probability=reverse)
     prev = torch.zeros(3, dtype=D)
     now = torch.tensor(odom_now, dtype=D)
-    P, vol = _grid(prev, now, m)
+    P, vol = _grid(prev, now, m, pad=0.9 if reverse else 0.6, around_start=reverse > 0)
     ld = m.log_density(P, torch.zeros_like(P), prev, now)
     assert torch.isfinite(ld).all()
     assert abs(float(ld.exp().sum()) * vol - 1.0) < 0.02
@@ -203,6 +205,55 @@ def test_fit_motion_noise_recovers_alphas_and_tails():
         ref.append(gauss.sample(ref[-1], odo[i - 1], odo[i], g))
     dof = fit_motion_noise(odo, torch.cat(ref)).dof  # Gaussian noise: no (or very light) tails
     assert dof is None or dof > 30, dof
+
+
+def test_reversed_steps_sampler_matches_density():
+    """With ``reverse_probability = w`` a share ``w`` of the samples moves against the odometry
+    (binomial 99.9 % bounds), each half as the density says: the density's mass on the reversed
+    half-plane is ``w`` too, and the samples' mean log-density is the density's negative entropy."""
+    w = 0.3
+    m = OdometryMotionModel(0.02, 0.02, 0.02, 0.02, reverse_probability=w)
+    prev = torch.tensor([1.0, -2.0, 0.7], dtype=D)
+    now = compose(prev, torch.tensor([0.4, 0.05, 0.2], dtype=D))
+    n = 100_000
+    s = m.sample(prev.expand(n, 3).clone(), prev, now, _gen(11))
+    along = relative(prev.expand(n, 3), s)[:, 0]
+    share = float((along < 0).double().mean())
+    assert abs(share - w) < 3.3 * math.sqrt(w * (1 - w) / n), share
+    # the plain model draws the same noise (no reversal draws at w = 0) and never goes back here
+    plain = OdometryMotionModel(0.02, 0.02, 0.02, 0.02).sample(prev.expand(n, 3).clone(), prev, now, _gen(11))
+    assert float((relative(prev.expand(n, 3), plain)[:, 0] < 0).double().mean()) < 1e-3
+    P, vol = _grid(prev, now, m, pad=0.9, around_start=True)
+    ld = m.log_density(P, prev.expand_as(P), prev, now)
+    mass = ld.exp() * vol
+    back = relative(prev.expand_as(P), P)[:, 0] < 0
+    assert abs(float(mass[back].sum()) / float(mass.sum()) - w) < 0.01
+    neg_entropy = float((mass / mass.sum() * ld).sum())
+    assert abs(float(m.log_density(s, prev.expand_as(s), prev, now).mean()) - neg_entropy) < 0.05
+
+
+def test_fit_motion_noise_learns_the_reversed_share():
+    """An odometry that reports 5 % of its steps with the wrong sign: the fit finds that share and
+    the noise of the others; an odometry that is right about its sign gets ``0``."""
+    g = _gen(9)
+    T = 3000
+    k = torch.arange(T, dtype=D)
+    odo = torch.stack([0.3 * k, 0.2 * torch.sin(0.05 * k), 0.4 * torch.sin(0.1 * k)], -1)
+    for w, lo, hi in ((0.05, 0.035, 0.07), (0.0, 0.0, 0.0)):
+        truth = OdometryMotionModel(0.02, 0.01, 0.03, 0.01, min_var=1e-4, reverse_probability=w)
+        ref = [torch.zeros(1, 3, dtype=D)]
+        for i in range(1, T):
+            ref.append(truth.sample(ref[-1], odo[i - 1], odo[i], g))
+        fit = fit_motion_noise(odo, torch.cat(ref))
+        assert lo <= fit.reverse_probability <= hi, (w, fit)
+        assert 0.02 < fit.alpha3 < 0.045, fit
+        assert fit.dof is None or fit.dof > 10, fit  # the reversed steps are not taken for heavy tails
+
+
+def test_bad_reverse_probability():
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="reverse_probability"):
+            OdometryMotionModel(reverse_probability=bad)
 
 
 def test_bad_dof():

@@ -6,8 +6,7 @@ Default tier: the Intel map's sanity, its re-cast against the logged ranges, the
 noise, and the likelihood field along the first scans. Slow tier: tracking on the three logs with
 every model at its defaults, 3 seeds, against the acceptance of the GBP the library ships
 (median <= 0.10 m; no seed above 1 m after 20 steps on Intel and ACES; on fr079 no larger share
-of steps above 0.5 m than the likelihood field; a p95 no larger than the likelihood field's). The
-fr079 tails are the known gap (an ``xfail`` naming it).
+of steps above 0.5 m than the likelihood field; a p95 no larger than the likelihood field's).
 """
 
 from __future__ import annotations
@@ -96,6 +95,32 @@ def test_intel_motion_noise_is_learned_from_the_map_scans(intel):
     assert float(d.quantile(0.99)) > float(d.median()) > 0.01  # the truth inside the spread
 
 
+@pytest.mark.parametrize("log", ["intel", "aces", "fr079"])
+def test_reversed_odometry_share_is_learned_per_log(shared_file, log):
+    """fr079's raw odometry reports forward motion on some steps where the corrected poses go
+    backwards; the motion fit on the even records learns that share (it matches the count of such
+    steps), and finds none on Intel and ACES."""
+    from gbptorch.data.carmen import raw_odometry_from_corrected, read_carmen
+    from gbptorch.data.datasets import SHARED_LOGS
+    from gbptorch.geometry import relative
+    from gbptorch.motion import decompose_odometry, fit_motion_noise
+
+    data = read_carmen(shared_file(*SHARED_LOGS[log]))
+    raw = raw_odometry_from_corrected(data, outside="drop")
+    truth = data.flaser.laser_poses.double()[raw.flaser_index.long()][0::2]
+    odo = raw.poses.double()[0::2]
+    m = fit_motion_noise(odo, truth)
+    rot1, trans, _ = decompose_odometry(odo[:-1], odo[1:])
+    rel = relative(truth[:-1], truth[1:])
+    along = torch.cos(rot1) * rel[:, 0] + torch.sin(rot1) * rel[:, 1]
+    against = float(((trans.abs() > 0.05) & (along * trans < 0) & (along.abs() > 0.05)).double().mean())
+    if log == "fr079":
+        assert 0.01 < m.reverse_probability < 0.1, m
+        assert 0.5 * m.reverse_probability < against < 2.0 * m.reverse_probability, (against, m)
+    else:
+        assert m.reverse_probability == 0.0 and against < 1e-3, (against, m)
+
+
 def test_intel_likelihood_field_tracks_the_first_scans(intel):
     from gbptorch.experiments.real_log import make_model, track
 
@@ -141,13 +166,8 @@ def test_gbp_defaults_track_every_log(three_logs, log):
     assert three_logs(log, "gbp")["median"] <= 0.10
 
 
-FR079_GAP = ("open: on fr079 GBP runs stray above 0.5 m in the corridor of odd scans 686-710, where the "
-             "odometry under-reports the translation, more often than the likelihood field's "
-             "(0.14-0.26 % of the steps against 0-0.03 % over 10 seeds; docs/real_data.md, 'What happens on fr079')")
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("log", ["intel", "aces", pytest.param("fr079", marks=pytest.mark.xfail(reason=FR079_GAP))])
+@pytest.mark.parametrize("log", ["intel", "aces", "fr079"])
 def test_gbp_tails_no_worse_than_the_likelihood_field(three_logs, log):
     """The acceptance of the tails on three seeds: the GBP's p95 at most the likelihood field's
     (within the upper end of the field's bootstrap interval: on Intel the two tie to the

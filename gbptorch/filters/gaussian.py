@@ -21,7 +21,9 @@ rotations in place included), and the pose moves by
 The control noise lives in the ``u`` parametrisation: ``M = diag(var(rot1), var(trans),
 var(rot2))`` from the motion model's alphas (evaluated at the odometry's increments, as its
 sampler :meth:`~gbptorch.motion.OdometryMotionModel.sample` does, so the filters share the
-particle filter's motion model exactly). EKF: ``cov' = G cov G^T + V M V^T`` with
+particle filter's motion model exactly; a Gaussian belief holds one mode, so a motion model's
+``reverse_probability``, the share of steps that go against the odometry, is not represented:
+these filters follow the odometry's sign). EKF: ``cov' = G cov G^T + V M V^T`` with
 ``G = dg/dx``, ``V = dg/du``. UKF: sigma points of the state augmented with the control noise
 (``3 + 3`` dimensions) pushed through ``g``.
 

@@ -7,9 +7,11 @@ Convention:
     Cells whose centre is not known-free on the map get probability zero (``-inf``).
 
 Motion update (O(C), the "shift then blur" of the discrete Bayes filter slides): the odometry
-increment is split into ``rot1, trans, rot2`` (:func:`gbptorch.motion.decompose_odometry`); each
-heading layer ``theta_k`` is shifted by ``trans (cos(theta_k + rot1), sin(theta_k + rot1))``
-(bilinear, mass preserving inside the grid), the layers are shifted by ``rot1 + rot2`` along the
+increment is split into ``rot1, trans, rot2`` with its component variances
+(:meth:`gbptorch.motion.OdometryMotionModel.increment`); each heading layer ``theta_k`` is shifted
+by ``trans (cos(theta_k + rot1), sin(theta_k + rot1))`` (bilinear, mass preserving inside the grid;
+with the motion model's ``reverse_probability = w``, the mixture ``(1 - w)`` shifted by ``trans``
+plus ``w`` shifted by ``-trans``), the layers are shifted by ``rot1 + rot2`` along the
 (circular) heading axis (linear interpolation), and the result is convolved with a separable
 Gaussian kernel whose standard deviations come from the motion model's noise:
 ``sigma_xy^2 = var(trans) + trans^2 var(rot1)`` and ``sigma_theta^2 = var(rot1) + var(rot2)``
@@ -52,7 +54,7 @@ from gbptorch.geometry import circular_mean, wrap_angle
 from gbptorch.maps.grid import CellState, OccupancyGrid
 from gbptorch.models.base import MeasurementModel
 from gbptorch.models.uniform import UniformModel
-from gbptorch.motion import OdometryMotionModel, check_odometry, decompose_odometry
+from gbptorch.motion import OdometryMotionModel, check_odometry
 from gbptorch.scans import LaserScan
 from gbptorch.validation import dtype_of, integer, number, positive_numbers
 
@@ -239,24 +241,28 @@ class HistogramFilter:
         if odom_prev.shape != (3,) or odom_now.shape != (3,):
             raise ValueError(f"odom_prev and odom_now must be (3,) poses, got {tuple(odom_prev.shape)} "
                              f"and {tuple(odom_now.shape)}")
-        rot1, trans, rot2 = (float(v) for v in decompose_odometry(odom_prev, odom_now, self.motion.eps))
-        a1, a2, a3, a4 = self.motion.alphas
-        var_rot1 = a1 * rot1 ** 2 + a2 * trans ** 2
-        var_rot2 = a1 * rot2 ** 2 + a2 * trans ** 2
-        var_trans = a3 * trans ** 2 + a4 * (rot1 ** 2 + rot2 ** 2)
+        inc = self.motion.increment(odom_prev, odom_now)
+        rot1, trans, rot2 = float(inc.rot1), float(inc.trans), float(inc.rot2)
+        var_rot1, var_trans, var_rot2 = float(inc.var_rot1), float(inc.var_trans), float(inc.var_rot2)
         p = torch.exp(self.log_belief - self.log_belief.max())  # (T, Y, X), max = 1
         t, ny, nx = p.shape
-        # 1) translate each heading layer: out(q) = in(q - d_k), bilinear via grid_sample
+        # 1) translate each heading layer: out(q) = in(q - d_k), bilinear via grid_sample; the
+        #    motion model's reversed share (reverse_probability) moves by -trans
         head = self.thetas.double() + rot1
-        dx_cells = (trans * torch.cos(head) / self.cell_size).to(dt)
-        dy_cells = (trans * torch.sin(head) / self.cell_size).to(dt)
         ix = torch.arange(nx, device=p.device, dtype=dt)
         iy = torch.arange(ny, device=p.device, dtype=dt)
-        gx = (ix[None, None, :] - dx_cells[:, None, None]) * (2.0 / max(nx - 1, 1)) - 1.0
-        gy = (iy[None, :, None] - dy_cells[:, None, None]) * (2.0 / max(ny - 1, 1)) - 1.0
-        sample_grid = torch.stack(torch.broadcast_tensors(gx, gy), dim=-1)  # (T, Y, X, 2)
-        p = F.grid_sample(p[:, None], sample_grid, mode="bilinear", padding_mode="zeros",
-                          align_corners=True)[:, 0]
+
+        def translate(p: Tensor, step: float) -> Tensor:
+            dx_cells = (step * torch.cos(head) / self.cell_size).to(dt)
+            dy_cells = (step * torch.sin(head) / self.cell_size).to(dt)
+            gx = (ix[None, None, :] - dx_cells[:, None, None]) * (2.0 / max(nx - 1, 1)) - 1.0
+            gy = (iy[None, :, None] - dy_cells[:, None, None]) * (2.0 / max(ny - 1, 1)) - 1.0
+            sample_grid = torch.stack(torch.broadcast_tensors(gx, gy), dim=-1)  # (T, Y, X, 2)
+            return F.grid_sample(p[:, None], sample_grid, mode="bilinear", padding_mode="zeros",
+                                 align_corners=True)[:, 0]
+
+        w = float(getattr(self.motion, "reverse_probability", 0.0))
+        p = translate(p, trans) if w == 0 or trans == 0 else (1 - w) * translate(p, trans) + w * translate(p, -trans)
         sxy = math.sqrt(var_trans + trans ** 2 * var_rot1) / self.cell_size
         sth = math.sqrt(var_rot1 + var_rot2) / self.dtheta
         self.last_update = {"rot1": rot1, "trans": trans, "rot2": rot2, "sigma_xy_cells": sxy,
