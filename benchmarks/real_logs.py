@@ -15,7 +15,8 @@ Usage::
     .venv/bin/python benchmarks/real_logs.py --threads 1                 # 3 logs, 10 seeds, 61 and 180 beams
     .venv/bin/python benchmarks/real_logs.py --logs aces --models lf gbp --seeds 0 1 --beams 61
     .venv/bin/python benchmarks/real_logs.py --global --logs intel --particles 5000 --trials 50
-    .venv/bin/python benchmarks/real_logs.py --trace fr079:gbp:61:0:680:720    # where a run loses track
+    .venv/bin/python benchmarks/real_logs.py --trace fr079:gbp:61:8:445:462    # a run step by step
+    .venv/bin/python benchmarks/real_logs.py --logs fr079 --no-reversal --json benchmarks/results/real_logs_no_reversal.json
 
 Every finished (log, model, beams) row is written to the JSON at once (an interrupted run keeps
 them; ``--resume`` skips the rows already there). Needs the shared data sets
@@ -31,6 +32,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -51,17 +53,23 @@ def _learned_summary(runs: list[dict]) -> dict:
     return {k: statistics.median(float(r["learned"][k]) for r in runs if k in (r["learned"] or {})) for k in keys}
 
 
+def motion_options(args) -> dict:
+    """``fit_motion_noise`` options: ``--no-reversal`` fits the motion noise without its reversed-step
+    share (the odometry's sign taken as right), for the ablation in docs/real_data.md."""
+    return dict(reversal=False) if getattr(args, "no_reversal", False) else {}
+
+
 def tracking(args) -> int:
     path = Path(args.json or RESULTS_DIR / "real_logs.json")
     done = json.loads(path.read_text()) if args.resume and path.exists() else {}
     rows = list(done.get("rows", []))
     have = {(r["log"], r["model"], r["beams"]) for r in rows}
     out = dict(benchmark="real_logs", machine=machine_info(), particles=args.particles, seeds=args.seeds,
-               threads=args.threads, rows=rows, motion={}, maps={})
+               threads=args.threads, motion_options=motion_options(args), rows=rows, motion={}, maps={})
     out["motion"].update(done.get("motion", {}))
     out["maps"].update(done.get("maps", {}))
     for log in args.logs:
-        setup = log_setup(log, max_steps=MAX_STEPS.get(log))
+        setup = log_setup(log, max_steps=MAX_STEPS.get(log), motion_options=motion_options(args))
         h, w = setup.grid.shape
         out["motion"][log] = setup.motion.settings()
         out["maps"][log] = dict(cells=f"{w} x {h}", resolution=setup.grid.resolution, seconds=setup.map_seconds,
@@ -102,7 +110,7 @@ def tracking(args) -> int:
 def global_runs(args) -> int:
     rows = []
     for log in args.logs:
-        setup = log_setup(log, max_steps=MAX_STEPS.get(log))
+        setup = log_setup(log, max_steps=MAX_STEPS.get(log), motion_options=motion_options(args))
         for name in args.models:
             model = make_model(setup, name, args.beams[0], cache_dir=args.cache_dir)
             r = global_localization(setup, model, args.beams[0], args.particles, trials=args.trials,
@@ -121,7 +129,7 @@ def global_runs(args) -> int:
     return 0
 
 
-def trace(spec: str, cache_dir: str, particles: int) -> int:
+def trace(spec: str, cache_dir: str, particles: int, motion: Optional[dict] = None) -> int:
     """``LOG:MODEL:BEAMS:SEED:START:END``: per step of START..END the error, the ESS, the tempering
     exponent, and log p(z | truth) - log p(z | estimate) under the model and the likelihood field."""
     import torch
@@ -131,7 +139,7 @@ def trace(spec: str, cache_dir: str, particles: int) -> int:
 
     log, name, beams, seed, start, end = spec.split(":")
     beams, seed, start, end = int(beams), int(seed), int(start), int(end)
-    setup = log_setup(log, max_steps=MAX_STEPS.get(log))
+    setup = log_setup(log, max_steps=MAX_STEPS.get(log), motion_options=motion)
     model, lf = make_model(setup, name, beams, cache_dir=cache_dir), make_model(setup, "lf", beams)
     sub = setup.scans.subsample(beams)
     idx = [int(i) for i in setup.track_index][: end + 1]
@@ -168,10 +176,12 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--trace", default=None, metavar="LOG:MODEL:BEAMS:SEED:START:END")
+    ap.add_argument("--no-reversal", action="store_true",
+                    help="fit the motion noise without the share of reversed steps (an ablation)")
     args = ap.parse_args(argv)
     set_threads(args.threads)
     if args.trace:
-        return trace(args.trace, args.cache_dir, args.particles)
+        return trace(args.trace, args.cache_dir, args.particles, motion_options(args))
     if args.global_:
         return global_runs(args)
     return tracking(args)

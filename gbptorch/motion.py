@@ -140,8 +140,8 @@ class OdometryMotionModel:
             density clamps variances at ``1e-12`` so a noise-free model stays finite).
         dof: ``nu``: the noise ``(n1, n2, n3)`` of a step is Student-t with ``nu`` degrees of
             freedom (the Gaussian of Table 5.6 divided by ``sqrt(w)``, ``w ~ Gamma(nu/2, nu/2)``
-            per step and particle: heavy tails for wheel slip, bumps, an odometry that loses
-            the sign when reversing); ``None`` (default): the book's Gaussian.
+            per step and particle: heavy tails for wheel slip and bumps); ``None`` (default):
+            the book's Gaussian.
             :func:`fit_motion_noise` learns it from a reference trajectory.
         reverse_probability: ``w`` in ``[0, 1]``: the share of steps whose true translation is
             the reverse of the odometry's (module docstring); ``0`` (default): the odometry's
@@ -303,8 +303,8 @@ def _log_density(q: Tensor, logdet: Tensor, dof: Optional[float], dim: int = 3) 
             - 0.5 * logdet - 0.5 * (nu + dim) * torch.log1p(q / nu))
 
 
-def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max_alpha: float = 10.0
-                     ) -> OdometryMotionModel:
+def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max_alpha: float = 10.0,
+                     reversal: bool = True) -> OdometryMotionModel:
     """The odometry motion model whose noise best explains a reference trajectory.
 
     Maximum likelihood of the reference increments ``reference[t-1] -> reference[t]`` given the
@@ -322,7 +322,11 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
     vanishing translation; the three are jointly Student-t with ``dof`` degrees of freedom (the
     model's heavy tails). The four ``alpha``, ``min_var`` (the noise of a step without motion:
     jitter of the reference, a sensor off the rotation centre) and ``dof`` (in ``[0.5, 1e4]``;
-    the fit returns ``dof=None``, the Gaussian, when it ends above 1e3) are fitted by L-BFGS-B
+    the fit returns ``dof=None``, the Gaussian, when it ends above 1e3) and the share of reversed
+    steps ``reverse_probability`` (the mixture with the same density about ``-trans``, searched
+    in ``[MIN_REVERSE_PROBABILITY / e^2, 0.5]``; a fit that ends below
+    :data:`MIN_REVERSE_PROBABILITY` returns the fit without it, ``reverse_probability=0``) are
+    fitted by L-BFGS-B
     (``scipy.optimize.minimize``) on log scales, the alphas in ``[1e-6, max_alpha]``, ``min_var``
     in ``[1e-8, 1]``. Use poses the filter is not scored on (e.g. the corrected poses
     of the scans a map is built from), at the step the filter runs at.
@@ -332,6 +336,8 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
         reference: ``(T, 3)`` reference poses at the same times (e.g. SLAM-corrected).
         eps: as :class:`OdometryMotionModel`.
         max_alpha: upper bound of every alpha.
+        reversal: fit ``reverse_probability`` (default); ``False``: keep it at 0 (the odometry's
+            sign taken as right).
 
     Raises:
         ValueError: shapes that differ, fewer than 5 poses, non-finite poses, or a fit that does
@@ -373,26 +379,31 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
         v2 = a1 * r2s + a2 * ts + min_var
         saa, sar, srr = ts * v1 + min_var, trans * v1, v1 + v2
         det = saa * srr - sar * sar
-        logdet = torch.log(det) + torch.log(vt)
-        cross = (srr * e_across ** 2 + saa * e_rot ** 2) / det
-        lp = _log_density(cross - 2 * sar * e_across * e_rot / det + e_along ** 2 / vt, logdet, dof)
+        q = (srr * e_across ** 2 - 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + e_along ** 2 / vt
+        lp = _log_density(q, torch.log(det) + torch.log(vt), dof)
+        if w == 0:
+            return lp
         # the reversed step: along = -trans + n2, across = -trans n1 (so Cov(across, rotation) flips)
-        lp_rev = _log_density(cross + 2 * sar * e_across * e_rot / det + (e_along + 2 * trans) ** 2 / vt, logdet, dof)
+        q_rev = (srr * e_across ** 2 + 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + (e_along + 2 * trans) ** 2 / vt
+        lp_rev = _log_density(q_rev, torch.log(det) + torch.log(vt), dof)
         return torch.logaddexp(math.log1p(-w) + lp, math.log(w) + lp_rev)
 
     def nll(x: np.ndarray) -> float:
-        return -float(log_lik(*np.exp(x).tolist()).mean())
+        v = np.exp(x).tolist()
+        return -float(log_lik(*v[:6], v[6] if reversal else 0.0).mean())
 
     lo, hi = math.log(1e-6), math.log(number(max_alpha, "max_alpha", low=1e-6, low_open=True))
-    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), math.log(10.0), math.log(0.01)])
+    start = np.array([math.log(0.01)] * 4 + [math.log(1e-4), math.log(10.0)] + ([math.log(0.01)] if reversal else []))
     bounds = ([(lo, hi)] * 4 + [(math.log(1e-8), 0.0), (math.log(0.5), math.log(1e4))]
-              + [(math.log(MIN_REVERSE_PROBABILITY) - 2.0, math.log(0.5))])
+              + ([(math.log(MIN_REVERSE_PROBABILITY) - 2.0, math.log(0.5))] if reversal else []))
     res = minimize(nll, start, method="L-BFGS-B", bounds=bounds)
     if not res.success:  # e.g. a line search stuck on a flat ridge (dof -> the Gaussian): finish derivative-free
         res = minimize(nll, res.x, method="Powell", bounds=bounds, options=dict(xtol=1e-6, ftol=1e-10))
-    values = np.exp(res.x).tolist()
+    values = np.exp(res.x).tolist() + ([] if reversal else [0.0])
     if not (res.success and all(math.isfinite(a) for a in values)):
         raise ValueError(f"fit_motion_noise did not converge ({res.message}); alpha1..4, min_var, dof, "
                          f"reverse_probability reached {values}")
+    if reversal and values[6] < MIN_REVERSE_PROBABILITY:  # no reversed steps: the nested model's own fit
+        return fit_motion_noise(odometry, reference, eps, max_alpha, reversal=False)
     return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], dof=None if values[5] > 1e3 else values[5],
-                               reverse_probability=0.0 if values[6] < MIN_REVERSE_PROBABILITY else values[6])
+                               reverse_probability=values[6])

@@ -73,10 +73,12 @@ class LogSetup:
 
 
 def log_setup(log: Union[str, Path], max_steps: Optional[int] = None, map_settings: Optional[dict] = None,
-              name: Optional[str] = None) -> LogSetup:
+              name: Optional[str] = None, motion_options: Optional[dict] = None) -> LogSetup:
     """Read ``log`` (a path, or a shared log's name: :data:`gbptorch.data.datasets.SHARED_LOGS`),
-    build the map from the even records and fit the motion noise on them; the odd records
-    (at most ``max_steps``) are tracked."""
+    build the map from the even records (``map_settings``: :func:`~gbptorch.mapping.build_map`'s
+    arguments) and fit the motion noise on them (``motion_options``:
+    :func:`~gbptorch.motion.fit_motion_noise`'s, e.g. ``reversal=False``); the odd records (at
+    most ``max_steps``) are tracked."""
     from gbptorch.data.datasets import SHARED_LOGS, shared_log_path
 
     path = shared_log_path(str(log)) if str(log) in SHARED_LOGS else Path(log)
@@ -94,7 +96,7 @@ def log_setup(log: Union[str, Path], max_steps: Optional[int] = None, map_settin
     t0 = time.perf_counter()
     label = name or (str(log) if str(log) in SHARED_LOGS else Path(log).name)
     grid = build_map(scans[even], truth[even], name=f"{label}-even", **dict(map_settings or {})).grid
-    motion = fit_motion_noise(odom[even], truth[even])
+    motion = fit_motion_noise(odom[even], truth[even], **dict(motion_options or {}))
     return LogSetup(label, scans, truth, odom, even, odd, grid, motion, time.perf_counter() - t0)
 
 

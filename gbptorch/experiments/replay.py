@@ -32,8 +32,8 @@ Inputs (:class:`~gbptorch.experiments.configs.ReplayConfig`, ``experiment=replay
   ``truth_topic``): the laser's reference pose at every scan.
 * ``motion``: ``auto`` (fitted when the log has ground truth, else the ``filter.motion`` config),
   ``fit`` (always fitted; needs ground truth) or ``config``. The fit
-  (:func:`~gbptorch.motion.fit_motion_noise`: the four alphas, the noise floor and the Student-t
-  tails) uses the records between the tracked ones (rows ``start + 1 :: stride`` when
+  (:func:`~gbptorch.motion.fit_motion_noise`: the four alphas, the noise floor, the Student-t
+  tails and the share of steps that go against the odometry's sign) uses the records between the tracked ones (rows ``start + 1 :: stride`` when
   ``stride > 1``: records the filter is not scored on), else the tracked rows themselves.
 * ``calibration_steps``: after this many updates the model learns its per-log settings from
   those scans at the filter's estimates (:meth:`~gbptorch.models.MeasurementModel.calibrate`:
