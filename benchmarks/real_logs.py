@@ -15,8 +15,9 @@ Usage::
     .venv/bin/python benchmarks/real_logs.py --threads 1                 # 3 logs, 10 seeds, 61 and 180 beams
     .venv/bin/python benchmarks/real_logs.py --logs aces --models lf gbp --seeds 0 1 --beams 61
     .venv/bin/python benchmarks/real_logs.py --global --logs intel --particles 5000 --trials 50
-    .venv/bin/python benchmarks/real_logs.py --trace fr079:gbp:61:8:445:462    # a run step by step
+    .venv/bin/python benchmarks/real_logs.py --trace fr079:gbp:61:8:450:460    # a run step by step
     .venv/bin/python benchmarks/real_logs.py --logs fr079 --no-reversal --json benchmarks/results/real_logs_no_reversal.json
+    .venv/bin/python benchmarks/real_logs.py --models lf gbp --filter local_share=0 --json benchmarks/results/real_logs_no_local_moves.json
 
 Every finished (log, model, beams) row is written to the JSON at once (an interrupted run keeps
 them; ``--resume`` skips the rows already there). Needs the shared data sets
@@ -53,6 +54,22 @@ def _learned_summary(runs: list[dict]) -> dict:
     return {k: statistics.median(float(r["learned"][k]) for r in runs if k in (r["learned"] or {})) for k in keys}
 
 
+def key_values(items, what: str) -> dict:
+    """``["local_share=0", ...]`` -> ``{"local_share": 0}`` (values read as Python literals)."""
+    import ast
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"{what}: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            raise SystemExit(f"{what}: {key}={value!r} is not a number or a Python literal") from None
+    return out
+
+
 def motion_options(args) -> dict:
     """``fit_motion_noise`` options: ``--no-reversal`` fits the motion noise without its reversed-step
     share (the odometry's sign taken as right), for the ablation in docs/real_data.md."""
@@ -64,8 +81,10 @@ def tracking(args) -> int:
     done = json.loads(path.read_text()) if args.resume and path.exists() else {}
     rows = list(done.get("rows", []))
     have = {(r["log"], r["model"], r["beams"]) for r in rows}
+    filter_options, gbp_values = key_values(args.filter, "--filter"), key_values(args.gbp, "--gbp")
     out = dict(benchmark="real_logs", machine=machine_info(), particles=args.particles, seeds=args.seeds,
-               threads=args.threads, motion_options=motion_options(args), rows=rows, motion={}, maps={})
+               threads=args.threads, motion_options=motion_options(args), filter_options=filter_options,
+               gbp_values=gbp_values, rows=rows, motion={}, maps={})
     out["motion"].update(done.get("motion", {}))
     out["maps"].update(done.get("maps", {}))
     for log in args.logs:
@@ -83,10 +102,12 @@ def tracking(args) -> int:
                     continue
                 t0 = time.perf_counter()
                 model = make_model(setup, name, beams, cache_dir=args.cache_dir)
+                if name == "gbp" and gbp_values:
+                    model.hyper.set(**gbp_values)
                 build_s = time.perf_counter() - t0
                 runs = []
                 for seed in args.seeds:
-                    r = track(setup, model, beams, seed, args.particles)
+                    r = track(setup, model, beams, seed, args.particles, filter_options=filter_options)
                     runs.append(r)
                     print(f"  {log} {name} B={beams} seed {seed}: median {float(r['pos'].median()):.3f} m, "
                           f"p95 {float(r['pos'].quantile(0.95)):.3f} m, worst after 20 steps "
@@ -176,6 +197,10 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--trace", default=None, metavar="LOG:MODEL:BEAMS:SEED:START:END")
+    ap.add_argument("--filter", nargs="+", metavar="KEY=VALUE",
+                    help="ParticleFilter arguments other than its defaults, e.g. local_share=0 (an ablation)")
+    ap.add_argument("--gbp", nargs="+", metavar="KEY=VALUE",
+                    help="GBP hyper-parameters set after the fit, e.g. variance_floor=1e-4 (an ablation)")
     ap.add_argument("--no-reversal", action="store_true",
                     help="fit the motion noise without the share of reversed steps (an ablation)")
     args = ap.parse_args(argv)

@@ -158,22 +158,26 @@ def track_log(filt, odometry: Tensor, scans, steps: Sequence[int], calibration_s
 
 
 def track(setup: LogSetup, model, beams: int, seed: int, particles: int = 500,
-          calibration_steps: int = CALIBRATION_STEPS) -> dict[str, Any]:
+          calibration_steps: int = CALIBRATION_STEPS, filter_options: Optional[dict] = None) -> dict[str, Any]:
     """Track the odd records (module docstring); returns per-step position and heading errors
     (``(T,)`` float64), the ESS per step, the milliseconds per step (predict and update; the
     one-off calibration is ``calibration_seconds``), the re-initialisations and the model's
     learned values. The model's state (what ``calibrate`` learns during the run) is
-    restored afterwards, so each seed starts from the same model whatever ran before it."""
+    restored afterwards, so each seed starts from the same model whatever ran before it.
+    ``filter_options``: :class:`~gbptorch.filters.ParticleFilter` arguments other than its
+    defaults (for ablations; the protocol uses none)."""
     saved = {k: v.detach().clone() for k, v in model.state_dict().items()}
     try:
-        return _track(setup, model, beams, seed, particles, calibration_steps)
+        return _track(setup, model, beams, seed, particles, calibration_steps, dict(filter_options or {}))
     finally:
         model.load_state_dict(saved)  # modules with caches clear them on load (GBPHyperparameters)
 
 
-def _track(setup: LogSetup, model, beams: int, seed: int, particles: int, calibration_steps: int) -> dict[str, Any]:
+def _track(setup: LogSetup, model, beams: int, seed: int, particles: int, calibration_steps: int,
+           filter_options: dict) -> dict[str, Any]:
     sub = setup.scans.subsample(beams)
-    pf = ParticleFilter(model, setup.motion, particles, generator=torch.Generator().manual_seed(seed), grid=setup.grid)
+    pf = ParticleFilter(model, setup.motion, particles, generator=torch.Generator().manual_seed(seed), grid=setup.grid,
+                        **filter_options)
     idx = [int(i) for i in setup.track_index]
     pf.initialize_gaussian(setup.truth[idx[0]], torch.tensor(INIT_STD, dtype=torch.float64) ** 2)
     t0 = time.perf_counter()

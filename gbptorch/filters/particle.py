@@ -81,8 +81,9 @@ class ParticleFilter:
         local_share: at every prediction this share of the particles gets an extra Gaussian
             move of std ``injection_spread`` (a defensive mixture in the proposal, weighed by the
             next scan like every other draw: a filter that tracks survives an odometry failure
-            its motion noise does not cover, such as wheel slip along a corridor or a robot
-            reversing while its odometry reports forward motion).
+            its motion noise does not cover, such as wheel slip along a corridor, or a robot
+            reversing while its odometry reports forward motion when the motion model's
+            ``reverse_probability`` is not learned).
         injection_spread: ``(m, m, rad)`` std of the local moves.
         min_ess: adaptive tempering: when an update would leave fewer than ``min_ess * P``
             effective particles, the scan's log-likelihoods are multiplied by the largest
