@@ -205,6 +205,8 @@ def main(argv=None) -> int:
                     help="fit the motion noise without the share of reversed steps (an ablation)")
     args = ap.parse_args(argv)
     set_threads(args.threads)
+    if (args.filter or args.gbp) and (args.trace or args.global_):
+        ap.error("--filter and --gbp apply to tracking runs, not to --trace or --global")
     if args.trace:
         return trace(args.trace, args.cache_dir, args.particles, motion_options(args))
     if args.global_:

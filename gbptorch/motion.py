@@ -45,6 +45,7 @@ Convention:
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Optional
 
@@ -139,7 +140,7 @@ class OdometryMotionModel:
         min_var: variance floor added to every component (default 0: exact book model; the
             density clamps variances at ``1e-12`` so a noise-free model stays finite).
         dof: ``nu``: the noise ``(n1, n2, n3)`` of a step is Student-t with ``nu`` degrees of
-            freedom (the Gaussian of Table 5.6 divided by ``sqrt(w)``, ``w ~ Gamma(nu/2, nu/2)``
+            freedom (the Gaussian of Table 5.6 divided by ``sqrt(g)``, ``g ~ Gamma(nu/2, nu/2)``
             per step and particle: heavy tails for wheel slip and bumps); ``None`` (default):
             the book's Gaussian.
             :func:`fit_motion_noise` learns it from a reference trajectory.
@@ -209,9 +210,9 @@ class OdometryMotionModel:
         shape = poses.shape[:-1] + (3,)
         noise = torch.randn(shape, generator=generator, device=dev, dtype=poses.dtype).to(poses.device)
         if self.dof is not None:
-            # Student-t: the Gaussian divided by sqrt(w), w ~ Gamma(nu / 2, rate nu / 2) = chi2_nu / nu
-            w = _gamma_sample(self.dof, poses.shape[:-1], generator).to(device=poses.device, dtype=poses.dtype)
-            noise = noise / w.sqrt()[..., None]
+            # Student-t: the Gaussian divided by sqrt(g), g ~ Gamma(nu / 2, rate nu / 2) = chi2_nu / nu
+            g = _gamma_sample(self.dof, poses.shape[:-1], generator).to(device=poses.device, dtype=poses.dtype)
+            noise = noise / g.sqrt()[..., None]
         rot1 = inc.rot1 + noise[..., 0] * inc.var_rot1.sqrt()
         mean_trans = inc.trans
         if self.reverse_probability > 0:  # no extra draws at 0: seeded runs of the plain model repeat
@@ -270,7 +271,7 @@ class OdometryMotionModel:
 
 
 def _gamma_sample(dof: float, shape, generator: Optional[torch.Generator]) -> Tensor:
-    """``w ~ Gamma(dof / 2, rate dof / 2)`` of ``shape`` from ``generator`` (Marsaglia-Tsang on the
+    """``g ~ Gamma(dof / 2, rate dof / 2)`` of ``shape`` from ``generator`` (Marsaglia-Tsang on the
     generator's own normal and uniform draws, so seeded runs repeat), float64."""
     a = dof / 2.0
     boost = a < 1.0
@@ -323,7 +324,8 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
     model's heavy tails). The four ``alpha``, ``min_var`` (the noise of a step without motion:
     jitter of the reference, a sensor off the rotation centre) and ``dof`` (in ``[0.5, 1e4]``;
     the fit returns ``dof=None``, the Gaussian, when it ends above 1e3) and the share of reversed
-    steps ``reverse_probability`` (the mixture with the same density about ``-trans``, searched
+    steps ``reverse_probability`` (the mixture with the reversed step's density: the along
+    residual about ``-trans`` and the across-rotation covariance of opposite sign; searched
     in ``[MIN_REVERSE_PROBABILITY / e^2, 0.5]``; a fit that ends below
     :data:`MIN_REVERSE_PROBABILITY` returns the fit without it, ``reverse_probability=0``) are
     fitted by L-BFGS-B
@@ -365,6 +367,8 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
         raise ValueError(f"odometry and reference must both be (T, 3), got {tuple(odo.shape)} and {tuple(ref.shape)}")
     if odo.shape[0] < 5:
         raise ValueError(f"fit_motion_noise needs at least 5 poses, got {odo.shape[0]}")
+    if not isinstance(reversal, bool):
+        raise TypeError(f"fit_motion_noise: reversal must be True or False, got {reversal!r}")
     rot1, trans, rot2 = decompose_odometry(odo[:-1], odo[1:], eps)
     rel = relative(ref[:-1], ref[1:])
     c, s = torch.cos(rot1), torch.sin(rot1)
@@ -405,5 +409,9 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
                          f"reverse_probability reached {values}")
     if reversal and values[6] < MIN_REVERSE_PROBABILITY:  # no reversed steps: the nested model's own fit
         return fit_motion_noise(odometry, reference, eps, max_alpha, reversal=False)
+    if reversal and values[6] >= 0.5 * (1 - 1e-6):
+        warnings.warn(f"fit_motion_noise: the share of reversed steps reached its bound 0.5: the odometry's "
+                      f"translation has the wrong sign on at least half of the steps; check the sign convention of "
+                      f"the odometry (or of the reference poses)", RuntimeWarning, stacklevel=2)
     return OdometryMotionModel(*values[:4], eps=eps, min_var=values[4], dof=None if values[5] > 1e3 else values[5],
                                reverse_probability=values[6])

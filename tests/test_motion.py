@@ -251,9 +251,43 @@ def test_fit_motion_noise_learns_the_reversed_share():
 
 
 def test_bad_reverse_probability():
-    for bad in (-0.1, 1.5, float("nan")):
+    for bad in (-0.1, 1.5, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="reverse_probability"):
             OdometryMotionModel(reverse_probability=bad)
+    for bad in (True, "0.1", None):
+        with pytest.raises(TypeError, match="reverse_probability"):
+            OdometryMotionModel(reverse_probability=bad)
+    with pytest.raises(TypeError, match="reversal"):
+        fit_motion_noise(torch.zeros(6, 3), torch.zeros(6, 3), reversal="False")
+
+
+def test_no_reversed_steps_draw_no_extra_random_numbers():
+    """``reverse_probability=0`` draws exactly the Gaussian noise (seeded runs of the plain model
+    repeat); a positive share draws one uniform per particle more."""
+    prev, now = torch.zeros(3, dtype=D), torch.tensor([0.4, 0.1, 0.2], dtype=D)
+    poses = torch.zeros(50, 3, dtype=D)
+    for w, extra in ((0.0, 0), (0.2, 1)):
+        g = _gen(5)
+        OdometryMotionModel(0.02, 0.02, 0.02, 0.02, reverse_probability=w).sample(poses, prev, now, g)
+        ref = _gen(5)
+        torch.randn(50, 3, generator=ref, dtype=D)
+        if extra:
+            torch.rand(50, generator=ref, dtype=D)
+        assert torch.equal(g.get_state(), ref.get_state()), w
+
+
+def test_fit_warns_when_most_steps_are_reversed():
+    g = _gen(12)
+    T = 400
+    k = torch.arange(T, dtype=D)
+    odo = torch.stack([0.3 * k, 0.2 * torch.sin(0.05 * k), 0.4 * torch.sin(0.1 * k)], -1)
+    truth = OdometryMotionModel(0.02, 0.01, 0.03, 0.01, min_var=1e-4, reverse_probability=0.9)
+    ref = [torch.zeros(1, 3, dtype=D)]
+    for i in range(1, T):
+        ref.append(truth.sample(ref[-1], odo[i - 1], odo[i], g))
+    with pytest.warns(RuntimeWarning, match="wrong sign on at least half"):
+        fit = fit_motion_noise(odo, torch.cat(ref))
+    assert fit.reverse_probability == pytest.approx(0.5)
 
 
 def test_bad_dof():

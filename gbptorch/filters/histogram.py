@@ -120,7 +120,8 @@ class HistogramFilter:
 
     Args:
         model: the measurement model (its ``region_log_likelihood`` scores each cell).
-        motion: the odometry motion model (its alphas set the blur).
+        motion: the odometry motion model (its increment's variances set the blur, its
+            ``reverse_probability`` the share of the belief shifted backwards).
         grid: the occupancy map; the filter covers its world bounding box (or ``bounds``).
         cell_size: x/y cell side in metres.
         heading_bins: number of heading cells over ``[-pi, pi)``.
