@@ -383,13 +383,14 @@ def fit_motion_noise(odometry: Tensor, reference: Tensor, eps: float = 0.01, max
         v2 = a1 * r2s + a2 * ts + min_var
         saa, sar, srr = ts * v1 + min_var, trans * v1, v1 + v2
         det = saa * srr - sar * sar
+        logdet = torch.log(det) + torch.log(vt)
         q = (srr * e_across ** 2 - 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + e_along ** 2 / vt
-        lp = _log_density(q, torch.log(det) + torch.log(vt), dof)
+        lp = _log_density(q, logdet, dof)
         if w == 0:
             return lp
         # the reversed step: along = -trans + n2, across = -trans n1 (so Cov(across, rotation) flips)
         q_rev = (srr * e_across ** 2 + 2 * sar * e_across * e_rot + saa * e_rot ** 2) / det + (e_along + 2 * trans) ** 2 / vt
-        lp_rev = _log_density(q_rev, torch.log(det) + torch.log(vt), dof)
+        lp_rev = _log_density(q_rev, logdet, dof)
         return torch.logaddexp(math.log1p(-w) + lp, math.log(w) + lp_rev)
 
     def nll(x: np.ndarray) -> float:
